@@ -1,0 +1,61 @@
+"""Construction-time checks of matrices (plain NumPy, clear messages)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def concrete(x):
+    """``np.asarray(x)`` or None when ``x`` is a tracer (checks are skipped under jit)."""
+    try:
+        return np.asarray(x, dtype=float)
+    except Exception:  # jax.errors.TracerArrayConversionError and friends
+        return None
+
+
+def matrix_stack(x, name: str, n: int | None = None, num_agents: int | None = None):
+    """Check ``x`` is (n, n) or (N, n, n); return the NumPy value (or None if traced)."""
+    shape = tuple(np.shape(x))
+    ok = (len(shape) == 2 and shape[0] == shape[1]) or (len(shape) == 3 and shape[1] == shape[2])
+    if not ok:
+        raise ValueError(f"`{name}` must have shape (n, n) or (N, n, n), got {shape}")
+    if n is not None and shape[-1] != n:
+        raise ValueError(f"`{name}` must be {n} x {n}, got shape {shape}")
+    if len(shape) == 3 and num_agents is not None and shape[0] != num_agents:
+        raise ValueError(f"`{name}` per-agent stack must have {num_agents} entries, got {shape[0]}")
+    val = concrete(x)
+    if val is not None and not np.all(np.isfinite(val)):
+        raise ValueError(f"`{name}` must be finite, got {val.tolist()}")
+    return val
+
+
+def _scale(a):
+    return 1.0 + float(np.abs(a).max()) if a.size else 1.0
+
+
+def symmetric(a, name: str, tol: float = 1e-9):
+    asym = np.abs(a - np.swapaxes(a, -1, -2)).max()
+    if asym > tol * _scale(a):
+        raise ValueError(f"`{name}` must be symmetric, got asymmetry {asym:.3g} in {a.tolist()}")
+
+
+def positive_definite(a, name: str, semi: bool = False):
+    """Symmetric and eigenvalues > 0 (>= -tol with ``semi``)."""
+    if a is None:
+        return
+    symmetric(a, name)
+    lam = np.linalg.eigvalsh(0.5 * (a + np.swapaxes(a, -1, -2))).min()
+    tol = 1e-12 * _scale(a)
+    if (semi and lam < -tol) or (not semi and lam <= 0.0):
+        what = "positive semi-definite" if semi else "positive definite"
+        raise ValueError(f"`{name}` must be {what}, got smallest eigenvalue {lam:.6g}")
+
+
+def skew(a, name: str, tol: float = 1e-9):
+    if a is None:
+        return
+    err = np.abs(a + np.swapaxes(a, -1, -2)).max()
+    if err > tol * _scale(a):
+        raise ValueError(
+            f"`{name}` must be skew-symmetric ({name} = -{name}^T), got |{name} + {name}^T| = {err:.3g}"
+        )

@@ -1,0 +1,214 @@
+"""Exact solvers of the acceleration loop ``(I - W) a = b``.
+
+With ideal communication a follower's reference acceleration is the mean of
+its in-neighbours' *actual* accelerations at the same instant (MODEL.md,
+"Controller"), so at every evaluation of the vector field
+
+    a_i = b_i + (1 / Q_i) * sum_{j in N(i)} a_j      (followers),
+    a_i = b_i                                        (leaders),
+
+i.e. ``(I - W) a = b`` with ``W`` the row-normalised in-neighbour matrix.  The
+loop must be solved exactly: any lag or truncation breaks the gain-1
+propagation of errors down the mesh and shows up as false amplification on
+long chains.  Three exact solvers, chosen from the graph:
+
+* :class:`ChainSolver` (1-D mesh, also any mesh with one non-singleton axis):
+  ``a = cumsum(b)``.  O(N) work, parallel.
+* :class:`WavefrontSolver` (D >= 2 meshes): forward substitution by wavefronts
+  ``s = i^1 + ... + i^D``.  The data is laid out "skewed", one row per
+  wavefront, so each of the ``sum(r^k) - D + 1`` sequential steps is a few
+  dense vector operations on one wavefront (shifts, no gathers); the layout
+  change is one gather each way.  O(N) work, no N x N matrix.
+* :class:`LevelSolver` (general acyclic digraphs): the same forward
+  substitution by topological levels with padded gathers.  O(L * W * Qmax)
+  work for L levels of width at most W.
+* :class:`DenseSolver` (digraphs with a directed cycle among followers):
+  multiplication by the precomputed ``(I - W)^-1``.  O(N^2) memory and work
+  per evaluation: fine for hundreds of agents, not for 10^4.
+
+All are linear in ``b`` and written with ``lax`` primitives, so ``jax.grad``
+and ``jax.vmap`` pass through them.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .graphs import Graph
+
+
+class ChainSolver(eqx.Module):
+    """``a = cumsum(b)``: the loop of a chain (every follower has Q = 1)."""
+
+    def __call__(self, b):
+        return jnp.cumsum(b, axis=0)
+
+
+class WavefrontSolver(eqx.Module):
+    """Forward substitution of a D-dimensional mesh by wavefronts (see module doc)."""
+
+    skew_index: jax.Array  # (L * P,) index into b padded with one zero row
+    unskew_index: jax.Array  # (N,) index into the skewed (L * P) rows
+    w_fold: jax.Array  # (L, P) weight of the predecessor along the folded axis
+    w_axes: jax.Array  # (L, P, D - 1) weight of the predecessor along each other axis
+    strides: tuple[int, ...] = eqx.field(static=True)
+    num_levels: int = eqx.field(static=True)
+    width: int = eqx.field(static=True)
+
+    def __call__(self, b):
+        N = b.shape[0]
+        rest = b.shape[1:]
+        b_pad = jnp.concatenate([b, jnp.zeros((1,) + rest, b.dtype)], axis=0)
+        sk = b_pad[self.skew_index].reshape((self.num_levels, self.width) + rest)
+        expand = (slice(None),) + (None,) * len(rest)
+
+        def step(a_prev, xs):
+            b_s, wf, wa = xs
+            a = b_s + wf[expand] * a_prev
+            for k, stride in enumerate(self.strides):
+                a = a + wa[:, k][expand] * jnp.roll(a_prev, stride, axis=0)
+            return a, a
+
+        _, rows = jax.lax.scan(step, sk[0], (sk[1:], self.w_fold[1:], self.w_axes[1:]))
+        allrows = jnp.concatenate([sk[:1], rows], axis=0).reshape((-1,) + rest)
+        out = allrows[self.unskew_index]
+        assert out.shape[0] == N
+        return out
+
+
+class LevelSolver(eqx.Module):
+    """Forward substitution of an acyclic digraph by topological levels."""
+
+    nodes: jax.Array  # (L, Wd) agent indices per level, padded with N
+    preds: jax.Array  # (L, Wd, Qmax) in-neighbours, padded with N
+    weights: jax.Array  # (L, Wd, Qmax) 1 / Q_i, 0 on padding
+
+    def __call__(self, b):
+        rest = b.shape[1:]
+        b_pad = jnp.concatenate([b, jnp.zeros((1,) + rest, b.dtype)], axis=0)
+        expand = (slice(None), slice(None)) + (None,) * len(rest)
+
+        def step(a_pad, xs):
+            nodes, preds, w = xs
+            val = b_pad[nodes] + jnp.sum(w[expand] * a_pad[preds], axis=1)
+            return a_pad.at[nodes].set(val), None
+
+        a_pad, _ = jax.lax.scan(step, b_pad, (self.nodes, self.preds, self.weights))
+        return a_pad[:-1]
+
+
+class DenseSolver(eqx.Module):
+    """``a = (I - W)^-1 b`` with the inverse precomputed: O(N^2) per call."""
+
+    inverse: jax.Array  # (N, N)
+
+    def __call__(self, b):
+        flat = b.reshape(b.shape[0], -1)
+        return (self.inverse @ flat).reshape(b.shape)
+
+
+def weight_matrix(graph: Graph) -> np.ndarray:
+    """Dense row-normalised in-neighbour matrix W (for tests and small graphs)."""
+    N = graph.num_agents
+    W = np.zeros((N, N))
+    W[graph.dst, graph.src] = 1.0 / graph.in_degree[graph.dst]
+    return W
+
+
+def make_solver(graph: Graph, method: str = "auto"):
+    """The exact loop solver for ``graph``.
+
+    ``method``: ``"auto"`` (chain / wavefront for meshes, levels for DAGs,
+    dense for cyclic digraphs), or force one of ``"chain"``, ``"wavefront"``,
+    ``"levels"``, ``"dense"``.
+    """
+    methods = ("auto", "chain", "wavefront", "levels", "dense")
+    if method not in methods:
+        raise ValueError(f"`method` must be one of {methods}, got {method!r}")
+    if method == "auto":
+        if graph.is_mesh:
+            nontrivial = [r for r in graph.shape if r > 1]
+            method = "chain" if len(nontrivial) <= 1 else "wavefront"
+        else:
+            method = "levels" if graph.is_acyclic else "dense"
+    if method == "chain":
+        if not graph.is_mesh or sum(r > 1 for r in graph.shape) > 1:
+            raise ValueError("`method='chain'` needs a mesh with one non-singleton axis")
+        return ChainSolver()
+    if method == "wavefront":
+        if not graph.is_mesh:
+            raise ValueError("`method='wavefront'` needs a mesh graph")
+        return _wavefront(graph.shape)
+    if method == "levels":
+        if not graph.is_acyclic:
+            raise ValueError("`method='levels'` needs an acyclic graph")
+        return _levels(graph)
+    W = weight_matrix(graph)
+    return DenseSolver(jnp.asarray(np.linalg.inv(np.eye(graph.num_agents) - W)))
+
+
+def _wavefront(shape: tuple[int, ...]) -> WavefrontSolver:
+    shape = tuple(int(r) for r in shape)
+    N = int(np.prod(shape))
+    axes = [k for k, r in enumerate(shape) if r > 1]
+    if len(axes) < 2:
+        raise ValueError(f"`shape` {shape} needs two non-singleton axes for a wavefront solve")
+    fold = max(axes, key=lambda k: shape[k])  # fold the longest axis: fewest skewed cells
+    others = [k for k in axes if k != fold]
+    sizes = [shape[k] for k in others]
+    P = int(np.prod(sizes))
+    L = sum(shape[k] for k in axes) - len(axes) + 1
+    m = shape[fold]
+    # Multi-index of every cell of one wavefront row (C order over `others`).
+    cell = np.stack(np.unravel_index(np.arange(P), sizes), axis=1) if sizes else np.zeros((1, 0), int)
+    s = np.arange(L)[:, None]
+    j = s - cell.sum(axis=1)[None, :]  # index along the folded axis, (L, P)
+    valid = (j >= 0) & (j < m)
+    full = np.zeros((L, P, len(shape)), np.int64)
+    for c, k in enumerate(others):
+        full[:, :, k] = cell[None, :, c]
+    full[:, :, fold] = np.clip(j, 0, m - 1)
+    flat = np.ravel_multi_index(tuple(full[..., k] for k in range(len(shape))), shape)
+    skew_index = np.where(valid, flat, N).reshape(-1)
+    unskew = np.empty(N, np.int64)
+    unskew[flat[valid]] = (np.arange(L)[:, None] * P + np.arange(P)[None, :])[valid]
+    has_fold = valid & (j > 0)
+    has_axis = np.stack([valid & (cell[None, :, c] > 0) for c in range(len(others))], axis=-1)
+    Q = has_fold.astype(float) + has_axis.sum(axis=-1)
+    inv_q = np.where(Q > 0, 1.0 / np.maximum(Q, 1.0), 0.0)
+    strides = tuple(int(np.prod(sizes[c + 1 :])) for c in range(len(others)))
+    return WavefrontSolver(
+        skew_index=jnp.asarray(skew_index),
+        unskew_index=jnp.asarray(unskew),
+        w_fold=jnp.asarray(inv_q * has_fold),
+        w_axes=jnp.asarray(inv_q[..., None] * has_axis),
+        strides=strides,
+        num_levels=L,
+        width=P,
+    )
+
+
+def _levels(graph: Graph) -> LevelSolver:
+    N = graph.num_agents
+    lev = graph.levels
+    L = int(lev.max()) + 1
+    counts = np.bincount(lev, minlength=L)
+    Wd = int(counts.max())
+    qmax = max(int(graph.in_degree.max()), 1)
+    nodes = np.full((L, Wd), N, np.int64)
+    preds = np.full((L, Wd, qmax), N, np.int64)
+    weights = np.zeros((L, Wd, qmax))
+    fill = np.zeros(L, np.int64)
+    starts = np.searchsorted(graph.dst, np.arange(N + 1))
+    for i in np.argsort(lev, kind="stable"):
+        l, c = lev[i], fill[lev[i]]
+        nodes[l, c] = i
+        ps = graph.src[starts[i] : starts[i + 1]]
+        preds[l, c, : ps.size] = ps
+        if ps.size:
+            weights[l, c, : ps.size] = 1.0 / ps.size
+        fill[l] += 1
+    return LevelSolver(jnp.asarray(nodes), jnp.asarray(preds), jnp.asarray(weights))

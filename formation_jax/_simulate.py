@@ -1,0 +1,219 @@
+"""Integrate a network with diffrax and return a :class:`Trajectory`."""
+
+from __future__ import annotations
+
+import os
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .agents import orbit_period
+from .control import Gains
+from .network import Network
+
+__all__ = ["Trajectory", "SimulationError", "simulate", "solve", "save_trajectory"]
+
+
+class SimulationError(RuntimeError):
+    """The ODE solve failed (max steps hit, step size collapsed, or non-finite state)."""
+
+
+class Trajectory(eqx.Module):
+    """A simulated network on the save grid (T points, N agents, n dof).
+
+    Fields: ``t`` (T,), ``q``, ``p``, ``u``, ``q_ref``, ``p_ref`` (T, N, n),
+    ``leaders`` (N,) bool, ``shape`` (mesh shape or None), ``num_steps``
+    (accepted solver steps).  ``u`` is None when controls were not saved.
+    """
+
+    t: jax.Array
+    q: jax.Array
+    p: jax.Array
+    u: jax.Array | None
+    q_ref: jax.Array
+    p_ref: jax.Array
+    leaders: jax.Array
+    num_steps: jax.Array
+    shape: tuple[int, ...] | None = eqx.field(static=True, default=None)
+
+    @property
+    def q_err(self):
+        """Position errors qt_i = q_i - q_i^ref ([Error]), (T, N, n)."""
+        return self.q - self.q_ref
+
+    @property
+    def p_err(self):
+        """Momentum errors pt_i = p_i - p_i^ref, (T, N, n)."""
+        return self.p - self.p_ref
+
+    def save(self, path: str | os.PathLike):
+        save_trajectory(path, self)
+
+
+def save_trajectory(path, traj: Trajectory):
+    """Write MODEL.md's out.npz: t, q, p, u, q_ref (T, N, n), leaders (N,), shape (D,)."""
+    shape = np.asarray(traj.shape if traj.shape is not None else (traj.q.shape[1],), dtype=np.int64)
+    u = traj.u if traj.u is not None else np.full(np.shape(traj.q), np.nan)
+    with open(path, "wb") as fh:
+        np.savez(
+            fh,
+            t=np.asarray(traj.t),
+            q=np.asarray(traj.q),
+            p=np.asarray(traj.p),
+            u=np.asarray(u),
+            q_ref=np.asarray(traj.q_ref),
+            leaders=np.asarray(traj.leaders, dtype=bool),
+            shape=shape,
+        )
+
+
+def _term(net: Network):
+    def f(t, y, gains):
+        return net.vector_field(t, y, gains)
+
+    return diffrax.ODETerm(f)
+
+
+def solve(net: Network, gains: Gains, q0, p0, ts, *, solver=None, rtol=1e-8, atol=1e-8,
+          stepsize_controller=None, dt0=None, max_steps=100_000, adjoint=None, throw=False):
+    """The pure diffrax solve: returns ``(q, p, result, num_steps)`` on the grid ``ts``.
+
+    Usable under ``jit``, ``grad`` and ``vmap``.  ``ts`` (T,) is the save grid,
+    from ``ts[0]`` to ``ts[-1]``; ``stepsize_controller`` defaults to
+    ``diffrax.PIDController(rtol, atol)``; for a fixed-step run pass
+    ``diffrax.ConstantStepSize()`` and ``dt0``.
+    """
+    solver = diffrax.Tsit5() if solver is None else solver
+    if stepsize_controller is None:
+        stepsize_controller = diffrax.PIDController(rtol=rtol, atol=atol)
+    kwargs = {}
+    if adjoint is not None:
+        kwargs["adjoint"] = adjoint
+    sol = diffrax.diffeqsolve(
+        _term(net),
+        solver,
+        t0=ts[0],
+        t1=ts[-1],
+        dt0=dt0,
+        y0=(q0, p0),
+        args=gains,
+        saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=stepsize_controller,
+        max_steps=max_steps,
+        throw=throw,
+        **kwargs,
+    )
+    return sol.ys[0], sol.ys[1], sol.result, sol.stats["num_accepted_steps"]
+
+
+@eqx.filter_jit
+def _run(net, gains, q0, p0, ts, solver, controller, dt0, max_steps, save_controls):
+    q, p, result, steps = solve(
+        net, gains, q0, p0, ts, solver=solver, stepsize_controller=controller, dt0=dt0,
+        max_steps=max_steps,
+    )
+    q_ref, p_ref = jax.vmap(net.reference)(ts)
+    u = jax.vmap(lambda t, qq, pp: net.control(t, qq, pp, gains))(ts, q, p) if save_controls else None
+    return q, p, u, q_ref, p_ref, result, steps
+
+
+def _as_state(net: Network, x0):
+    if isinstance(x0, dict) or hasattr(x0, "files"):
+        q0, p0 = x0["q"], x0["p"]
+    else:
+        try:
+            q0, p0 = x0
+        except (TypeError, ValueError):
+            raise ValueError("`x0` must be a pair (q0, p0) or a mapping with 'q' and 'p'") from None
+    q0 = jnp.asarray(q0, dtype=float)
+    p0 = jnp.asarray(p0, dtype=float)
+    want = (net.num_agents, net.n)
+    for name, a in (("q0", q0), ("p0", p0)):
+        if a.shape != want:
+            raise ValueError(f"`x0` {name} must have shape {want} (N, n), got {a.shape}")
+        if not isinstance(a, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(a))):
+            raise ValueError(f"`x0` {name} has non-finite entries (NaN or inf)")
+    return q0, p0
+
+
+def simulate(net: Network, x0, gains: Gains, *, t_final: float | None = None, num_saves: int = 1001,
+             ts=None, solver=None, rtol: float = 1e-8, atol: float = 1e-8, stepsize_controller=None,
+             dt0=None, max_steps: int = 100_000, save_controls: bool = True) -> Trajectory:
+    """Simulate the closed-loop network from ``x0 = (q0, p0)`` (absolute values, (N, n) each).
+
+    Args:
+        t_final: horizon in hours (default one orbit, 2 pi / n0).
+        num_saves: points of the save grid from 0 to ``t_final`` inclusive.
+        ts: an explicit increasing save grid instead (first point is t0).
+        solver: a diffrax solver (default ``Tsit5()``).
+        rtol, atol: tolerances of the default ``PIDController``.
+        stepsize_controller: any diffrax step controller (overrides rtol/atol).
+        max_steps: solver step budget.
+        save_controls: also evaluate u on the grid (memory T x N x n).
+
+    Raises:
+        SimulationError: the solver did not reach ``t_final`` (max steps, step
+            size collapse) or the state became non-finite; the message says
+            what and the last time reached.
+    """
+    if not isinstance(net, Network):
+        raise ValueError(f"`net` must be a formation_jax Network, got {type(net).__name__}")
+    if not isinstance(gains, Gains):
+        raise ValueError(f"`gains` must be formation_jax Gains, got {type(gains).__name__}")
+    if gains.n != net.n:
+        raise ValueError(f"`gains` are {gains.n} x {gains.n} but the agents have n={net.n}")
+    for name in ("K", "Jbar", "Rbar"):
+        g = getattr(gains, name)
+        if g.ndim == 3 and g.shape[0] != net.num_agents:
+            raise ValueError(f"`gains.{name}` has {g.shape[0]} per-agent entries, expected {net.num_agents}")
+    q0, p0 = _as_state(net, x0)
+    if ts is None:
+        if t_final is None:
+            t_final = orbit_period(getattr(net.ref, "n0", None) or 0.5307)
+        if not np.isfinite(t_final) or t_final <= 0:
+            raise ValueError(f"`t_final` must be a positive number of hours, got {t_final!r}")
+        if int(num_saves) < 2:
+            raise ValueError(f"`num_saves` must be >= 2, got {num_saves!r}")
+        ts = jnp.linspace(0.0, float(t_final), int(num_saves))
+    else:
+        ts = jnp.asarray(ts, dtype=float)
+        if ts.ndim != 1 or ts.size < 2 or not bool(jnp.all(jnp.diff(ts) > 0)):
+            raise ValueError("`ts` must be a strictly increasing 1-D grid with at least 2 points")
+    if stepsize_controller is None:
+        stepsize_controller = diffrax.PIDController(rtol=rtol, atol=atol)
+    solver = diffrax.Tsit5() if solver is None else solver
+    q, p, u, q_ref, p_ref, result, steps = _run(
+        net, gains, q0, p0, ts, solver, stepsize_controller, dt0, int(max_steps), bool(save_controls)
+    )
+    if isinstance(q, jax.core.Tracer):
+        q = eqx.error_if(q, result != diffrax.RESULTS.successful, "formation_jax.simulate: solve failed")
+    else:
+        _raise_on_failure(result, q, p, ts, steps, max_steps)
+    return Trajectory(t=ts, q=q, p=p, u=u, q_ref=q_ref, p_ref=p_ref, leaders=net.leaders,
+                      num_steps=steps, shape=net.shape)
+
+
+def _raise_on_failure(result, q, p, ts, steps, max_steps):
+    finite = np.all(np.isfinite(np.asarray(q)), axis=(1, 2)) & np.all(np.isfinite(np.asarray(p)), axis=(1, 2))
+    ok = result == diffrax.RESULTS.successful
+    if bool(ok) and finite.all():
+        return
+    last = int(np.nonzero(finite)[0][-1]) if finite.any() else -1
+    t_last = float(ts[last]) if last >= 0 else float(ts[0])
+    if not bool(ok):
+        if result == diffrax.RESULTS.max_steps_reached:
+            what = f"max_steps={max_steps} reached ({int(steps)} accepted steps)"
+        else:
+            what = f"diffrax stopped: {result!r}"
+        raise SimulationError(
+            f"simulation failed before t_final = {float(ts[-1]):.6g} h: {what}; the last "
+            f"saved finite state is at t = {t_last:.6g} h (raise `max_steps`, loosen the "
+            "tolerances, or check the gains and initial state)"
+        )
+    raise SimulationError(
+        f"simulation produced a non-finite state after t = {t_last:.6g} h (the network "
+        "diverged or the gains are unstable)"
+    )

@@ -1,0 +1,210 @@
+"""Port-Hamiltonian mechanical agents ([open-loop-2]).
+
+Agent i has position q_i in R^n and momentum p_i = M0 qdot_i and obeys
+
+    d/dt [q; p] = [[0, I], [-I, -G_i - R_i]] grad H_i + [0; I] u_i,
+    H_i(q, p)   = 1/2 p^T M0^-1 p + U_i(q),
+
+so ``qdot = M0^-1 p`` and ``pdot = -grad U_i(q) - (G_i + R_i) M0^-1 p + u``.
+
+:class:`Agents` holds the whole network's agents as stacked arrays: every
+matrix is either shared, shape (n, n), or per agent, shape (N, n, n).  The
+potential ``U(q, theta)`` is one JAX function of one agent's position, with
+optional per-agent parameters ``theta`` (a pytree whose leaves have a leading
+axis N), so heterogeneous networks cost one vmapped evaluation.  The gradient
+of U is taken by autodiff.
+
+Units of the spacecraft instances (MODEL.md): km, h, km/h, km/h^2.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _checks
+
+__all__ = [
+    "Agents",
+    "mechanical",
+    "hill",
+    "HillPotential",
+    "CWPotential",
+    "MU_KM3_S2",
+    "MU",
+    "N0",
+    "orbit_radius",
+    "orbit_period",
+]
+
+#: Earth's gravitational parameter, km^3/s^2 (MODEL.md).
+MU_KM3_S2 = 398600.4418
+#: The same in km^3/h^2.
+MU = MU_KM3_S2 * 3600.0**2
+#: Mean motion of the paper's reference orbit, rad/h.
+N0 = 0.5307
+
+
+def orbit_radius(n0: float = N0, mu: float = MU) -> float:
+    """r0 = (mu / n0^2)^(1/3), km: keeps n0^2 r0^3 = mu (about 26 371 km)."""
+    return float((mu / n0**2) ** (1.0 / 3.0))
+
+
+def orbit_period(n0: float = N0) -> float:
+    """One orbit T = 2 pi / n0, hours (about 11.84 h)."""
+    return float(2.0 * np.pi / n0)
+
+
+def _matvec(mat, x):
+    """Apply a shared (n, n) or per-agent (N, n, n) matrix to rows of x (N, n)."""
+    if mat.ndim == 2:
+        return x @ mat.T
+    return jnp.einsum("nij,nj->ni", mat, x)
+
+
+class Agents(eqx.Module):
+    """N port-Hamiltonian mechanical agents with n degrees of freedom each.
+
+    Fields:
+        M: mass matrix, (n, n) or (N, n, n), symmetric positive definite.
+        R: damping, (n, n) or (N, n, n), symmetric positive semi-definite.
+        G: gyroscopic matrix, (n, n) or (N, n, n), skew-symmetric.
+        potential: ``U(q)`` or ``U(q, theta)`` -> scalar, for one agent.
+        potential_params: None, or a pytree of per-agent parameters theta with
+            leading axis N (passed row by row to ``potential``).
+    """
+
+    M: jax.Array
+    R: jax.Array
+    G: jax.Array
+    potential: Callable[..., Any]
+    potential_params: Any = None
+
+    def __post_init__(self):
+        m = _checks.matrix_stack(self.M, "M")
+        n = int(np.shape(self.M)[-1])
+        r = _checks.matrix_stack(self.R, "R", n)
+        g = _checks.matrix_stack(self.G, "G", n)
+        _checks.positive_definite(m, "M")
+        _checks.positive_definite(r, "R", semi=True)
+        _checks.skew(g, "G")
+        self.M = jnp.asarray(self.M)
+        self.R = jnp.asarray(self.R)
+        self.G = jnp.asarray(self.G)
+
+    @property
+    def M_inv(self):
+        """M0^-1, (n, n) or (N, n, n)."""
+        return jnp.linalg.inv(self.M)
+
+    @property
+    def n(self) -> int:
+        return int(self.M.shape[-1])
+
+    def check_size(self, num_agents: int):
+        """Raise if a per-agent field does not have ``num_agents`` rows."""
+        for name in ("M", "R", "G"):
+            mat = getattr(self, name)
+            if mat.ndim == 3 and mat.shape[0] != num_agents:
+                raise ValueError(
+                    f"`{name}` has {mat.shape[0]} per-agent entries but the graph has "
+                    f"{num_agents} agents"
+                )
+        for leaf in jax.tree_util.tree_leaves(self.potential_params):
+            if np.ndim(leaf) == 0 or np.shape(leaf)[0] != num_agents:
+                raise ValueError(
+                    f"`potential_params` leaves need a leading axis of {num_agents} agents, "
+                    f"got shape {np.shape(leaf)}"
+                )
+
+    def velocity(self, p):
+        """qdot = M0^-1 p, (N, n)."""
+        return _matvec(self.M_inv, p)
+
+    def potential_energy(self, q):
+        """U_i(q_i) for every agent, (N,)."""
+        if self.potential_params is None:
+            return jax.vmap(self.potential)(q)
+        return jax.vmap(self.potential)(q, self.potential_params)
+
+    def grad_potential(self, q):
+        """grad U_i(q_i) for every agent, (N, n), by autodiff."""
+        if self.potential_params is None:
+            return jax.vmap(jax.grad(self.potential))(q)
+        return jax.vmap(jax.grad(self.potential))(q, self.potential_params)
+
+    def gyro_damping(self, v):
+        """(G_i + R_i) v_i for every agent, (N, n)."""
+        return _matvec(self.G + self.R, v)
+
+    def drift(self, q, p):
+        """Open-loop momentum rate -grad U(q) - (G + R) M0^-1 p, (N, n)."""
+        return -self.grad_potential(q) - self.gyro_damping(self.velocity(p))
+
+    def hamiltonian(self, q, p):
+        """H_i = 1/2 p^T M0^-1 p + U_i(q) for every agent, (N,)."""
+        return 0.5 * jnp.sum(p * self.velocity(p), axis=-1) + self.potential_energy(q)
+
+
+def _zero_potential(q):
+    return jnp.zeros((), q.dtype)
+
+
+def mechanical(n: int, M=None, R=None, G=None, potential=None, potential_params=None) -> Agents:
+    """A generic mechanical agent: defaults M = I, R = 0, G = 0, U = 0."""
+    n = int(n)
+    if n < 1:
+        raise ValueError(f"`n` must be >= 1, got {n}")
+    eye = np.eye(n)
+    return Agents(
+        M=eye if M is None else M,
+        R=np.zeros((n, n)) if R is None else R,
+        G=np.zeros((n, n)) if G is None else G,
+        potential=_zero_potential if potential is None else potential,
+        potential_params=potential_params,
+    )
+
+
+class HillPotential(eqx.Module):
+    """Nonlinear relative-orbit potential in the Hill frame (MODEL.md):
+
+    U(q) = -mu / |r0 e_x + q| - mu x / r0^2 - n0^2 (x^2 + y^2) / 2.
+
+    Optional ``theta`` is a per-agent scale of the gravitational parameter
+    (e.g. for mismatch studies); None means exactly mu.
+    """
+
+    n0: float = N0
+    mu: float = MU
+
+    def __call__(self, q, theta=None):
+        mu = self.mu if theta is None else self.mu * theta
+        r0 = orbit_radius(self.n0, self.mu)
+        x, y = q[0], q[1]
+        rvec = q.at[0].add(r0)
+        return -mu / jnp.sqrt(jnp.sum(rvec**2)) - mu * x / r0**2 - 0.5 * self.n0**2 * (x**2 + y**2)
+
+
+class CWPotential(eqx.Module):
+    """Clohessy-Wiltshire potential U(q) = -3/2 n0^2 x^2 + 1/2 n0^2 z^2 (MODEL.md)."""
+
+    n0: float = N0
+
+    def __call__(self, q):
+        return -1.5 * self.n0**2 * q[0] ** 2 + 0.5 * self.n0**2 * q[2] ** 2
+
+
+def hill(model: str = "nonlinear", n0: float = N0, mu: float = MU) -> Agents:
+    """Spacecraft in the Hill frame: n = 3, M0 = I, R = 0, G = [[0,-2n0,0],[2n0,0,0],[0,0,0]].
+
+    ``model``: ``"nonlinear"`` (default) or ``"cw"`` (linear Clohessy-Wiltshire).
+    """
+    if model not in ("nonlinear", "cw"):
+        raise ValueError(f"`model` must be 'nonlinear' or 'cw', got {model!r}")
+    G = np.array([[0.0, -2.0 * n0, 0.0], [2.0 * n0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    potential = HillPotential(n0=n0, mu=mu) if model == "nonlinear" else CWPotential(n0=n0)
+    return Agents(M=np.eye(3), R=np.zeros((3, 3)), G=G, potential=potential)

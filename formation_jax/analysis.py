@@ -1,0 +1,125 @@
+"""Checks of the design ([Th1], [N]) and the SAS amplification ([def:SALS1]).
+
+These are hard checks on concrete gains (NumPy/SciPy eigenvalues), not part
+of any differentiated computation: eigenvalue gradients of non-symmetric
+matrices are unreliable (DESIGN.md).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .control import Gains
+
+__all__ = [
+    "desired_interconnection",
+    "closed_loop_matrix",
+    "spectral_abscissa",
+    "contractivity_eta",
+    "contractivity_matrix",
+    "contractivity_margin",
+    "amplification",
+]
+
+
+def _stack(gains: Gains):
+    K, J, R = (np.asarray(getattr(gains, k), dtype=float) for k in ("K", "Jbar", "Rbar"))
+    N = max(a.shape[0] if a.ndim == 3 else 1 for a in (K, J, R))
+    return tuple(np.broadcast_to(a, (N,) + a.shape[-2:]) for a in (K, J, R))
+
+
+def _mass(M, n, count):
+    M = np.eye(n) if M is None else np.asarray(M, dtype=float)
+    return np.broadcast_to(M, (count, n, n)) if M.ndim == 2 else M
+
+
+def desired_interconnection(gains: Gains) -> np.ndarray:
+    """F_d = [[0, I], [-I, Jb - Rb]] ([N]), (2n, 2n), or (N, 2n, 2n) for per-agent gains."""
+    K, J, R = _stack(gains)
+    n = K.shape[-1]
+    eye = np.broadcast_to(np.eye(n), J.shape)
+    F = np.block([[np.zeros_like(J), eye], [-eye, J - R]])
+    return F[0] if not gains.per_agent else F
+
+
+def closed_loop_matrix(gains: Gains, M=None) -> np.ndarray:
+    """A = [[0, M0^-1], [-K, (Jb - Rb) M0^-1]]: the tracking-error dynamics of one agent."""
+    K, J, R = _stack(gains)
+    n = K.shape[-1]
+    Minv = np.linalg.inv(_mass(M, n, K.shape[0]))
+    A = np.block([[np.zeros_like(K), Minv], [-K, (J - R) @ Minv]])
+    return A[0] if not gains.per_agent else A
+
+
+def spectral_abscissa(gains: Gains) -> float:
+    """max Re eig(F_d) (over agents for per-agent gains); Hurwitz iff < 0."""
+    F = desired_interconnection(gains)
+    return float(np.linalg.eigvals(F).real.max())
+
+
+def contractivity_eta(gains: Gains, M=None) -> np.ndarray:
+    """eta = 1 - alpha / beta of the Hessian blockdiag(K, M0^-1) of H_d ([cond3]), per agent."""
+    K, _, _ = _stack(gains)
+    n = K.shape[-1]
+    Minv = np.linalg.inv(_mass(M, n, K.shape[0]))
+    lam = np.concatenate([np.linalg.eigvalsh(0.5 * (K + np.swapaxes(K, -1, -2))),
+                          np.linalg.eigvalsh(0.5 * (Minv + np.swapaxes(Minv, -1, -2)))], axis=-1)
+    return 1.0 - lam.min(axis=-1) / lam.max(axis=-1)
+
+
+def contractivity_matrix(gains: Gains, eps: float, M=None) -> np.ndarray:
+    """N(eps) = [[F_d, eta F_d F_d^T], [-(eta + eps) I, -F_d^T]] ([eq:N]), per agent."""
+    F = desired_interconnection(gains)
+    F = F[None] if F.ndim == 2 else F
+    eta = contractivity_eta(gains, M)[:, None, None]
+    m = F.shape[-1]
+    FT = np.swapaxes(F, -1, -2)
+    eye = np.broadcast_to(np.eye(m), F.shape)
+    return np.block([[F, eta * F @ FT], [-(eta + eps) * eye, -FT]])
+
+
+def _margin_at(gains, eps, M):
+    ev = np.linalg.eigvals(contractivity_matrix(gains, eps, M))
+    return float(np.abs(ev.real).min())
+
+
+def contractivity_margin(gains: Gains, M=None, eps=None) -> tuple[float, float]:
+    """Margin of Theorem [Th1]: max over eps > 0 of min |Re eig N(eps)|, and the best eps.
+
+    The search is a log grid of eps (default 1e-12 .. 1e2, 8 points a decade)
+    refined by a bounded scalar search around the best grid point.  For
+    per-agent gains the margin is the smallest over agents at a common eps.
+    A positive margin means N(eps) has no imaginary-axis eigenvalue for that
+    eps, so (with F_d Hurwitz) the target dynamics are contractive.
+    """
+    from scipy.optimize import minimize_scalar
+
+    grid = np.logspace(-12, 2, 113) if eps is None else np.asarray(eps, dtype=float).ravel()
+    if np.any(grid <= 0):
+        raise ValueError("`eps` values must be > 0")
+    vals = np.array([_margin_at(gains, e, M) for e in grid])
+    k = int(np.argmax(vals))
+    best_eps, best = float(grid[k]), float(vals[k])
+    if eps is None and grid.size > 2:
+        lo = np.log10(grid[max(k - 1, 0)])
+        hi = np.log10(grid[min(k + 1, grid.size - 1)])
+        res = minimize_scalar(lambda s: -_margin_at(gains, 10.0**s, M), bounds=(lo, hi),
+                              method="bounded", options={"xatol": 1e-3})
+        if -res.fun > best:
+            best, best_eps = float(-res.fun), float(10.0**res.x)
+    return best, best_eps
+
+
+def amplification(traj) -> float:
+    """SAS amplification c_N = sup_t max_i |(qt_i, pt_i)(t)| / max_i |(qt_i, pt_i)(0)|.
+
+    ``traj`` is a :class:`formation_jax.Trajectory` (or anything with
+    ``q_err`` and ``p_err`` of shape (T, N, n)); the sup is over its save grid.
+    """
+    qe = np.asarray(traj.q_err)
+    pe = np.asarray(traj.p_err)
+    norm = np.sqrt(np.sum(qe**2, axis=-1) + np.sum(pe**2, axis=-1))  # (T, N)
+    peak0 = norm[0].max()
+    if peak0 == 0.0:
+        raise ValueError("amplification is undefined: the initial errors are all zero")
+    return float(norm.max() / peak0)

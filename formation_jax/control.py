@@ -1,0 +1,141 @@
+"""Gains and the timed IDA-PBC law ([closed-loop-2], [Hd-2], [Lgain-2], [controller-2]).
+
+Design matrices per agent: K (positive definite), Jbar (skew), Rbar (positive
+definite), shared (n, n) or per agent (N, n, n).  With
+
+    L_i = q*_i - K^-1 ((Jb - Rb) M0^-1 p*_i - pdot*_i)
+
+the control law is
+
+    u_i = grad U_i(q_i) + (G_i + R_i) M0^-1 p_i - K (q_i - L_i) + (Jb - Rb) M0^-1 p_i
+        = grad U_i(q_i) + (G_i + R_i) M0^-1 p_i
+          - K (q_i - q*_i) + (Jb - Rb) M0^-1 (p_i - p*_i) + pdot*_i,
+
+the second form being the first with L_i substituted (no K^-1 needed).  The
+part that does not depend on pdot* is :func:`feedback`; the network adds the
+reference acceleration pdot* after solving the acceleration loop.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _checks
+from .agents import Agents, _matvec
+
+__all__ = ["Gains", "paper_gains", "feedback", "load_gains", "save_gains", "gains_from_dict"]
+
+
+class Gains(eqx.Module):
+    """tIDA-PBC design matrices: K > 0, Jbar = -Jbar^T, Rbar > 0.
+
+    Each is (n, n) (shared by every agent) or (N, n, n) (per agent).  Values
+    are checked when concrete; under ``jit`` (traced) they are taken as given.
+    """
+
+    K: jax.Array
+    Jbar: jax.Array
+    Rbar: jax.Array
+
+    def __post_init__(self):
+        k = _checks.matrix_stack(self.K, "K")
+        n = int(np.shape(self.K)[-1])
+        j = _checks.matrix_stack(self.Jbar, "Jbar", n)
+        r = _checks.matrix_stack(self.Rbar, "Rbar", n)
+        _checks.positive_definite(k, "K")
+        _checks.skew(j, "Jbar")
+        _checks.positive_definite(r, "Rbar")
+        self.K = jnp.asarray(self.K)
+        self.Jbar = jnp.asarray(self.Jbar)
+        self.Rbar = jnp.asarray(self.Rbar)
+
+    @property
+    def n(self) -> int:
+        return int(self.K.shape[-1])
+
+    @property
+    def per_agent(self) -> bool:
+        return self.K.ndim == 3 or self.Jbar.ndim == 3 or self.Rbar.ndim == 3
+
+    def to_dict(self) -> dict:
+        if self.per_agent:
+            raise ValueError("`to_dict` writes MODEL.md's shared (n x n) gains; these are per agent")
+        return {k: np.asarray(getattr(self, k)).tolist() for k in ("K", "Jbar", "Rbar")}
+
+
+def paper_gains() -> Gains:
+    """The paper's gains (MODEL.md): K0 = diag(30, 30, 20), Rb0 = diag(34.4, 42.3, 10.59),
+    Jb0 = [[0, 1.0615, 0], [-1.0615, 0, 0], [0, 0, 0]] (1.0615 ~ 2 n0, as printed).
+    """
+    j = 1.0615
+    return Gains(
+        K=np.diag([30.0, 30.0, 20.0]),
+        Jbar=np.array([[0.0, j, 0.0], [-j, 0.0, 0.0], [0.0, 0.0, 0.0]]),
+        Rbar=np.diag([34.4, 42.3, 10.59]),
+    )
+
+
+def feedback(model: Agents, gains: Gains, q, p, q_star, p_star):
+    """u_i - pdot*_i: the tIDA-PBC control without the reference acceleration, (N, n).
+
+    ``model`` is the controller's model of the agents (the plant by default).
+    """
+    F = gains.Jbar - gains.Rbar
+    v = model.velocity(p)
+    return (
+        model.grad_potential(q)
+        + model.gyro_damping(v)
+        - _matvec(gains.K, q - q_star)
+        + _matvec(F, v - model.velocity(p_star))
+    )
+
+
+def gains_from_dict(data: dict, source: str = "gains") -> Gains:
+    """Gains from MODEL.md's JSON layout {"K": [[...]], "Jbar": [[...]], "Rbar": [[...]]}."""
+    missing = [k for k in ("K", "Jbar", "Rbar") if k not in data]
+    if missing:
+        raise ValueError(f"{source}: missing key(s) {missing}; expected 'K', 'Jbar', 'Rbar'")
+    mats = {}
+    for k in ("K", "Jbar", "Rbar"):
+        try:
+            a = np.asarray(data[k], dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"{source}: `{k}` must be a numeric n x n matrix") from None
+        if a.ndim != 2 or a.shape[0] != a.shape[1]:
+            raise ValueError(f"{source}: `{k}` must be a square n x n matrix, got shape {a.shape}")
+        mats[k] = a
+    shapes = {a.shape for a in mats.values()}
+    if len(shapes) != 1:
+        raise ValueError(f"{source}: K, Jbar, Rbar must have the same shape, got {sorted(shapes)}")
+    try:
+        return Gains(**mats)
+    except ValueError as exc:
+        raise ValueError(f"{source}: {exc}") from None
+
+
+def load_gains(path: str | os.PathLike) -> Gains:
+    """Read gains.json (MODEL.md format; extra metadata keys are ignored)."""
+    try:
+        with open(path) as fh:
+            data = json.load(fh)
+    except FileNotFoundError:
+        raise ValueError(f"gains file {str(path)!r} does not exist") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"gains file {str(path)!r} is not valid JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"gains file {str(path)!r} must hold a JSON object")
+    return gains_from_dict(data, f"gains file {str(path)!r}")
+
+
+def save_gains(path: str | os.PathLike, gains: Gains, **metadata):
+    """Write gains.json: K, Jbar, Rbar (n x n lists) plus metadata keys."""
+    out = gains.to_dict()
+    out.update(metadata)
+    with open(path, "w") as fh:
+        json.dump(out, fh, indent=2)

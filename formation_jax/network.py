@@ -1,0 +1,161 @@
+"""The network: graph + agents + gains + offsets + reference -> one vector field.
+
+State is stacked arrays ``y = (q, p)``, each (N, n).  Per-agent maths is
+vmapped (:mod:`formation_jax.agents`, :mod:`formation_jax.control`);
+neighbour means are gathers plus ``jax.ops.segment_sum`` over the edge index
+arrays; the acceleration loop is solved exactly by :mod:`formation_jax._loop`.
+The gains are an argument of the vector field, so ``jax.grad`` reaches K,
+Jbar, Rbar (and the initial state through the solve).
+
+Followers' references ([Frefrence]): q*_i = mean_j (q_j + Delta_ij),
+p*_i = mean_j p_j, pdot*_i = mean_j pdot_j (neighbours' actual accelerations
+at the same instant); leaders track q_r + f_i, p_r = M0 qdot_r,
+pdot_r = M0 qddot_r.  Each agent's momentum rate is
+
+    pdot_i = drift_i(q_i, p_i) + u_i,    u_i = feedback_i + pdot*_i,
+
+so ``pdot = b + W pdot`` with ``b = drift + feedback (+ pdot_r on leaders)``.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import _loop
+from .agents import Agents, _matvec
+from .control import Gains, feedback
+from .graphs import Graph
+from .references import reference_state
+
+__all__ = ["Network", "network"]
+
+
+class Network(eqx.Module):
+    """A controlled formation.  Build it with :func:`network`.
+
+    Array fields (traced, so one compiled function serves every network of
+    the same shape): leader mask, edge index arrays, 1/Q_i, edge offsets,
+    formation offsets f_i (``q_i^ref = q_r(t) + f_i``), the loop solver.
+    ``plant`` is the true agents, ``model`` the controller's model of them
+    (the plant unless given).
+    """
+
+    leaders: jax.Array  # (N,) bool
+    dst: jax.Array  # (E,) int
+    src: jax.Array  # (E,) int
+    inv_degree: jax.Array  # (N,) 1 / Q_i, 0 for leaders
+    edge_offsets: jax.Array  # (E, n)
+    formation: jax.Array  # (N, n)
+    solver: eqx.Module
+    plant: Agents
+    model: Agents
+    ref: Callable
+    num_agents: int = eqx.field(static=True)
+    shape: tuple[int, ...] | None = eqx.field(static=True)
+
+    @property
+    def n(self) -> int:
+        return int(self.formation.shape[1])
+
+    def leader_state(self, t):
+        """q_r(t), qdot_r(t), qddot_r(t), each (n,)."""
+        return reference_state(self.ref, t)
+
+    def reference(self, t):
+        """q_i^ref(t) = q_r(t) + f_i and p_i^ref = M0 qdot_r(t), each (N, n)."""
+        qr, vr, _ = self.leader_state(t)
+        N = self.num_agents
+        q_ref = qr[None, :] + self.formation
+        p_ref = _matvec(self.plant.M, jnp.broadcast_to(vr[None, :], (N, self.n)))
+        return q_ref, p_ref
+
+    def neighbour_mean(self, x, offsets=None):
+        """mean_j (x_j [+ Delta_ij]) over in-neighbours, (N, n); 0 for leaders."""
+        vals = x[self.src]
+        if offsets is not None:
+            vals = vals + offsets
+        s = jax.ops.segment_sum(vals, self.dst, num_segments=self.num_agents)
+        return self.inv_degree[:, None] * s
+
+    def accelerations(self, t, q, p, gains: Gains):
+        """Solve the closed loop at one instant: returns (pdot, u), each (N, n).
+
+        ``pdot`` solves ``(I - W) pdot = b`` exactly (see module doc), ``u`` is
+        the tIDA-PBC control [controller-2] with pdot*_i the neighbours' mean
+        actual acceleration.
+        """
+        qr, vr, ar = self.leader_state(t)
+        N, n = self.num_agents, self.n
+        lead = self.leaders[:, None]
+        model = self.model
+        p_r = _matvec(model.M, jnp.broadcast_to(vr[None, :], (N, n)))
+        pdot_r = _matvec(model.M, jnp.broadcast_to(ar[None, :], (N, n)))
+        q_star = jnp.where(lead, qr[None, :] + self.formation, self.neighbour_mean(q, self.edge_offsets))
+        p_star = jnp.where(lead, p_r, self.neighbour_mean(p))
+        drift = self.plant.drift(q, p)
+        u0 = feedback(model, gains, q, p, q_star, p_star)
+        b = drift + u0 + jnp.where(lead, pdot_r, 0.0)
+        pdot = self.solver(b)
+        return pdot, pdot - drift
+
+    def vector_field(self, t, y, gains: Gains):
+        """d/dt (q, p) = (M0^-1 p, pdot) of the whole network; y = (q, p) each (N, n)."""
+        q, p = y
+        pdot, _ = self.accelerations(t, q, p, gains)
+        return self.plant.velocity(p), pdot
+
+    def control(self, t, q, p, gains: Gains):
+        """u_i(t) for every agent, (N, n)."""
+        return self.accelerations(t, q, p, gains)[1]
+
+
+def network(graph: Graph, agents: Agents, reference: Callable, model: Agents | None = None,
+            loop: str = "auto") -> Network:
+    """Assemble a controlled formation.
+
+    Args:
+        graph: the communication graph (:mod:`formation_jax.graphs`).
+        agents: the plant, shared over the network or per agent.
+        reference: leader position ``t -> q_r(t)`` (n,), e.g. :func:`formation_jax.gco`.
+        model: the controller's model of the agents (default: the plant).
+        loop: acceleration-loop solver, see :func:`formation_jax._loop.make_solver`.
+    """
+    if not isinstance(graph, Graph):
+        raise ValueError(f"`graph` must be a formation_jax Graph, got {type(graph).__name__}")
+    if not isinstance(agents, Agents):
+        raise ValueError(f"`agents` must be formation_jax Agents, got {type(agents).__name__}")
+    model = agents if model is None else model
+    if not isinstance(model, Agents):
+        raise ValueError(f"`model` must be formation_jax Agents, got {type(model).__name__}")
+    if not callable(reference):
+        raise ValueError(f"`reference` must be a callable t -> q_r(t), got {reference!r}")
+    N, n = graph.num_agents, graph.n
+    for name, ag in (("agents", agents), ("model", model)):
+        if ag.n != n:
+            raise ValueError(
+                f"`{name}` have n={ag.n} degrees of freedom but the graph's offsets have length {n}"
+            )
+        ag.check_size(N)
+    q0 = np.asarray(jax.eval_shape(reference, jnp.zeros(())).shape)
+    if tuple(q0) != (n,):
+        raise ValueError(f"`reference` must return shape ({n},), got {tuple(q0)}")
+    inv = np.where(graph.in_degree > 0, 1.0 / np.maximum(graph.in_degree, 1), 0.0)
+    return Network(
+        leaders=jnp.asarray(graph.leaders),
+        dst=jnp.asarray(graph.dst),
+        src=jnp.asarray(graph.src),
+        inv_degree=jnp.asarray(inv),
+        edge_offsets=jnp.asarray(graph.edge_offsets),
+        formation=jnp.asarray(graph.formation),
+        solver=_loop.make_solver(graph, loop),
+        plant=agents,
+        model=model,
+        ref=reference,
+        num_agents=N,
+        shape=graph.shape,
+    )

@@ -1,0 +1,77 @@
+"""Leader reference trajectories q_r(t); derivatives by forward-mode autodiff.
+
+A reference is any callable ``t -> q_r(t)`` of shape (n,).  ``reference_state``
+returns ``(q_r, qdot_r, qddot_r)`` by two nested ``jax.jvp``, so users only
+write the position.  Units: km and hours for the spacecraft examples.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .agents import N0
+
+__all__ = ["GCO", "PCO", "FunctionReference", "gco", "pco", "reference_state"]
+
+
+class GCO(eqx.Module):
+    """General circular orbit (MODEL.md):
+
+    q_r(t) = [d/2 cos(n0 t + phase), -d sin(n0 t + phase), sqrt(3)/2 d cos(n0 t + phase)].
+
+    A natural (force-free) relative orbit of the CW equations.
+    """
+
+    d: float = 5.0
+    n0: float = N0
+    phase: float = 0.0
+
+    def __call__(self, t):
+        th = self.n0 * t + self.phase
+        c, s = jnp.cos(th), jnp.sin(th)
+        return jnp.stack([0.5 * self.d * c, -self.d * s, 0.5 * jnp.sqrt(3.0) * self.d * c])
+
+
+class PCO(eqx.Module):
+    """Projected circular orbit: [d/2 cos, -d sin, d cos](n0 t + phase); natural for CW."""
+
+    d: float = 5.0
+    n0: float = N0
+    phase: float = 0.0
+
+    def __call__(self, t):
+        th = self.n0 * t + self.phase
+        c, s = jnp.cos(th), jnp.sin(th)
+        return jnp.stack([0.5 * self.d * c, -self.d * s, self.d * c])
+
+
+class FunctionReference(eqx.Module):
+    """Wrap a user function ``t -> q_r(t)`` (it must be JAX-traceable)."""
+
+    fn: Callable = eqx.field(static=True)
+
+    def __call__(self, t):
+        return jnp.asarray(self.fn(t))
+
+
+def gco(d: float = 5.0, n0: float = N0, phase: float = 0.0) -> GCO:
+    return GCO(d=float(d), n0=float(n0), phase=float(phase))
+
+
+def pco(d: float = 5.0, n0: float = N0, phase: float = 0.0) -> PCO:
+    return PCO(d=float(d), n0=float(n0), phase=float(phase))
+
+
+def reference_state(ref: Callable, t):
+    """(q_r(t), qdot_r(t), qddot_r(t)), each (n,), by nested jax.jvp."""
+    t = jnp.asarray(t, dtype=jnp.result_type(float))
+
+    def vel(s):
+        return jax.jvp(ref, (s,), (jnp.ones_like(s),))
+
+    (q, v), (_, a) = jax.jvp(vel, (t,), (jnp.ones_like(t),))
+    return q, v, a

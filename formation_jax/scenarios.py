@@ -1,0 +1,73 @@
+"""The paper's spacecraft formation (Section 5) and scaled versions of it."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+
+from .agents import N0, hill, orbit_period
+from .control import Gains, paper_gains
+from .graphs import Graph, mesh
+from .network import Network, network
+from .references import gco
+
+__all__ = ["Scenario", "paper_sff", "perturbed_states"]
+
+#: Half-widths of MODEL.md's initial perturbation: U[-1, 1]^3 km, U[-0.5, 0.5]^3 km/h.
+Q_SPREAD = 1.0
+P_SPREAD = 0.5
+
+
+def perturbed_states(q_ref0, p_ref0, seed: int, batch: int | None = None):
+    """Seeded initial states of MODEL.md: reference plus independent uniform draws.
+
+    ``rng = numpy.random.default_rng(seed)``; first the position draws
+    ``U[-1, 1]`` of shape ([batch,] N, n), then the momentum draws ``U[-0.5, 0.5]``
+    of the same shape.  Returns (q0, p0), absolute Hill-frame values.
+    """
+    rng = np.random.default_rng(int(seed))
+    shape = tuple(np.shape(q_ref0)) if batch is None else (int(batch),) + tuple(np.shape(q_ref0))
+    dq = rng.uniform(-Q_SPREAD, Q_SPREAD, size=shape)
+    dp = rng.uniform(-P_SPREAD, P_SPREAD, size=shape)
+    return np.asarray(q_ref0) + dq, np.asarray(p_ref0) + dp
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Scenario:
+    """A ready-to-run formation: graph, network, default gains and horizon."""
+
+    graph: Graph
+    network: Network
+    gains: Gains
+    t_final: float
+    model: str
+
+    def reference_state(self, t: float = 0.0):
+        """(q_ref, p_ref) of every agent at time t, each (N, n)."""
+        q, p = self.network.reference(jnp.asarray(t, dtype=float))
+        return np.asarray(q), np.asarray(p)
+
+    def initial_state(self, seed: int = 0):
+        """MODEL.md's seeded perturbation of the reference at t = 0: (q0, p0)."""
+        return perturbed_states(*self.reference_state(0.0), seed)
+
+    def initial_states(self, seed: int, batch: int):
+        """A Monte Carlo batch: (q0, p0) each (batch, N, n)."""
+        return perturbed_states(*self.reference_state(0.0), seed, batch)
+
+
+def paper_sff(shape=(3, 2), model: str = "nonlinear", offsets=None, n0: float = N0,
+              d: float = 5.0) -> Scenario:
+    """The paper's example on any mesh: Hill-frame spacecraft, GCO leader reference
+    (d = 5 km), MODEL.md's offsets, the paper gains, one orbit.
+
+    ``shape``: mesh shape, e.g. (3, 2) (the paper), (64,), (8, 8), (4, 4, 3).
+    ``model``: ``"nonlinear"`` (default) or ``"cw"``.
+    """
+    graph = mesh(shape, offsets)
+    if graph.n != 3:
+        raise ValueError(f"`offsets` must be 3-vectors for spacecraft, got length {graph.n}")
+    net = network(graph, hill(model, n0=n0), gco(d=d, n0=n0))
+    return Scenario(graph=graph, network=net, gains=paper_gains(), t_final=orbit_period(n0), model=model)

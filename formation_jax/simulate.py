@@ -1,0 +1,159 @@
+"""Command line: ``python -m formation_jax.simulate``.
+
+Simulates a mesh formation of Hill-frame spacecraft (the paper's example by
+default) and writes MODEL.md's ``out.npz`` and the paper's figures.  Bad input
+exits non-zero with one line on stderr and writes nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import warnings
+
+import numpy as np
+
+import formation_jax as fj
+
+
+def parse_offsets(text: str, dims: int) -> np.ndarray:
+    """``"10,0,0;0,20,0"`` -> (D, 3) array; D must match the mesh."""
+    try:
+        rows = [[float(v) for v in row.split(",")] for row in text.split(";") if row.strip()]
+    except ValueError:
+        raise ValueError(f"--offsets must look like '10,0,0;0,20,0' (numbers), got {text!r}") from None
+    arr = np.asarray(rows, dtype=float) if rows and len({len(r) for r in rows}) == 1 else None
+    if arr is None or arr.ndim != 2:
+        raise ValueError(f"--offsets rows must all have the same length, got {text!r}")
+    if arr.shape != (dims, 3):
+        raise ValueError(f"--offsets must give {dims} vectors of length 3 (one per mesh axis), got shape {arr.shape}")
+    return arr
+
+
+def load_state(path: str, num_agents: int, n: int):
+    """Read x0.npz (MODEL.md: q, p each (N, n), absolute values) with checks."""
+    if not os.path.exists(path):
+        raise ValueError(f"--x0 file {path!r} does not exist")
+    try:
+        data = np.load(path)
+    except Exception as exc:
+        raise ValueError(f"--x0 file {path!r} is not a readable .npz: {exc}") from None
+    keys = getattr(data, "files", [])
+    for k in ("q", "p"):
+        if k not in keys:
+            raise ValueError(f"--x0 file {path!r} has no array {k!r} (found {sorted(keys)})")
+    q, p = np.asarray(data["q"], dtype=float), np.asarray(data["p"], dtype=float)
+    for k, a in (("q", q), ("p", p)):
+        if a.shape != (num_agents, n):
+            raise ValueError(f"--x0 array {k!r} must have shape ({num_agents}, {n}), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"--x0 array {k!r} has non-finite entries (NaN or inf)")
+    return q, p
+
+
+def build_parser():
+    ap = argparse.ArgumentParser(
+        prog="python -m formation_jax.simulate",
+        description="Simulate a tIDA-PBC spacecraft formation on a directed mesh (MODEL.md).",
+    )
+    ap.add_argument("--mesh", default="3x2", help="mesh shape: '16' (chain), '3x2', '4x4x3' (default 3x2)")
+    ap.add_argument("--offsets", default=None, help="per-axis offsets 'x,y,z;x,y,z' (default MODEL.md's)")
+    ap.add_argument("--model", default="nonlinear", choices=("nonlinear", "cw"))
+    ap.add_argument("--t-final", type=float, default=None, help="horizon in hours (default one orbit)")
+    ap.add_argument("--num-saves", type=int, default=1001, help="save points from 0 to t-final inclusive")
+    ap.add_argument("--x0", default=None, help="initial state .npz with q, p (N, 3)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the default initial perturbation")
+    ap.add_argument("--gains", default=None, help="gains.json (default: the paper's gains)")
+    ap.add_argument("--rtol", type=float, default=1e-8)
+    ap.add_argument("--atol", type=float, default=1e-8)
+    ap.add_argument("--max-steps", type=int, default=100_000)
+    ap.add_argument("--out", default=None, help="write the trajectory (MODEL.md out.npz)")
+    ap.add_argument("--plot", default=None, help="write the paper's figures (PNG)")
+    return ap
+
+
+class _ArgError(Exception):
+    pass
+
+
+def _atomic_write(path: str, writer):
+    d = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(d):
+        raise ValueError(f"output directory {d!r} does not exist")
+    fd, tmp = tempfile.mkstemp(dir=d, suffix=os.path.splitext(path)[1])
+    os.close(fd)
+    try:
+        writer(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def run(argv=None) -> int:
+    ap = build_parser()
+    ap.error = lambda msg: (_ for _ in ()).throw(_ArgError(msg))  # one-line errors, no usage dump
+    try:
+        args = ap.parse_args(argv)
+    except _ArgError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        shape = fj.graphs.parse_mesh(args.mesh)
+        offsets = None if args.offsets is None else parse_offsets(args.offsets, len(shape))
+        if args.num_saves < 2:
+            raise ValueError(f"--num-saves must be >= 2, got {args.num_saves}")
+        if args.t_final is not None and not (np.isfinite(args.t_final) and args.t_final > 0):
+            raise ValueError(f"--t-final must be a positive number of hours, got {args.t_final}")
+        for name in ("rtol", "atol"):
+            v = getattr(args, name)
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"--{name} must be a positive number, got {v}")
+        if args.out and not args.out.endswith(".npz"):
+            raise ValueError(f"--out must end in .npz, got {args.out!r}")
+        sc = fj.paper_sff(shape, model=args.model, offsets=offsets)
+        gains = sc.gains if args.gains is None else fj.load_gains(args.gains)
+        if gains.n != 3:
+            raise ValueError(f"gains must be 3 x 3 for spacecraft, got {gains.n} x {gains.n}")
+        x0 = sc.initial_state(args.seed) if args.x0 is None else load_state(args.x0, sc.graph.num_agents, 3)
+        absc = fj.spectral_abscissa(gains)
+        margin, eps = fj.contractivity_margin(gains)
+        if absc >= 0:
+            warnings.warn(f"F_d is not Hurwitz (spectral abscissa {absc:.3g}); running anyway")
+        if margin <= 0:
+            warnings.warn(
+                f"the contractivity check fails (margin {margin:.3g} <= 0); it is sufficient, "
+                "not necessary, so the simulation runs anyway"
+            )
+        traj = fj.simulate(sc.network, x0, gains, t_final=args.t_final or sc.t_final,
+                           num_saves=args.num_saves, rtol=args.rtol, atol=args.atol,
+                           max_steps=args.max_steps)
+        c_n = fj.amplification(traj)
+        if args.out:
+            _atomic_write(args.out, lambda p: fj.save_trajectory(p, traj))
+        if args.plot:
+            from formation_jax.plotting import paper_figure
+
+            title = f"mesh {args.mesh}, {args.model} model, c_N = {c_n:.3f}"
+            _atomic_write(args.plot, lambda p: paper_figure(traj, p, title=title))
+    except (ValueError, OSError, fj.SimulationError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    qe = np.asarray(traj.q_err)
+    print(
+        f"mesh {args.mesh} (N={sc.graph.num_agents}), {args.model}, t_final={float(traj.t[-1]):.4g} h, "
+        f"{int(traj.num_steps)} steps; abscissa(F_d)={absc:.4g}, contractivity margin={margin:.4g} "
+        f"(eps={eps:.2g}); max |q err| at t0={np.abs(qe[0]).max():.4g} km, at t_final="
+        f"{np.abs(qe[-1]).max():.3g} km; c_N={c_n:.4f}"
+    )
+    return 0
+
+
+def main():
+    sys.exit(run())
+
+
+if __name__ == "__main__":
+    main()
