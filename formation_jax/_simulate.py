@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._checks import concrete
 from .agents import orbit_period
 from .control import Gains
 from .network import Network
@@ -134,7 +135,8 @@ def _as_state(net: Network, x0):
     for name, a in (("q0", q0), ("p0", p0)):
         if a.shape != want:
             raise ValueError(f"`x0` {name} must have shape {want} (N, n), got {a.shape}")
-        if not isinstance(a, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(a))):
+        val = concrete(a)
+        if val is not None and not np.all(np.isfinite(val)):
             raise ValueError(f"`x0` {name} has non-finite entries (NaN or inf)")
     return q0, p0
 
@@ -179,8 +181,9 @@ def simulate(net: Network, x0, gains: Gains, *, t_final: float | None = None, nu
             raise ValueError(f"`num_saves` must be >= 2, got {num_saves!r}")
         ts = jnp.linspace(0.0, float(t_final), int(num_saves))
     else:
+        grid = concrete(ts)
         ts = jnp.asarray(ts, dtype=float)
-        if ts.ndim != 1 or ts.size < 2 or not bool(jnp.all(jnp.diff(ts) > 0)):
+        if ts.ndim != 1 or ts.size < 2 or (grid is not None and not np.all(np.diff(grid) > 0)):
             raise ValueError("`ts` must be a strictly increasing 1-D grid with at least 2 points")
     if stepsize_controller is None:
         stepsize_controller = diffrax.PIDController(rtol=rtol, atol=atol)

@@ -78,9 +78,14 @@ def contractivity_matrix(gains: Gains, eps: float, M=None) -> np.ndarray:
     return np.block([[F, eta * F @ FT], [-(eta + eps) * eye, -FT]])
 
 
+#: Real parts below this times (1 + spectral radius of N) are on the imaginary axis.
+ZERO_TOL = 1e-10
+
+
 def _margin_at(gains, eps, M):
     ev = np.linalg.eigvals(contractivity_matrix(gains, eps, M))
-    return float(np.abs(ev.real).min())
+    m = float(np.abs(ev.real).min())
+    return 0.0 if m <= ZERO_TOL * (1.0 + float(np.abs(ev).max())) else m
 
 
 def contractivity_margin(gains: Gains, M=None, eps=None) -> tuple[float, float]:
@@ -90,7 +95,9 @@ def contractivity_margin(gains: Gains, M=None, eps=None) -> tuple[float, float]:
     refined by a bounded scalar search around the best grid point.  For
     per-agent gains the margin is the smallest over agents at a common eps.
     A positive margin means N(eps) has no imaginary-axis eigenvalue for that
-    eps, so (with F_d Hurwitz) the target dynamics are contractive.
+    eps, so (with F_d Hurwitz) the target dynamics are contractive.  An
+    eigenvalue whose real part is below ``ZERO_TOL * (1 + |eig N|_max)``
+    (round-off of eigvals) is on the axis: that eps scores 0.
     """
     from scipy.optimize import minimize_scalar
 

@@ -155,5 +155,19 @@ def main():
     sys.exit(run())
 
 
+class _CallableModule(type(sys)):
+    """Importing this module must not shadow the function ``formation_jax.simulate``:
+    Python binds the submodule to the package attribute of the same name, so the
+    module forwards calls to the function."""
+
+    def __call__(self, *args, **kwargs):
+        from formation_jax._simulate import simulate
+
+        return simulate(*args, **kwargs)
+
+
+sys.modules[__name__].__class__ = _CallableModule
+
+
 if __name__ == "__main__":
     main()

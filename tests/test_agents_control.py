@@ -1,0 +1,115 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import formation_jax as fj
+
+
+def test_agent_validation_messages():
+    with pytest.raises(ValueError, match="`M` must be positive definite"):
+        fj.mechanical(2, M=np.diag([1.0, -1.0]))
+    with pytest.raises(ValueError, match="`M` must be symmetric"):
+        fj.mechanical(2, M=np.array([[1.0, 0.5], [0.0, 1.0]]))
+    with pytest.raises(ValueError, match="`R` must be positive semi-definite"):
+        fj.mechanical(2, R=np.diag([0.0, -0.1]))
+    with pytest.raises(ValueError, match="`G` must be skew-symmetric"):
+        fj.mechanical(2, G=np.eye(2))
+    with pytest.raises(ValueError, match=r"`R` must be 2 x 2"):
+        fj.mechanical(2, R=np.eye(3))
+
+
+def test_gains_validation_messages():
+    g = fj.paper_gains()
+    with pytest.raises(ValueError, match="`Rbar` must be positive definite"):
+        fj.Gains(g.K, g.Jbar, np.diag([34.4, 0.0, 1.0]))
+    with pytest.raises(ValueError, match="`K` must be positive definite"):
+        fj.Gains(-g.K, g.Jbar, g.Rbar)
+    with pytest.raises(ValueError, match="`Jbar` must be skew-symmetric"):
+        fj.Gains(g.K, np.eye(3), g.Rbar)
+    with pytest.raises(ValueError, match="must be 3 x 3"):
+        fj.Gains(g.K, np.zeros((2, 2)), g.Rbar)
+
+
+def test_paper_gains_checks():
+    g = fj.paper_gains()
+    assert fj.spectral_abscissa(g) < 0
+    margin, eps = fj.contractivity_margin(g)
+    assert 0 < margin < 1e-2 and eps > 0
+    # MODEL.md: the margin vanishes for larger eps.
+    assert fj.contractivity_margin(g, eps=[1.0])[0] == 0.0
+    # A gain set with no contractivity margin (weak damping, stiff spring).
+    weak = fj.Gains(np.diag([30.0, 30.0, 20.0]), g.Jbar, np.diag([0.5, 0.5, 0.5]))
+    assert fj.spectral_abscissa(weak) < 0
+    assert fj.contractivity_margin(weak)[0] == 0.0
+
+
+def test_hill_models_agree_near_origin_and_textbook_cw():
+    n0 = fj.N0
+    nl, cw = fj.hill("nonlinear"), fj.hill("cw")
+    q = jnp.array([[0.01, -0.02, 0.03]])
+    p = jnp.array([[0.1, 0.2, -0.3]])
+    # Nonlinear and CW differ at second order in |q| / r0.
+    np.testing.assert_allclose(nl.drift(q, p), cw.drift(q, p), atol=1e-8)
+    # CW: xdd = 2 n0 yd + 3 n0^2 x, ydd = -2 n0 xd, zdd = -n0^2 z (u = 0).
+    x, y, z = q[0]
+    xd, yd, zd = p[0]
+    np.testing.assert_allclose(
+        cw.drift(q, p)[0], [2 * n0 * yd + 3 * n0**2 * x, -2 * n0 * xd, -(n0**2) * z], rtol=1e-14
+    )
+    assert abs(fj.orbit_radius() - 26371) < 5 and abs(fj.orbit_period() - 11.84) < 0.01
+    np.testing.assert_allclose(fj.N0**2 * fj.orbit_radius() ** 3, fj.MU, rtol=1e-12)
+
+
+def test_reference_derivatives_by_autodiff():
+    ref = fj.gco()
+    t = 1.3
+    q, v, a = fj.reference_state(ref, t)
+    n0, d = fj.N0, 5.0
+    np.testing.assert_allclose(v, [-d / 2 * n0 * np.sin(n0 * t), -d * n0 * np.cos(n0 * t),
+                                   -np.sqrt(3) / 2 * d * n0 * np.sin(n0 * t)], rtol=1e-13)
+    np.testing.assert_allclose(a, -(n0**2) * np.asarray(q), rtol=1e-13)
+
+
+def test_cw_gco_thrust():
+    """On the exact reference, the CW leader needs no thrust; x-offset followers need
+    the constant -3 n0^2 Delta_x along x (y offsets are CW equilibria)."""
+    sc = fj.paper_sff((3, 2), "cw")
+    net = sc.network
+    for t in (0.0, 2.7, 9.1):
+        q_ref, p_ref = net.reference(jnp.asarray(t))
+        u = np.asarray(net.control(jnp.asarray(t), q_ref, p_ref, sc.gains))
+        expected = np.zeros_like(u)
+        expected[:, 0] = -3 * fj.N0**2 * sc.graph.formation[:, 0]
+        np.testing.assert_allclose(u, expected, atol=1e-10)
+    assert np.allclose(u[0], 0.0, atol=1e-12)
+    assert np.allclose(u[2], [-3 * fj.N0**2 * 10, 0, 0], atol=1e-10)
+
+
+def test_network_rejects_mismatched_parts():
+    g = fj.mesh((3, 2))
+    with pytest.raises(ValueError, match="n=2 degrees of freedom"):
+        fj.network(g, fj.mechanical(2), fj.gco())
+    with pytest.raises(ValueError, match="per-agent entries"):
+        fj.network(g, fj.mechanical(3, R=np.zeros((4, 3, 3))), fj.gco())
+    with pytest.raises(ValueError, match=r"return shape \(3,\)"):
+        fj.network(g, fj.hill(), lambda t: jnp.zeros(2) * t)
+
+
+def test_gains_json_roundtrip(tmp_path):
+    g = fj.paper_gains()
+    path = tmp_path / "gains.json"
+    fj.save_gains(path, g, note="x")
+    back = fj.load_gains(path)
+    for k in ("K", "Jbar", "Rbar"):
+        np.testing.assert_array_equal(getattr(back, k), getattr(g, k))
+    path.write_text('{"K": [[1, 0], [0, 1]], "Jbar": [[0, 0], [0, 0]]}')
+    with pytest.raises(ValueError, match="missing key"):
+        fj.load_gains(path)
+
+
+def test_control_is_jittable_and_vmappable():
+    sc = fj.paper_sff((3, 2), "nonlinear")
+    q, p = sc.initial_states(0, 2)
+    f = jax.jit(jax.vmap(lambda qq, pp: sc.network.control(0.0, qq, pp, sc.gains)))
+    assert f(q, p).shape == (2, 6, 3)

@@ -1,0 +1,76 @@
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from formation_jax.simulate import run
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _cli(*args):
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    return subprocess.run([sys.executable, "-m", "formation_jax.simulate", *args],
+                          capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+
+
+def test_cli_paper_example_writes_outputs(tmp_path):
+    out, png = tmp_path / "out.npz", tmp_path / "fig.png"
+    res = _cli("--mesh", "3x2", "--t-final", "11.84", "--num-saves", "101", "--out", str(out), "--plot", str(png))
+    assert res.returncode == 0, res.stderr
+    data = np.load(out)
+    assert data["q"].shape == (101, 6, 3) and data["t"][-1] == pytest.approx(11.84)
+    err = data["q"] - data["q_ref"]
+    assert np.abs(err[-1]).max() < 1e-3 * np.abs(err[0]).max()  # follower errors converge
+    assert png.stat().st_size > 10_000
+    assert "c_N=" in res.stdout
+    bad = _cli("--mesh", "3xq", "--out", str(tmp_path / "no.npz"))
+    assert bad.returncode != 0 and "Traceback" not in bad.stderr
+    assert bad.stderr.strip().count("\n") == 0 and "mesh" in bad.stderr
+    assert not (tmp_path / "no.npz").exists()
+
+
+def _bad(capsys, tmp_path, args, message):
+    out = tmp_path / "never.npz"
+    code = run(["--out", str(out), "--t-final", "0.5", "--num-saves", "5", *args])
+    err = capsys.readouterr().err.strip()
+    assert code != 0
+    assert err.count("\n") == 0 and err.startswith("error:"), err
+    assert message in err, err
+    assert not out.exists()
+
+
+def test_cli_bad_inputs(capsys, tmp_path):
+    _bad(capsys, tmp_path, ["--x0", str(tmp_path / "missing.npz")], "does not exist")
+    np.savez(tmp_path / "short.npz", q=np.zeros((5, 3)), p=np.zeros((6, 3)))
+    _bad(capsys, tmp_path, ["--x0", str(tmp_path / "short.npz")], "shape (6, 3)")
+    q = np.zeros((6, 3))
+    q[1, 1] = np.nan
+    np.savez(tmp_path / "nan.npz", q=q, p=np.zeros((6, 3)))
+    _bad(capsys, tmp_path, ["--x0", str(tmp_path / "nan.npz")], "non-finite")
+    gains = {"K": np.diag([30.0, 30, 20]).tolist(), "Jbar": np.eye(3).tolist(),
+             "Rbar": np.diag([34.4, 42.3, 10.59]).tolist()}
+    (tmp_path / "g.json").write_text(json.dumps(gains))
+    _bad(capsys, tmp_path, ["--gains", str(tmp_path / "g.json")], "`Jbar` must be skew-symmetric")
+    gains["Jbar"] = np.zeros((3, 3)).tolist()
+    gains["Rbar"] = np.diag([1.0, -1, 1]).tolist()
+    (tmp_path / "g.json").write_text(json.dumps(gains))
+    _bad(capsys, tmp_path, ["--gains", str(tmp_path / "g.json")], "`Rbar` must be positive definite")
+    _bad(capsys, tmp_path, ["--mesh", "3x2x"], "mesh")
+    _bad(capsys, tmp_path, ["--offsets", "10,0,0"], "2 vectors of length 3")
+    _bad(capsys, tmp_path, ["--model", "kepler"], "invalid choice")
+    _bad(capsys, tmp_path, ["--num-saves", "1"], "--num-saves")
+
+
+def test_cli_runs_noncontractive_gains_with_warning(tmp_path, capsys):
+    gains = {"K": np.diag([30.0, 30, 20]).tolist(), "Jbar": np.zeros((3, 3)).tolist(),
+             "Rbar": np.diag([0.5, 0.5, 0.5]).tolist()}
+    (tmp_path / "weak.json").write_text(json.dumps(gains))
+    out = tmp_path / "o.npz"
+    with pytest.warns(UserWarning, match="contractivity check fails"):
+        code = run(["--gains", str(tmp_path / "weak.json"), "--t-final", "0.5", "--num-saves", "5",
+                    "--out", str(out)])
+    assert code == 0 and out.exists()

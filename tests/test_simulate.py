@@ -1,0 +1,217 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.integrate
+
+import formation_jax as fj
+
+from .helpers import error_oracle, rebuild_from_local_errors, scenario
+
+
+def _rel(sim, exact):
+    return np.abs(sim - exact).max() / np.abs(exact).max()
+
+
+@pytest.mark.parametrize("shape", [(3, 2), (4, 4, 3)])
+@pytest.mark.parametrize("model", ["cw", "nonlinear"])
+def test_closed_form_network_solution(shape, model):
+    sc = scenario(shape, model)
+    x0 = sc.initial_state(seed=3)
+    traj = fj.simulate(sc.network, x0, sc.gains, num_saves=201)
+    qe, pe = np.asarray(traj.q_err), np.asarray(traj.p_err)
+    q_exact, p_exact = rebuild_from_local_errors(sc.graph, sc.gains, traj.t, qe[0], pe[0])
+    assert _rel(qe, q_exact) < 1e-7
+    assert _rel(pe, p_exact) < 1e-7
+    # The same oracle applied agent by agent (MODEL.md): x_i(t) = expm(A t) x_i(0).
+    direct = error_oracle(sc.gains, traj.t, np.concatenate([qe[0], pe[0]], axis=1))
+    assert _rel(qe, direct[..., :3]) < 1e-7
+
+
+def _numpy_rhs(graph, gains, n0, mu):
+    """An independent NumPy vector field of the nonlinear Hill network (MODEL.md)."""
+    K, J, R = (np.asarray(getattr(gains, k)) for k in ("K", "Jbar", "Rbar"))
+    F = J - R
+    r0 = (mu / n0**2) ** (1 / 3)
+    G = np.array([[0, -2 * n0, 0], [2 * n0, 0, 0], [0, 0, 0]])
+    N = graph.num_agents
+    preds = [graph.predecessors(i) for i in range(N)]
+    offs = [graph.formation[i] - graph.formation[preds[i]] for i in range(N)]
+    d = 5.0
+
+    def grad_u(q):
+        r = q + np.array([r0, 0, 0])
+        return mu * r / np.linalg.norm(r) ** 3 - np.array([mu / r0**2, 0, 0]) - n0**2 * np.array([q[0], q[1], 0])
+
+    def rhs(t, y):
+        q = y[: 3 * N].reshape(N, 3)
+        p = y[3 * N :].reshape(N, 3)
+        c, s = np.cos(n0 * t), np.sin(n0 * t)
+        qr = np.array([d / 2 * c, -d * s, np.sqrt(3) / 2 * d * c])
+        vr = n0 * np.array([-d / 2 * s, -d * c, -np.sqrt(3) / 2 * d * s])
+        ar = -(n0**2) * qr
+        pdot = np.zeros((N, 3))
+        for i in range(N):  # C order is a topological order of the mesh
+            drift = -grad_u(q[i]) - G @ p[i]
+            if len(preds[i]) == 0:
+                qs, ps, pds = qr, vr, ar
+            else:
+                qs = np.mean(q[preds[i]] + offs[i], axis=0)
+                ps = np.mean(p[preds[i]], axis=0)
+                pds = np.mean(pdot[preds[i]], axis=0)
+            u = grad_u(q[i]) + G @ p[i] - K @ (q[i] - qs) + F @ (p[i] - ps) + pds
+            pdot[i] = drift + u
+        return np.concatenate([p.ravel(), pdot.ravel()])
+
+    return rhs
+
+
+def test_nonlinear_against_scipy():
+    sc = scenario((3, 2), "nonlinear")
+    q0, p0 = sc.initial_state(seed=5)
+    ts = np.linspace(0.0, sc.t_final, 41)
+    traj = fj.simulate(sc.network, (q0, p0), sc.gains, ts=ts, rtol=1e-9, atol=1e-9)
+    rhs = _numpy_rhs(sc.graph, sc.gains, fj.N0, fj.MU)
+    ref = scipy.integrate.solve_ivp(rhs, (0, ts[-1]), np.concatenate([q0.ravel(), p0.ravel()]),
+                                    method="DOP853", t_eval=ts, rtol=1e-9, atol=1e-9)
+    assert ref.success
+    N = sc.graph.num_agents
+    q_ref = ref.y[: 3 * N].T.reshape(-1, N, 3)
+    p_ref = ref.y[3 * N :].T.reshape(-1, N, 3)
+    assert np.abs(np.asarray(traj.q) - q_ref).max() < 1e-6
+    assert np.abs(np.asarray(traj.p) - p_ref).max() < 1e-6
+    # The controls on the grid against the NumPy law.
+    u_np = np.array([rhs(t, np.concatenate([q.ravel(), p.ravel()]))[3 * N :].reshape(N, 3)
+                     for t, q, p in zip(ts, np.asarray(traj.q), np.asarray(traj.p))])
+    u_np = u_np - np.array([[-_hill_grad(q) - _gyro(p) for q, p in zip(qq, pp)]
+                            for qq, pp in zip(np.asarray(traj.q), np.asarray(traj.p))])
+    np.testing.assert_allclose(np.asarray(traj.u), u_np, atol=1e-8)
+
+
+def _hill_grad(q):
+    n0, mu = fj.N0, fj.MU
+    r0 = (mu / n0**2) ** (1 / 3)
+    r = q + np.array([r0, 0, 0])
+    return mu * r / np.linalg.norm(r) ** 3 - np.array([mu / r0**2, 0, 0]) - n0**2 * np.array([q[0], q[1], 0])
+
+
+def _gyro(p):
+    n0 = fj.N0
+    return np.array([[0, -2 * n0, 0], [2 * n0, 0, 0], [0, 0, 0]]) @ p
+
+
+def test_long_chain_has_no_amplification():
+    """c_N on a chain of 400 agents: the exact loop passes errors with gain 1, so every
+    agent follows its own LTI error dynamics and c_N stays at the one-agent bound."""
+    sc = scenario((400,), "cw")
+    x0 = sc.initial_state(seed=11)
+    traj = fj.simulate(sc.network, x0, sc.gains, t_final=6.0, num_saves=301)
+    qe, pe = np.asarray(traj.q_err), np.asarray(traj.p_err)
+    x0e = np.concatenate([qe[0], pe[0]], axis=1)
+    exact = error_oracle(sc.gains, traj.t, x0e)
+    assert _rel(np.concatenate([qe, pe], axis=2), exact) < 1e-7
+    A = fj.closed_loop_matrix(sc.gains)
+    import scipy.linalg
+
+    bound = max(np.linalg.norm(scipy.linalg.expm(A * t), 2) for t in np.asarray(traj.t))
+    c_n = fj.amplification(traj)
+    assert 1.0 <= c_n <= bound * (1 + 1e-6)
+    # The far end of the chain behaves like the leader: no growth with the index.
+    last = np.linalg.norm(np.concatenate([qe[:, -1], pe[:, -1]], axis=1), axis=1)
+    assert last.max() <= bound * np.linalg.norm(x0e[-1]) * (1 + 1e-6)
+
+
+def test_heterogeneous_generic_agents_follow_oracle():
+    """A generic pH network (n = 2, non-identity M0, damping, per-agent potentials on a
+    cyclic digraph): the controller cancels each agent's own model, so the oracle holds."""
+    g = fj.from_edges(4, [(1, 0), (2, 1), (1, 2), (3, 2), (3, 0)],
+                      [[1.0, 0.0], [0.0, 1.0], [0.0, -1.0], [1.0, 1.0], [2.0, 2.0]])
+    M = np.array([[2.0, 0.3], [0.3, 1.0]])
+    stiff = np.array([[1.0], [2.0], [0.5], [3.0]])
+
+    def U(q, k):
+        return 0.5 * k[0] * jnp.sum(q**2) + 0.1 * q[0] ** 4
+
+    agents = fj.mechanical(2, M=M, R=np.diag([0.2, 0.0]), G=np.array([[0.0, 0.4], [-0.4, 0.0]]),
+                           potential=U, potential_params=stiff)
+    ref = lambda t: jnp.stack([jnp.sin(t), 0.5 * jnp.cos(2 * t)])  # noqa: E731
+    net = fj.network(g, agents, ref)
+    gains = fj.Gains(np.diag([4.0, 3.0]), np.array([[0.0, 0.5], [-0.5, 0.0]]), np.diag([3.0, 2.5]))
+    q_ref, p_ref = net.reference(jnp.asarray(0.0))
+    rng = np.random.default_rng(0)
+    q0 = np.asarray(q_ref) + rng.normal(size=(4, 2))
+    p0 = np.asarray(p_ref) + rng.normal(size=(4, 2))
+    traj = fj.simulate(net, (q0, p0), gains, t_final=5.0, num_saves=51)
+    x0e = np.concatenate([np.asarray(traj.q_err[0]), np.asarray(traj.p_err[0])], axis=1)
+    exact = error_oracle(gains, traj.t, x0e, M=M)
+    assert _rel(np.asarray(traj.q_err), exact[..., :2]) < 1e-7
+
+
+def test_per_agent_gains_break_oracle_but_run():
+    sc = scenario((3, 2), "cw")
+    g = sc.gains
+    K = np.stack([np.asarray(g.K) * (1 + 0.2 * i) for i in range(6)])
+    per = fj.Gains(K, np.broadcast_to(g.Jbar, (6, 3, 3)), np.broadcast_to(g.Rbar, (6, 3, 3)))
+    traj = fj.simulate(sc.network, sc.initial_state(0), per, t_final=3.0, num_saves=31)
+    same = fj.simulate(sc.network, sc.initial_state(0), g, t_final=3.0, num_saves=31)
+    assert np.abs(np.asarray(traj.q) - np.asarray(same.q)).max() > 1e-3
+    with pytest.raises(ValueError, match="per-agent entries"):
+        fj.simulate(sc.network, sc.initial_state(0), fj.Gains(K[:4], g.Jbar, g.Rbar))
+
+
+def test_failed_solve_raises_clear_error():
+    sc = scenario((3, 2), "nonlinear")
+    with pytest.raises(fj.SimulationError, match=r"max_steps=20 reached.*last saved finite state"):
+        fj.simulate(sc.network, sc.initial_state(0), sc.gains, num_saves=11, max_steps=20)
+
+
+def test_bad_initial_state_rejected():
+    sc = scenario((3, 2), "nonlinear")
+    q0, p0 = sc.initial_state(0)
+    with pytest.raises(ValueError, match=r"shape \(6, 3\)"):
+        fj.simulate(sc.network, (q0[:5], p0), sc.gains)
+    q0[2, 1] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        fj.simulate(sc.network, (q0, p0), sc.gains)
+
+
+def _loss(net, q0, p0, gains, ts):
+    traj = fj.simulate(net, (q0, p0), gains, ts=ts, rtol=1e-11, atol=1e-11, save_controls=False)
+    e = jnp.sum(traj.q_err**2, axis=(1, 2))
+    return jnp.sum(0.5 * (e[1:] + e[:-1]) * jnp.diff(ts))
+
+
+def test_gradients_against_finite_differences():
+    sc = scenario((3, 2), "nonlinear")
+    q0, p0 = (jnp.asarray(a) for a in sc.initial_state(seed=2))
+    ts = jnp.linspace(0.0, 1.5, 16)
+    net, g0 = sc.network, sc.gains
+    loss = jax.jit(lambda g, q, p: _loss(net, q, p, g, ts))
+    val, (dg, dq, dp) = jax.jit(jax.value_and_grad(lambda g, q, p: _loss(net, q, p, g, ts),
+                                                   argnums=(0, 1, 2)))(g0, q0, p0)
+    np.testing.assert_allclose(val, loss(g0, q0, p0), rtol=1e-12)
+    rng = np.random.default_rng(0)
+    S = rng.normal(size=(3, 3))
+    dirs = fj.Gains(S @ S.T, S - S.T, np.diag(rng.uniform(0.5, 1.5, 3)))
+    h = 1e-4
+    plus = fj.Gains(*(getattr(g0, k) + h * getattr(dirs, k) for k in ("K", "Jbar", "Rbar")))
+    minus = fj.Gains(*(getattr(g0, k) - h * getattr(dirs, k) for k in ("K", "Jbar", "Rbar")))
+    fd = (loss(plus, q0, p0) - loss(minus, q0, p0)) / (2 * h)
+    ad = sum(jnp.sum(getattr(dg, k) * getattr(dirs, k)) for k in ("K", "Jbar", "Rbar"))
+    np.testing.assert_allclose(ad, fd, rtol=1e-5)
+    vq, vp = rng.normal(size=q0.shape), rng.normal(size=p0.shape)
+    fd_x = (loss(g0, q0 + h * vq, p0 + h * vp) - loss(g0, q0 - h * vq, p0 - h * vp)) / (2 * h)
+    np.testing.assert_allclose(jnp.sum(dq * vq) + jnp.sum(dp * vp), fd_x, rtol=1e-5)
+
+
+def test_trajectory_file_format(tmp_path):
+    sc = scenario((3, 2), "nonlinear")
+    traj = fj.simulate(sc.network, sc.initial_state(0), sc.gains, t_final=1.0, num_saves=11)
+    path = tmp_path / "out.npz"
+    traj.save(path)
+    data = np.load(path)
+    assert set(data.files) == {"t", "q", "p", "u", "q_ref", "leaders", "shape"}
+    assert data["q"].shape == data["u"].shape == data["q_ref"].shape == (11, 6, 3)
+    assert data["t"].shape == (11,) and data["t"][-1] == 1.0
+    assert data["leaders"].dtype == bool and data["leaders"].tolist() == [True] + [False] * 5
+    assert data["shape"].tolist() == [3, 2]
