@@ -1,0 +1,16 @@
+"""Gradient-based tuning of the tIDA-PBC gains (built on formation_jax's public API).
+
+``python -m tuning.optimize --agents 64`` is the command line; the pieces:
+
+* :mod:`tuning.params`: unconstrained theta <-> (K, Jbar, Rbar), PD/skew by construction;
+* :mod:`tuning.objective`: MODEL.md's loss over a Monte Carlo batch;
+* :mod:`tuning.surrogate`: the smooth contractivity barrier;
+* :mod:`tuning.optimizer`: guarded optax steps (pure init / update);
+* :func:`tune`: the whole run with validation and checkpoints.
+"""
+
+from . import params as params  # noqa: F401
+from ._tune import TuneConfig as TuneConfig, TuneResult as TuneResult, most_square_mesh as most_square_mesh
+from ._tune import tune as tune
+from .objective import Objective as Objective
+from .optimizer import check_feasible as check_feasible, guarded as guarded

@@ -1,0 +1,250 @@
+"""The tuning run: batches, validation, checkpoints, outputs."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import formation_jax as fj
+
+from . import params as params_mod
+from .objective import Objective
+from .surrogate import barrier
+from .optimizer import Feasibility, TunerState, check_feasible, guarded, make_optimizer
+
+__all__ = ["TuneConfig", "TuneResult", "tune", "most_square_mesh", "VALIDATION_SEED_OFFSET"]
+
+#: Validation initial states use seed + this offset (disjoint from training).
+VALIDATION_SEED_OFFSET = 10_000
+
+HISTORY_FIELDS = ("step", "loss", "accepted", "shrinks", "margin", "abscissa", "eps", "val_loss", "step_time")
+
+
+def most_square_mesh(num_agents: int) -> tuple[int, int]:
+    """The (r, c) mesh with r * c = N and r <= c as close as possible (64 -> 8x8)."""
+    N = int(num_agents)
+    if N < 2:
+        raise ValueError(f"`agents` must be >= 2, got {num_agents}")
+    r = max(d for d in range(1, int(np.sqrt(N)) + 1) if N % d == 0)
+    return (r, N // r)
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneConfig:
+    """Everything that defines a run (stored in DIR/config.json for --resume)."""
+
+    mesh: tuple[int, ...] = (8, 8)
+    model: str = "nonlinear"
+    steps: int = 60
+    batch: int = 4
+    val_batch: int = 8
+    lr: float = 0.08
+    schedule: str = "constant"
+    rho: float = 1e-2
+    horizon: float | None = None  # hours; None = one orbit
+    seed: int = 0
+    margin_floor: float = 1e-3
+    gains_kind: str = "shared"
+    field_degree: int = 1
+    val_every: int = 10
+    rtol: float = 1e-6
+    atol: float = 1e-6
+    max_steps: int = 4096
+    checkpoints: int = 64
+    max_shrink: int = 6
+    barrier: float = 1e-3
+    command: str = ""
+
+    def __post_init__(self):
+        checks = [("steps", self.steps >= 0), ("batch", self.batch >= 1), ("val_batch", self.val_batch >= 1),
+                  ("lr", self.lr > 0), ("rho", self.rho >= 0), ("margin_floor", self.margin_floor > 0),
+                  ("val_every", self.val_every >= 1), ("rtol", self.rtol > 0), ("atol", self.atol > 0)]
+        for name, ok in checks:
+            if not ok:
+                raise ValueError(f"`{name}` has an invalid value {getattr(self, name)!r}")
+        if self.horizon is not None and not self.horizon > 0:
+            raise ValueError(f"`horizon` must be > 0 hours, got {self.horizon}")
+        if self.gains_kind not in ("shared", "per_agent", "field"):
+            raise ValueError(f"`gains_kind` must be shared, per_agent or field, got {self.gains_kind!r}")
+        if self.model not in ("nonlinear", "cw"):
+            raise ValueError(f"`model` must be 'nonlinear' or 'cw', got {self.model!r}")
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["mesh"] = list(self.mesh)
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict) -> "TuneConfig":
+        d = dict(d)
+        d["mesh"] = tuple(d["mesh"])
+        return cls(**d)
+
+
+@dataclasses.dataclass
+class TuneResult:
+    gains: fj.Gains  # best feasible iterate by validation loss
+    theta: np.ndarray
+    best_step: int
+    loss_initial: float  # validation loss of the starting gains
+    loss_final: float  # validation loss of the returned gains
+    feasibility: Feasibility
+    history: list
+    scenario: fj.Scenario
+    config: TuneConfig
+
+
+class Problem:
+    """The compiled pieces of one configuration (built once, reused every step)."""
+
+    def __init__(self, cfg: TuneConfig, start_gains: fj.Gains | None = None):
+        self.cfg = cfg
+        self.scenario = fj.paper_sff(cfg.mesh, model=cfg.model)
+        sc = self.scenario
+        n = sc.network.n
+        if cfg.gains_kind == "shared":
+            self.param = params_mod.shared(n)
+        elif cfg.gains_kind == "per_agent":
+            self.param = params_mod.per_agent(n)
+        else:
+            self.param = params_mod.field(sc.graph, cfg.field_degree, n)
+        self.start_gains = sc.gains if start_gains is None else start_gains
+        t_final = sc.t_final if cfg.horizon is None else float(cfg.horizon)
+        self.objective = Objective(sc.network, t_final, rho=cfg.rho, rtol=cfg.rtol, atol=cfg.atol,
+                                   max_steps=cfg.max_steps, checkpoints=cfg.checkpoints)
+        q, p = sc.initial_states(cfg.seed, cfg.batch)
+        self.train = (jnp.asarray(q), jnp.asarray(p))
+        q, p = sc.initial_states(cfg.seed + VALIDATION_SEED_OFFSET, cfg.val_batch)
+        self.val = (jnp.asarray(q), jnp.asarray(p))
+        obj, par = self.objective, self.param
+        mu = cfg.barrier
+
+        def train_loss(th, q0, p0):
+            g = par.gains(th)
+            return obj(g, q0, p0) + (barrier(g, mu) if mu > 0 else 0.0)
+
+        self._vg = jax.jit(jax.value_and_grad(train_loss))
+        self._val = jax.jit(lambda th, q0, p0: obj(par.gains(th), q0, p0))
+        self.optimizer = make_optimizer(cfg.lr, cfg.schedule, cfg.steps)
+        self.tuner = guarded(self.value_and_grad, self.optimizer, self.gains_of, cfg.margin_floor,
+                             cfg.max_shrink)
+
+    def gains_of(self, theta):
+        return self.param.gains(theta)
+
+    def value_and_grad(self, theta):
+        return self._vg(theta, *self.train)
+
+    def validation_loss(self, theta) -> float:
+        return float(self._val(theta, *self.val))
+
+    def theta0(self):
+        return jnp.asarray(self.param.theta(self.start_gains, self.scenario.graph.num_agents))
+
+
+# -- checkpoints ----------------------------------------------------------------------
+def _save_checkpoint(path, state: TunerState, extra: dict):
+    extra = dict(extra)
+    leaves = jax.tree_util.tree_leaves(state)
+    arrays = {f"leaf_{i}": np.asarray(x) for i, x in enumerate(leaves)}
+    arrays["best_theta"] = np.asarray(extra.pop("best_theta"))
+    arrays["extra"] = np.frombuffer(json.dumps(extra).encode(), dtype=np.uint8)
+    tmp = path + ".tmp.npz"
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def _load_checkpoint(path, template: TunerState):
+    data = np.load(path)
+    treedef = jax.tree_util.tree_structure(template)
+    n = treedef.num_leaves
+    leaves = [jnp.asarray(data[f"leaf_{i}"]) for i in range(n)]
+    state = jax.tree_util.tree_unflatten(treedef, leaves)
+    extra = json.loads(bytes(data["extra"]).decode())
+    extra["best_theta"] = np.asarray(data["best_theta"])
+    return state, extra
+
+
+def _write_history(path, rows):
+    tmp = path + ".tmp"
+    with open(tmp, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=HISTORY_FIELDS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r.get(k, "") for k in HISTORY_FIELDS})
+    os.replace(tmp, path)
+
+
+# -- the run ----------------------------------------------------------------------------
+def tune(cfg: TuneConfig, out_dir: str | None = None, resume: bool = False,
+         start_gains: fj.Gains | None = None, progress: Callable | None = None,
+         stop_after: int | None = None) -> TuneResult:
+    """Run the guarded optimiser; returns the best feasible iterate by validation loss.
+
+    ``out_dir``: checkpoint (every step), history.csv, config.json.
+    ``resume``: continue from ``out_dir``'s checkpoint (same config).
+    ``progress(step, total, row)``: called after every step.
+    ``stop_after``: stop (as if interrupted) after this many steps of this call.
+    """
+    prob = Problem(cfg, start_gains)
+    ckpt = os.path.join(out_dir, "checkpoint.npz") if out_dir else None
+    if resume:
+        if not (ckpt and os.path.exists(ckpt)):
+            raise ValueError(f"--resume: no checkpoint in {out_dir!r}")
+        template = TunerState(prob.theta0(), prob.optimizer.init(prob.theta0()), jnp.zeros(()),
+                              prob.theta0(), jnp.asarray(0))
+        state, extra = _load_checkpoint(ckpt, template)
+        history = extra["history"]
+        best = (extra["best_val"], extra["best_step"], jnp.asarray(extra["best_theta"]))
+        loss_initial = extra["loss_initial"]
+    else:
+        theta0 = prob.theta0()
+        state = prob.tuner.init(theta0)  # raises a clear error on an infeasible start
+        loss_initial = prob.validation_loss(theta0)
+        feas = check_feasible(prob.gains_of(theta0), cfg.margin_floor)
+        history = [dict(step=0, loss=float(state.loss), accepted=1, shrinks=0, margin=feas.margin,
+                        abscissa=feas.abscissa, eps=feas.eps, val_loss=loss_initial, step_time=0.0)]
+        best = (loss_initial, 0, theta0)
+    done_here = 0
+    while int(state.step) < cfg.steps:
+        if stop_after is not None and done_here >= stop_after:
+            break
+        t0 = time.perf_counter()
+        state, info = prob.tuner.update(state)
+        k = int(state.step)
+        val = ""
+        if info.accepted and (k % cfg.val_every == 0 or k == cfg.steps):
+            val = prob.validation_loss(state.theta)
+            if val < best[0]:
+                best = (val, k, state.theta)
+        row = dict(step=k, loss=info.loss, accepted=int(info.accepted), shrinks=info.shrinks,
+                   margin=info.feasibility.margin, abscissa=info.feasibility.abscissa,
+                   eps=info.feasibility.eps, val_loss=val, step_time=time.perf_counter() - t0)
+        history.append(row)
+        done_here += 1
+        if ckpt:
+            _save_checkpoint(ckpt, state, dict(history=history, best_val=best[0], best_step=best[1],
+                                               best_theta=np.asarray(best[2]), loss_initial=loss_initial))
+            _write_history(os.path.join(out_dir, "history.csv"), history)
+        if progress:
+            progress(k, cfg.steps, row)
+    # The final iterate is always validated (it may be the best).
+    if int(state.step) >= cfg.steps and history[-1]["val_loss"] == "" and history[-1]["accepted"]:
+        val = prob.validation_loss(state.theta)
+        history[-1]["val_loss"] = val
+        if val < best[0]:
+            best = (val, int(state.step), state.theta)
+    best_val, best_step, best_theta = best
+    gains = prob.gains_of(best_theta)
+    return TuneResult(gains=gains, theta=np.asarray(best_theta), best_step=int(best_step),
+                      loss_initial=float(loss_initial), loss_final=float(best_val),
+                      feasibility=check_feasible(gains, cfg.margin_floor), history=history,
+                      scenario=prob.scenario, config=cfg)

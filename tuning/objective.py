@@ -1,0 +1,82 @@
+"""MODEL.md's tuning loss over a Monte Carlo batch, differentiable through diffrax.
+
+    loss = mean_b (1 / (N T)) int_0^T sum_i |q_i - q_i^ref|^2 + rho |u_i - u_i^ff|^2 dt,
+
+with ``u_i^ff = pdot_i^ref - drift_i(q_i^ref, p_i^ref)`` (for the spacecraft
+``pdot_r + grad U_i(q_i^ref) + G p_r``): the gain-independent control that
+keeps agent i on its exact reference.  The integral is carried as an extra
+state of the ODE, so it is exact to the solver tolerance (no quadrature grid
+the tuner could exploit), and only the final time is saved.  Reverse mode
+uses ``diffrax.RecursiveCheckpointAdjoint`` with an explicit number of
+checkpoints, which bounds memory.
+"""
+
+from __future__ import annotations
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+import formation_jax as fj
+from formation_jax.agents import _matvec
+
+__all__ = ["Objective", "running_cost"]
+
+
+def running_cost(net: fj.Network, t, q, p, gains: fj.Gains, rho: float):
+    """(1/N) sum_i |q_i - q_i^ref|^2 + rho |u_i - u_i^ff|^2 at one instant; also returns pdot."""
+    pdot, u = net.accelerations(t, q, p, gains)
+    q_ref, p_ref = net.reference(t)
+    _, _, ar = net.leader_state(t)
+    pdot_ref = _matvec(net.plant.M, jnp.broadcast_to(ar[None, :], q.shape))
+    u_ff = pdot_ref - net.plant.drift(q_ref, p_ref)
+    cost = jnp.sum((q - q_ref) ** 2) + rho * jnp.sum((u - u_ff) ** 2)
+    return cost / net.num_agents, pdot
+
+
+class Objective(eqx.Module):
+    """The loss of a batch of initial states as a pure function of the gains.
+
+    ``objective(gains, q0, p0)`` with q0, p0 of shape (B, N, n) returns the mean
+    loss (a scalar, +inf if any solve failed).  ``per_sample`` returns (B,).
+    """
+
+    net: fj.Network
+    t_final: float
+    rho: float = 1e-2
+    rtol: float = 1e-6
+    atol: float = 1e-6
+    max_steps: int = eqx.field(static=True, default=4096)
+    checkpoints: int = eqx.field(static=True, default=64)
+
+    def _one(self, gains, q0, p0):
+        net = self.net
+
+        def f(t, y, args):
+            q, p, _ = y
+            c, pdot = running_cost(net, t, q, p, gains, self.rho)
+            return net.plant.velocity(p), pdot, c
+
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(f),
+            diffrax.Tsit5(),
+            t0=0.0,
+            t1=self.t_final,
+            dt0=None,
+            y0=(q0, p0, jnp.zeros((), q0.dtype)),
+            saveat=diffrax.SaveAt(t1=True),
+            stepsize_controller=diffrax.PIDController(rtol=self.rtol, atol=self.atol),
+            max_steps=self.max_steps,
+            adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints=self.checkpoints),
+            throw=False,
+        )
+        val = sol.ys[2][-1] / self.t_final
+        ok = (sol.result == diffrax.RESULTS.successful) & jnp.isfinite(val)
+        return jnp.where(ok, val, jnp.inf)
+
+    def per_sample(self, gains, q0, p0):
+        return jax.vmap(self._one, in_axes=(None, 0, 0))(gains, q0, p0)
+
+    def __call__(self, gains, q0, p0):
+        return jnp.mean(self.per_sample(gains, q0, p0))

@@ -1,0 +1,186 @@
+"""Command line: ``python -m tuning.optimize --agents 64``.
+
+Tunes (K, Jbar, Rbar) of the paper's spacecraft formation by gradient descent
+through the diffrax solve, guarded by the Hurwitz and contractivity checks,
+and writes DIR/gains.json, DIR/history.csv and DIR/tuning.png.  Interrupted
+(Ctrl-C or killed), ``--resume DIR`` continues from the last checkpoint and
+ends with the same gains as an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import signal
+import sys
+import time
+
+import numpy as np
+
+import formation_jax as fj
+from tuning._tune import VALIDATION_SEED_OFFSET, TuneConfig, most_square_mesh, tune
+
+
+def build_parser():
+    d = TuneConfig()
+    ap = argparse.ArgumentParser(prog="python -m tuning.optimize", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--agents", type=int, default=64, help="agents; the most square 2-D mesh is used (64 -> 8x8)")
+    ap.add_argument("--mesh", default=None, help="mesh shape RxC (overrides --agents)")
+    ap.add_argument("--model", default=d.model, choices=("nonlinear", "cw"))
+    ap.add_argument("--steps", type=int, default=d.steps, help="optimiser steps")
+    ap.add_argument("--batch", type=int, default=d.batch, help="Monte Carlo initial states per step")
+    ap.add_argument("--val-batch", type=int, default=d.val_batch, help="validation initial states")
+    ap.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")
+    ap.add_argument("--schedule", default=d.schedule, choices=("constant", "cosine"))
+    ap.add_argument("--rho", type=float, default=d.rho, help="control weight of the loss")
+    ap.add_argument("--horizon", type=float, default=None, help="loss horizon in hours (default one orbit)")
+    ap.add_argument("--seed", type=int, default=d.seed, help=f"training seed (validation: seed + {VALIDATION_SEED_OFFSET})")
+    ap.add_argument("--margin-floor", type=float, default=d.margin_floor, help="minimum contractivity margin")
+    ap.add_argument("--barrier", type=float, default=d.barrier, help="weight of the smooth contractivity barrier")
+    ap.add_argument("--gains-kind", default=d.gains_kind, choices=("shared", "per_agent", "field"))
+    ap.add_argument("--field-degree", type=int, default=d.field_degree, help="polynomial degree of gain fields")
+    ap.add_argument("--val-every", type=int, default=d.val_every, help="validate every this many steps")
+    ap.add_argument("--rtol", type=float, default=d.rtol)
+    ap.add_argument("--atol", type=float, default=d.atol)
+    ap.add_argument("--start", default=None, help="starting gains.json (default: the paper gains)")
+    ap.add_argument("--out", default=None, help="output directory (default runs/<timestamp>)")
+    ap.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR")
+    ap.add_argument("--no-plot", action="store_true", help="skip tuning.png")
+    return ap
+
+
+class Progress:
+    """A one-line progress bar on stderr: step, loss, margin, step time."""
+
+    def __init__(self, total, stream=sys.stderr, width=24):
+        self.total, self.stream, self.width = max(total, 1), stream, width
+        self.t0 = time.perf_counter()
+
+    def __call__(self, k, total, row):
+        frac = k / self.total
+        bar = "#" * int(frac * self.width)
+        acc = "" if row["accepted"] else " (rejected)"
+        self.stream.write(
+            f"\rstep {k:4d}/{total} [{bar:<{self.width}}] loss {row['loss']:.5g} "
+            f"margin {row['margin']:.4g} {row['step_time']:.2f} s/step "
+            f"{time.perf_counter() - self.t0:.0f} s{acc}   "
+        )
+        if k == total:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+def _config_from_args(args, argv) -> TuneConfig:
+    shape = fj.graphs.parse_mesh(args.mesh) if args.mesh else most_square_mesh(args.agents)
+    if len(shape) != 2 and args.mesh is None:
+        raise ValueError("--agents gives a 2-D mesh")
+    return TuneConfig(
+        mesh=tuple(shape), model=args.model, steps=args.steps, batch=args.batch, val_batch=args.val_batch,
+        lr=args.lr, schedule=args.schedule, rho=args.rho, horizon=args.horizon, seed=args.seed,
+        margin_floor=args.margin_floor, gains_kind=args.gains_kind, field_degree=args.field_degree,
+        val_every=args.val_every, rtol=args.rtol, atol=args.atol, barrier=args.barrier,
+        command=" ".join(["python -m tuning.optimize", *map(shlex.quote, argv)]),
+    )
+
+
+def write_outputs(out_dir, result, plot=True):
+    cfg = result.config
+    g = result.gains
+    meta = dict(
+        loss_initial=result.loss_initial,
+        loss_final=result.loss_final,
+        hurwitz_abscissa=result.feasibility.abscissa,
+        contractivity_margin=result.feasibility.margin,
+        contractivity_eps=result.feasibility.eps,
+        best_step=result.best_step,
+        mesh=list(cfg.mesh),
+        model=cfg.model,
+        rho=cfg.rho,
+        horizon=cfg.horizon if cfg.horizon is not None else result.scenario.t_final,
+        seeds={"train": cfg.seed, "validation": cfg.seed + VALIDATION_SEED_OFFSET},
+        batch=cfg.batch,
+        val_batch=cfg.val_batch,
+        margin_floor=cfg.margin_floor,
+        command=cfg.command,
+    )
+    if g.per_agent:
+        meta["per_agent"] = {k: np.asarray(getattr(g, k)).tolist() for k in ("K", "Jbar", "Rbar")}
+        mean = fj.Gains(*(np.asarray(getattr(g, k)).mean(axis=0) for k in ("K", "Jbar", "Rbar")))
+        fj.save_gains(os.path.join(out_dir, "gains.json"), mean, note="K/Jbar/Rbar: agent mean", **meta)
+    else:
+        fj.save_gains(os.path.join(out_dir, "gains.json"), g, **meta)
+    if plot:
+        from tuning.plotting import tuning_figure
+
+        tuning_figure(result, os.path.join(out_dir, "tuning.png"))
+
+
+def run(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ap = build_parser()
+    try:
+        args = ap.parse_args(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    try:
+        if args.resume:
+            out_dir = args.resume
+            cfg_path = os.path.join(out_dir, "config.json")
+            if not os.path.exists(cfg_path):
+                raise ValueError(f"--resume: {out_dir!r} has no config.json (not a tuning run)")
+            with open(cfg_path) as fh:
+                stored = json.load(fh)
+            cfg = TuneConfig.from_json(stored["config"])
+            start = stored.get("start")
+        else:
+            cfg = _config_from_args(args, argv)
+            out_dir = args.out or os.path.join("runs", time.strftime("%Y%m%d-%H%M%S"))
+            os.makedirs(out_dir, exist_ok=True)
+            start = args.start
+            with open(os.path.join(out_dir, "config.json"), "w") as fh:
+                json.dump({"config": cfg.to_json(), "start": start}, fh, indent=2)
+        start_gains = fj.load_gains(start) if start else None
+        print(f"tuning mesh {'x'.join(map(str, cfg.mesh))} ({cfg.model}), {cfg.steps} steps, "
+              f"batch {cfg.batch}, output {out_dir}", file=sys.stderr)
+        result = tune(cfg, out_dir=out_dir, resume=bool(args.resume), start_gains=start_gains,
+                      progress=Progress(cfg.steps))
+        write_outputs(out_dir, result, plot=not args.no_plot)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted; continue with: python -m tuning.optimize --resume {out_dir}", file=sys.stderr)
+        return 130
+    except (ValueError, OSError, fj.SimulationError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    red = 1 - result.loss_final / result.loss_initial
+    print(
+        f"validation loss {result.loss_initial:.6g} -> {result.loss_final:.6g} ({100 * red:.1f} % lower), "
+        f"best step {result.best_step}; contractivity margin {result.feasibility.margin:.4g}, "
+        f"abscissa {result.feasibility.abscissa:.4g}; wrote {out_dir}/gains.json"
+    )
+    return 0
+
+
+def _terminate(signum, frame):
+    raise KeyboardInterrupt
+
+
+def main():
+    signal.signal(signal.SIGTERM, _terminate)
+    sys.exit(run())
+
+
+class _CallableModule(type(sys)):
+    """``import tuning.optimize`` must not shadow ``tuning.optimize`` the function."""
+
+    def __call__(self, *args, **kwargs):
+        from tuning._tune import tune as _tune
+
+        return _tune(*args, **kwargs)
+
+
+sys.modules[__name__].__class__ = _CallableModule
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,120 @@
+"""Feasibility-guarded gradient descent on the gains, optax style (pure init / update).
+
+Every accepted iterate satisfies MODEL.md's constraints: K > 0, Rbar > 0,
+Jbar = -Jbar^T (by the parameterisation), F_d Hurwitz and a contractivity
+margin at or above ``margin_floor``.  A proposed step that breaks them, or
+whose loss is not finite, is halved (up to ``max_shrink`` times) and otherwise
+rejected: the iterate stays where it is, so no infeasible point is ever
+accepted.  The eigenvalue checks are hard checks on concrete values (NumPy),
+never differentiated.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+import formation_jax as fj
+
+__all__ = ["TunerState", "StepInfo", "Feasibility", "Tuner", "check_feasible", "guarded", "make_optimizer"]
+
+
+class Feasibility(NamedTuple):
+    ok: bool
+    abscissa: float
+    margin: float
+    eps: float
+
+
+def check_feasible(gains: fj.Gains, margin_floor: float, M=None) -> Feasibility:
+    """MODEL.md's constraints on concrete gains (structure is guaranteed by theta)."""
+    absc = fj.spectral_abscissa(gains)
+    margin, eps = fj.contractivity_margin(gains, M)
+    ok = bool(np.isfinite(absc) and absc < 0 and margin >= margin_floor)
+    return Feasibility(ok, absc, margin, eps)
+
+
+class TunerState(NamedTuple):
+    """The optimiser's whole state (a pytree of arrays and scalars)."""
+
+    theta: Any  # accepted parameters
+    opt_state: Any  # optax state
+    loss: Any  # training loss at theta
+    grad: Any  # its gradient
+    step: Any  # number of update calls made
+
+
+class StepInfo(NamedTuple):
+    accepted: bool
+    shrinks: int
+    loss: float  # training loss at the new accepted theta
+    feasibility: Feasibility
+
+
+def make_optimizer(lr: float = 0.05, schedule: str = "constant", steps: int = 100) -> optax.GradientTransformation:
+    """Adam with a constant or cosine-decayed learning rate."""
+    if not lr > 0:
+        raise ValueError(f"`lr` must be > 0, got {lr}")
+    if schedule == "constant":
+        sched = lr
+    elif schedule == "cosine":
+        sched = optax.cosine_decay_schedule(lr, max(int(steps), 1), alpha=0.1)
+    else:
+        raise ValueError(f"`schedule` must be 'constant' or 'cosine', got {schedule!r}")
+    return optax.adam(sched)
+
+
+class Tuner(NamedTuple):
+    """A pair of pure functions, as optax's GradientTransformation."""
+
+    init: Callable
+    update: Callable
+
+
+def guarded(value_and_grad: Callable, optimizer: optax.GradientTransformation, gains_of: Callable,
+            margin_floor: float = 1e-3, max_shrink: int = 6, M=None) -> Tuner:
+    """Build ``init(theta) -> TunerState`` and ``update(state) -> (state, StepInfo)``.
+
+    ``value_and_grad(theta) -> (loss, grad)`` is the (jitted) objective;
+    ``gains_of(theta) -> Gains`` the parameterisation.  ``update`` computes
+    the optax step from the stored gradient and tries ``theta + 2^-k delta``
+    (k = 0..max_shrink) until a candidate is feasible with a finite loss and
+    gradient; the optax state advances either way (its moments keep the
+    gradient history), the parameters only on acceptance.
+    """
+    opt_update = jax.jit(optimizer.update)
+
+    def init_fn(theta) -> TunerState:
+        theta = jnp.asarray(theta)
+        feas = check_feasible(gains_of(theta), margin_floor, M)
+        if not feas.ok:
+            raise ValueError(
+                f"the starting gains are infeasible: spectral abscissa {feas.abscissa:.4g} "
+                f"(must be < 0), contractivity margin {feas.margin:.4g} (must be >= "
+                f"margin_floor = {margin_floor:g})"
+            )
+        loss, grad = value_and_grad(theta)
+        if not np.isfinite(float(loss)):
+            raise ValueError("the starting gains give a non-finite loss (the solve failed)")
+        return TunerState(theta, optimizer.init(theta), loss, grad, jnp.asarray(0))
+
+    def update_fn(state: TunerState):
+        updates, opt_state = opt_update(state.grad, state.opt_state, state.theta)
+        for k in range(max_shrink + 1):
+            cand = state.theta + updates * (0.5**k)
+            feas = check_feasible(gains_of(cand), margin_floor, M)
+            if not feas.ok:
+                continue
+            loss, grad = value_and_grad(cand)
+            if np.isfinite(float(loss)) and bool(jnp.all(jnp.isfinite(grad))):
+                new = TunerState(cand, opt_state, loss, grad, state.step + 1)
+                return new, StepInfo(True, k, float(loss), feas)
+        feas = check_feasible(gains_of(state.theta), margin_floor, M)
+        new = TunerState(state.theta, opt_state, state.loss, state.grad, state.step + 1)
+        return new, StepInfo(False, max_shrink + 1, float(state.loss), feas)
+
+    return Tuner(init_fn, update_fn)
