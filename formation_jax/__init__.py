@@ -13,41 +13,42 @@ import jax as _jax
 _jax.config.update("jax_enable_x64", True)
 
 from . import graphs as graphs  # noqa: E402
-from .agents import (  # noqa: E402
-    MU as MU,
-    N0 as N0,
-    Agents as Agents,
-    CWPotential as CWPotential,
-    HillPotential as HillPotential,
-    hill as hill,
-    mechanical as mechanical,
-    orbit_period as orbit_period,
-    orbit_radius as orbit_radius,
-)
-from .analysis import (  # noqa: E402
-    amplification as amplification,
-    closed_loop_matrix as closed_loop_matrix,
-    contractivity_margin as contractivity_margin,
-    desired_interconnection as desired_interconnection,
-    spectral_abscissa as spectral_abscissa,
-)
-from .control import (  # noqa: E402
-    Gains as Gains,
-    gains_from_dict as gains_from_dict,
-    load_gains as load_gains,
-    paper_gains as paper_gains,
-    save_gains as save_gains,
-)
-from .graphs import Graph as Graph, chain as chain, from_edges as from_edges, mesh as mesh  # noqa: E402
-from .network import Network as Network, network as network  # noqa: E402
-from .references import GCO as GCO, PCO as PCO, gco as gco, pco as pco, reference_state as reference_state  # noqa: E402
-from ._simulate import (  # noqa: E402
-    SimulationError as SimulationError,
-    Trajectory as Trajectory,
-    save_trajectory as save_trajectory,
-    simulate as simulate,
-    solve as solve,
-)
-from .scenarios import Scenario as Scenario, paper_sff as paper_sff  # noqa: E402
+from ._simulate import SimulationError as SimulationError  # noqa: E402
+from ._simulate import Trajectory as Trajectory
+from ._simulate import save_trajectory as save_trajectory
+from ._simulate import simulate as simulate
+from ._simulate import solve as solve
+from .agents import MU as MU  # noqa: E402
+from .agents import N0 as N0
+from .agents import Agents as Agents
+from .agents import CWPotential as CWPotential
+from .agents import HillPotential as HillPotential
+from .agents import hill as hill
+from .agents import mechanical as mechanical
+from .agents import orbit_period as orbit_period
+from .agents import orbit_radius as orbit_radius
+from .analysis import amplification as amplification  # noqa: E402
+from .analysis import closed_loop_matrix as closed_loop_matrix
+from .analysis import contractivity_margin as contractivity_margin
+from .analysis import desired_interconnection as desired_interconnection
+from .analysis import spectral_abscissa as spectral_abscissa
+from .control import Gains as Gains  # noqa: E402
+from .control import gains_from_dict as gains_from_dict
+from .control import load_gains as load_gains
+from .control import paper_gains as paper_gains
+from .control import save_gains as save_gains
+from .graphs import Graph as Graph  # noqa: E402
+from .graphs import chain as chain
+from .graphs import from_edges as from_edges
+from .graphs import mesh as mesh
+from .network import Network as Network  # noqa: E402
+from .network import network as network
+from .references import GCO as GCO  # noqa: E402
+from .references import PCO as PCO
+from .references import gco as gco
+from .references import pco as pco
+from .references import reference_state as reference_state
+from .scenarios import Scenario as Scenario  # noqa: E402
+from .scenarios import paper_sff as paper_sff
 
 __version__ = "0.1.0"

@@ -56,6 +56,4 @@ def skew(a, name: str, tol: float = 1e-9):
         return
     err = np.abs(a + np.swapaxes(a, -1, -2)).max()
     if err > tol * _scale(a):
-        raise ValueError(
-            f"`{name}` must be skew-symmetric ({name} = -{name}^T), got |{name} + {name}^T| = {err:.3g}"
-        )
+        raise ValueError(f"`{name}` must be skew-symmetric ({name} = -{name}^T), got |{name} + {name}^T| = {err:.3g}")

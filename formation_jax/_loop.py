@@ -204,11 +204,11 @@ def _levels(graph: Graph) -> LevelSolver:
     fill = np.zeros(L, np.int64)
     starts = np.searchsorted(graph.dst, np.arange(N + 1))
     for i in np.argsort(lev, kind="stable"):
-        l, c = lev[i], fill[lev[i]]
-        nodes[l, c] = i
+        lv, c = lev[i], fill[lev[i]]
+        nodes[lv, c] = i
         ps = graph.src[starts[i] : starts[i + 1]]
-        preds[l, c, : ps.size] = ps
+        preds[lv, c, : ps.size] = ps
         if ps.size:
-            weights[l, c, : ps.size] = 1.0 / ps.size
-        fill[l] += 1
+            weights[lv, c, : ps.size] = 1.0 / ps.size
+        fill[lv] += 1
     return LevelSolver(jnp.asarray(nodes), jnp.asarray(preds), jnp.asarray(weights))

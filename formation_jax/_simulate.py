@@ -78,8 +78,22 @@ def _term(net: Network):
     return diffrax.ODETerm(f)
 
 
-def solve(net: Network, gains: Gains, q0, p0, ts, *, solver=None, rtol=1e-8, atol=1e-8,
-          stepsize_controller=None, dt0=None, max_steps=100_000, adjoint=None, throw=False):
+def solve(
+    net: Network,
+    gains: Gains,
+    q0,
+    p0,
+    ts,
+    *,
+    solver=None,
+    rtol=1e-8,
+    atol=1e-8,
+    stepsize_controller=None,
+    dt0=None,
+    max_steps=100_000,
+    adjoint=None,
+    throw=False,
+):
     """The pure diffrax solve: returns ``(q, p, result, num_steps)`` on the grid ``ts``.
 
     Usable under ``jit``, ``grad`` and ``vmap``.  ``ts`` (T,) is the save grid,
@@ -113,7 +127,14 @@ def solve(net: Network, gains: Gains, q0, p0, ts, *, solver=None, rtol=1e-8, ato
 @eqx.filter_jit
 def _run(net, gains, q0, p0, ts, solver, controller, dt0, max_steps, save_controls):
     q, p, result, steps = solve(
-        net, gains, q0, p0, ts, solver=solver, stepsize_controller=controller, dt0=dt0,
+        net,
+        gains,
+        q0,
+        p0,
+        ts,
+        solver=solver,
+        stepsize_controller=controller,
+        dt0=dt0,
         max_steps=max_steps,
     )
     q_ref, p_ref = jax.vmap(net.reference)(ts)
@@ -141,9 +162,22 @@ def _as_state(net: Network, x0):
     return q0, p0
 
 
-def simulate(net: Network, x0, gains: Gains, *, t_final: float | None = None, num_saves: int = 1001,
-             ts=None, solver=None, rtol: float = 1e-8, atol: float = 1e-8, stepsize_controller=None,
-             dt0=None, max_steps: int = 100_000, save_controls: bool = True) -> Trajectory:
+def simulate(
+    net: Network,
+    x0,
+    gains: Gains,
+    *,
+    t_final: float | None = None,
+    num_saves: int = 1001,
+    ts=None,
+    solver=None,
+    rtol: float = 1e-8,
+    atol: float = 1e-8,
+    stepsize_controller=None,
+    dt0=None,
+    max_steps: int = 100_000,
+    save_controls: bool = True,
+) -> Trajectory:
     """Simulate the closed-loop network from ``x0 = (q0, p0)`` (absolute values, (N, n) each).
 
     Args:
@@ -195,8 +229,9 @@ def simulate(net: Network, x0, gains: Gains, *, t_final: float | None = None, nu
         q = eqx.error_if(q, result != diffrax.RESULTS.successful, "formation_jax.simulate: solve failed")
     else:
         _raise_on_failure(result, q, p, ts, steps, max_steps)
-    return Trajectory(t=ts, q=q, p=p, u=u, q_ref=q_ref, p_ref=p_ref, leaders=net.leaders,
-                      num_steps=steps, shape=net.shape)
+    return Trajectory(
+        t=ts, q=q, p=p, u=u, q_ref=q_ref, p_ref=p_ref, leaders=net.leaders, num_steps=steps, shape=net.shape
+    )
 
 
 def _raise_on_failure(result, q, p, ts, steps, max_steps):

@@ -110,15 +110,11 @@ class Agents(eqx.Module):
         for name in ("M", "R", "G"):
             mat = getattr(self, name)
             if mat.ndim == 3 and mat.shape[0] != num_agents:
-                raise ValueError(
-                    f"`{name}` has {mat.shape[0]} per-agent entries but the graph has "
-                    f"{num_agents} agents"
-                )
+                raise ValueError(f"`{name}` has {mat.shape[0]} per-agent entries but the graph has {num_agents} agents")
         for leaf in jax.tree_util.tree_leaves(self.potential_params):
             if np.ndim(leaf) == 0 or np.shape(leaf)[0] != num_agents:
                 raise ValueError(
-                    f"`potential_params` leaves need a leading axis of {num_agents} agents, "
-                    f"got shape {np.shape(leaf)}"
+                    f"`potential_params` leaves need a leading axis of {num_agents} agents, got shape {np.shape(leaf)}"
                 )
 
     def velocity(self, p):

@@ -62,8 +62,13 @@ def contractivity_eta(gains: Gains, M=None) -> np.ndarray:
     K, _, _ = _stack(gains)
     n = K.shape[-1]
     Minv = np.linalg.inv(_mass(M, n, K.shape[0]))
-    lam = np.concatenate([np.linalg.eigvalsh(0.5 * (K + np.swapaxes(K, -1, -2))),
-                          np.linalg.eigvalsh(0.5 * (Minv + np.swapaxes(Minv, -1, -2)))], axis=-1)
+    lam = np.concatenate(
+        [
+            np.linalg.eigvalsh(0.5 * (K + np.swapaxes(K, -1, -2))),
+            np.linalg.eigvalsh(0.5 * (Minv + np.swapaxes(Minv, -1, -2))),
+        ],
+        axis=-1,
+    )
     return 1.0 - lam.min(axis=-1) / lam.max(axis=-1)
 
 
@@ -110,8 +115,9 @@ def contractivity_margin(gains: Gains, M=None, eps=None) -> tuple[float, float]:
     if eps is None and grid.size > 2:
         lo = np.log10(grid[max(k - 1, 0)])
         hi = np.log10(grid[min(k + 1, grid.size - 1)])
-        res = minimize_scalar(lambda s: -_margin_at(gains, 10.0**s, M), bounds=(lo, hi),
-                              method="bounded", options={"xatol": 1e-3})
+        res = minimize_scalar(
+            lambda s: -_margin_at(gains, 10.0**s, M), bounds=(lo, hi), method="bounded", options={"xatol": 1e-3}
+        )
         if -res.fun > best:
             best, best_eps = float(-res.fun), float(10.0**res.x)
     return best, best_eps

@@ -92,8 +92,7 @@ class Graph:
     def __repr__(self) -> str:
         kind = f"mesh{self.shape}" if self.shape is not None else "digraph"
         return (
-            f"Graph({kind}, N={self.num_agents}, edges={self.dst.size}, "
-            f"leaders={int(self.leaders.sum())}, n={self.n})"
+            f"Graph({kind}, N={self.num_agents}, edges={self.dst.size}, leaders={int(self.leaders.sum())}, n={self.n})"
         )
 
 
@@ -121,8 +120,7 @@ def parse_mesh(text: str) -> tuple[int, ...]:
         shape = tuple(int(p) for p in parts)
     except ValueError:
         raise ValueError(
-            f"`mesh` must look like '16', '3x2' or '4x4x3' (positive integers "
-            f"joined by 'x'), got {text!r}"
+            f"`mesh` must look like '16', '3x2' or '4x4x3' (positive integers joined by 'x'), got {text!r}"
         ) from None
     if not shape or any(r < 1 for r in shape):
         raise ValueError(f"`mesh` sizes must be positive integers, got {text!r}")
@@ -150,9 +148,7 @@ def mesh(shape: Sequence[int] | int, offsets=None, n: int | None = None) -> Grap
     D = len(shape)
     if offsets is None:
         if D > len(DEFAULT_OFFSETS):
-            raise ValueError(
-                f"`offsets` has no default for a {D}-dimensional mesh; pass (D, n) offsets"
-            )
+            raise ValueError(f"`offsets` has no default for a {D}-dimensional mesh; pass (D, n) offsets")
         offsets = np.asarray(DEFAULT_OFFSETS[:D], dtype=float)
     offsets = _as_offsets(offsets, D, "offsets")
     if n is not None and offsets.shape[1] != n:
@@ -230,12 +226,8 @@ def from_edges(num_agents: int, edges, offsets, leaders=(0,), leader_offsets=Non
         raise ValueError(f"`leaders` has repeated indices: {leaders_idx.tolist()}")
     offsets = np.asarray(offsets, dtype=float)
     if offsets.ndim != 2 or offsets.shape[0] != E:
-        raise ValueError(
-            f"`offsets` must have shape (E, n) = ({E}, n), one vector per edge, got {offsets.shape}"
-        )
-    n = offsets.shape[1] if E else (
-        np.asarray(leader_offsets, float).shape[1] if leader_offsets is not None else 3
-    )
+        raise ValueError(f"`offsets` must have shape (E, n) = ({E}, n), one vector per edge, got {offsets.shape}")
+    n = offsets.shape[1] if E else (np.asarray(leader_offsets, float).shape[1] if leader_offsets is not None else 3)
     if E and not np.all(np.isfinite(offsets)):
         raise ValueError("`offsets` must be finite")
     if np.any((edges < 0) | (edges >= N)):
@@ -284,9 +276,7 @@ def from_edges(num_agents: int, edges, offsets, leaders=(0,), leader_offsets=Non
     if leader_offsets is not None:
         lo = np.asarray(leader_offsets, dtype=float)
         if lo.shape != (leaders_idx.size, n):
-            raise ValueError(
-                f"`leader_offsets` must have shape ({leaders_idx.size}, {n}), got {lo.shape}"
-            )
+            raise ValueError(f"`leader_offsets` must have shape ({leaders_idx.size}, {n}), got {lo.shape}")
     und: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(N)]
     for e in range(dst.size):
         und[dst[e]].append((src[e], offsets[e]))  # f_src = f_dst - Delta

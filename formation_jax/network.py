@@ -114,8 +114,9 @@ class Network(eqx.Module):
         return self.accelerations(t, q, p, gains)[1]
 
 
-def network(graph: Graph, agents: Agents, reference: Callable, model: Agents | None = None,
-            loop: str = "auto") -> Network:
+def network(
+    graph: Graph, agents: Agents, reference: Callable, model: Agents | None = None, loop: str = "auto"
+) -> Network:
     """Assemble a controlled formation.
 
     Args:
@@ -137,9 +138,7 @@ def network(graph: Graph, agents: Agents, reference: Callable, model: Agents | N
     N, n = graph.num_agents, graph.n
     for name, ag in (("agents", agents), ("model", model)):
         if ag.n != n:
-            raise ValueError(
-                f"`{name}` have n={ag.n} degrees of freedom but the graph's offsets have length {n}"
-            )
+            raise ValueError(f"`{name}` have n={ag.n} degrees of freedom but the graph's offsets have length {n}")
         ag.check_size(N)
     q0 = np.asarray(jax.eval_shape(reference, jnp.zeros(())).shape)
     if tuple(q0) != (n,):

@@ -58,8 +58,7 @@ class Scenario:
         return perturbed_states(*self.reference_state(0.0), seed, batch)
 
 
-def paper_sff(shape=(3, 2), model: str = "nonlinear", offsets=None, n0: float = N0,
-              d: float = 5.0) -> Scenario:
+def paper_sff(shape=(3, 2), model: str = "nonlinear", offsets=None, n0: float = N0, d: float = 5.0) -> Scenario:
     """The paper's example on any mesh: Hill-frame spacecraft, GCO leader reference
     (d = 5 km), MODEL.md's offsets, the paper gains, one orbit.
 

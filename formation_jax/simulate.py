@@ -86,6 +86,9 @@ def _atomic_write(path: str, writer):
     os.close(fd)
     try:
         writer(tmp)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600 files
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -121,15 +124,23 @@ def run(argv=None) -> int:
         absc = fj.spectral_abscissa(gains)
         margin, eps = fj.contractivity_margin(gains)
         if absc >= 0:
-            warnings.warn(f"F_d is not Hurwitz (spectral abscissa {absc:.3g}); running anyway")
+            warnings.warn(f"F_d is not Hurwitz (spectral abscissa {absc:.3g}); running anyway", stacklevel=2)
         if margin <= 0:
             warnings.warn(
                 f"the contractivity check fails (margin {margin:.3g} <= 0); it is sufficient, "
-                "not necessary, so the simulation runs anyway"
+                "not necessary, so the simulation runs anyway",
+                stacklevel=2,
             )
-        traj = fj.simulate(sc.network, x0, gains, t_final=args.t_final or sc.t_final,
-                           num_saves=args.num_saves, rtol=args.rtol, atol=args.atol,
-                           max_steps=args.max_steps)
+        traj = fj.simulate(
+            sc.network,
+            x0,
+            gains,
+            t_final=args.t_final or sc.t_final,
+            num_saves=args.num_saves,
+            rtol=args.rtol,
+            atol=args.atol,
+            max_steps=args.max_steps,
+        )
         c_n = fj.amplification(traj)
         if args.out:
             _atomic_write(args.out, lambda p: fj.save_trajectory(p, traj))

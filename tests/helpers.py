@@ -39,3 +39,52 @@ def rebuild_from_local_errors(graph, gains, t, qe0, pe0):
         x[:, i] = e[:, i] + (x[:, preds].mean(axis=1) if preds.size else 0.0)
     n = qe0.shape[1]
     return x[..., :n], x[..., n:]
+
+
+def numpy_rhs(graph, gains, n0, mu, d=5.0):
+    """An independent NumPy model of the nonlinear Hill network (MODEL.md).
+
+    Returns ``rhs(t, y)`` for solve_ivp (y = [q.ravel(), p.ravel()]); the
+    attribute ``rhs.parts(t, y)`` gives (pdot, u, u_ff, q_ref), each (N, 3).
+    """
+    K, J, R = (np.asarray(getattr(gains, k)) for k in ("K", "Jbar", "Rbar"))
+    F = J - R
+    r0 = (mu / n0**2) ** (1 / 3)
+    G = np.array([[0, -2 * n0, 0], [2 * n0, 0, 0], [0, 0, 0]])
+    N = graph.num_agents
+    preds = [graph.predecessors(i) for i in range(N)]
+    offs = [graph.formation[i] - graph.formation[preds[i]] for i in range(N)]
+
+    def grad_u(q):
+        r = q + np.array([r0, 0, 0])
+        return mu * r / np.linalg.norm(r) ** 3 - np.array([mu / r0**2, 0, 0]) - n0**2 * np.array([q[0], q[1], 0])
+
+    def parts(t, y):
+        q = y[: 3 * N].reshape(N, 3)
+        p = y[3 * N :].reshape(N, 3)
+        c, s = np.cos(n0 * t), np.sin(n0 * t)
+        qr = np.array([d / 2 * c, -d * s, np.sqrt(3) / 2 * d * c])
+        vr = n0 * np.array([-d / 2 * s, -d * c, -np.sqrt(3) / 2 * d * s])
+        ar = -(n0**2) * qr
+        pdot = np.zeros((N, 3))
+        u = np.zeros((N, 3))
+        uff = np.zeros((N, 3))
+        qref = qr[None, :] + graph.formation
+        for i in range(N):  # C order is a topological order of the mesh
+            if len(preds[i]) == 0:
+                qs, ps, pds = qr, vr, ar
+            else:
+                qs = np.mean(q[preds[i]] + offs[i], axis=0)
+                ps = np.mean(p[preds[i]], axis=0)
+                pds = np.mean(pdot[preds[i]], axis=0)
+            u[i] = grad_u(q[i]) + G @ p[i] - K @ (q[i] - qs) + F @ (p[i] - ps) + pds
+            pdot[i] = -grad_u(q[i]) - G @ p[i] + u[i]
+            uff[i] = ar + grad_u(qref[i]) + G @ vr
+        return pdot, u, uff, qref
+
+    def rhs(t, y):
+        pdot = parts(t, y)[0]
+        return np.concatenate([y[3 * N :], pdot.ravel()])
+
+    rhs.parts = parts
+    return rhs

@@ -54,9 +54,7 @@ def test_hill_models_agree_near_origin_and_textbook_cw():
     # CW: xdd = 2 n0 yd + 3 n0^2 x, ydd = -2 n0 xd, zdd = -n0^2 z (u = 0).
     x, y, z = q[0]
     xd, yd, zd = p[0]
-    np.testing.assert_allclose(
-        cw.drift(q, p)[0], [2 * n0 * yd + 3 * n0**2 * x, -2 * n0 * xd, -(n0**2) * z], rtol=1e-14
-    )
+    np.testing.assert_allclose(cw.drift(q, p)[0], [2 * n0 * yd + 3 * n0**2 * x, -2 * n0 * xd, -(n0**2) * z], rtol=1e-14)
     assert abs(fj.orbit_radius() - 26371) < 5 and abs(fj.orbit_period() - 11.84) < 0.01
     np.testing.assert_allclose(fj.N0**2 * fj.orbit_radius() ** 3, fj.MU, rtol=1e-12)
 
@@ -66,8 +64,11 @@ def test_reference_derivatives_by_autodiff():
     t = 1.3
     q, v, a = fj.reference_state(ref, t)
     n0, d = fj.N0, 5.0
-    np.testing.assert_allclose(v, [-d / 2 * n0 * np.sin(n0 * t), -d * n0 * np.cos(n0 * t),
-                                   -np.sqrt(3) / 2 * d * n0 * np.sin(n0 * t)], rtol=1e-13)
+    np.testing.assert_allclose(
+        v,
+        [-d / 2 * n0 * np.sin(n0 * t), -d * n0 * np.cos(n0 * t), -np.sqrt(3) / 2 * d * n0 * np.sin(n0 * t)],
+        rtol=1e-13,
+    )
     np.testing.assert_allclose(a, -(n0**2) * np.asarray(q), rtol=1e-13)
 
 

@@ -13,8 +13,14 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def _cli(*args):
     env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    return subprocess.run([sys.executable, "-m", "formation_jax.simulate", *args],
-                          capture_output=True, text=True, env=env, cwd=ROOT, timeout=600)
+    return subprocess.run(
+        [sys.executable, "-m", "formation_jax.simulate", *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=ROOT,
+        timeout=600,
+    )
 
 
 def test_cli_paper_example_writes_outputs(tmp_path):
@@ -51,8 +57,11 @@ def test_cli_bad_inputs(capsys, tmp_path):
     q[1, 1] = np.nan
     np.savez(tmp_path / "nan.npz", q=q, p=np.zeros((6, 3)))
     _bad(capsys, tmp_path, ["--x0", str(tmp_path / "nan.npz")], "non-finite")
-    gains = {"K": np.diag([30.0, 30, 20]).tolist(), "Jbar": np.eye(3).tolist(),
-             "Rbar": np.diag([34.4, 42.3, 10.59]).tolist()}
+    gains = {
+        "K": np.diag([30.0, 30, 20]).tolist(),
+        "Jbar": np.eye(3).tolist(),
+        "Rbar": np.diag([34.4, 42.3, 10.59]).tolist(),
+    }
     (tmp_path / "g.json").write_text(json.dumps(gains))
     _bad(capsys, tmp_path, ["--gains", str(tmp_path / "g.json")], "`Jbar` must be skew-symmetric")
     gains["Jbar"] = np.zeros((3, 3)).tolist()
@@ -66,11 +75,13 @@ def test_cli_bad_inputs(capsys, tmp_path):
 
 
 def test_cli_runs_noncontractive_gains_with_warning(tmp_path, capsys):
-    gains = {"K": np.diag([30.0, 30, 20]).tolist(), "Jbar": np.zeros((3, 3)).tolist(),
-             "Rbar": np.diag([0.5, 0.5, 0.5]).tolist()}
+    gains = {
+        "K": np.diag([30.0, 30, 20]).tolist(),
+        "Jbar": np.zeros((3, 3)).tolist(),
+        "Rbar": np.diag([0.5, 0.5, 0.5]).tolist(),
+    }
     (tmp_path / "weak.json").write_text(json.dumps(gains))
     out = tmp_path / "o.npz"
     with pytest.warns(UserWarning, match="contractivity check fails"):
-        code = run(["--gains", str(tmp_path / "weak.json"), "--t-final", "0.5", "--num-saves", "5",
-                    "--out", str(out)])
+        code = run(["--gains", str(tmp_path / "weak.json"), "--t-final", "0.5", "--num-saves", "5", "--out", str(out)])
     assert code == 0 and out.exists()

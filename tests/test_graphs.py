@@ -48,8 +48,7 @@ def test_chain_and_parse_mesh():
         (dict(num_agents=3, edges=[(1, 0), (1, 0), (2, 1)], offsets=np.ones((3, 3))), "duplicate edge"),
         (dict(num_agents=3, edges=[(1, 0), (2, 1)], offsets=np.ones((3, 3))), r"shape \(E, n\)"),
         (
-            dict(num_agents=3, edges=[(1, 0), (2, 1), (2, 0)],
-                 offsets=[[1.0, 0, 0], [1.0, 0, 0], [5.0, 0, 0]]),
+            dict(num_agents=3, edges=[(1, 0), (2, 1), (2, 0)], offsets=[[1.0, 0, 0], [1.0, 0, 0], [5.0, 0, 0]]),
             "inconsistent around a cycle",
         ),
         (dict(num_agents=2, edges=[(0, 1)], offsets=np.ones((1, 3)), leaders=(0, 1)), "edge into leader"),
@@ -70,8 +69,7 @@ def test_mesh_offsets_wrong_length():
 
 def test_from_edges_cycle_and_levels():
     # Followers 1 and 2 listen to each other and to the leader: a directed cycle.
-    g = fj.from_edges(3, [(1, 0), (2, 0), (1, 2), (2, 1)],
-                      [[1.0, 0, 0], [2.0, 0, 0], [-1.0, 0, 0], [1.0, 0, 0]])
+    g = fj.from_edges(3, [(1, 0), (2, 0), (1, 2), (2, 1)], [[1.0, 0, 0], [2.0, 0, 0], [-1.0, 0, 0], [1.0, 0, 0]])
     assert not g.is_acyclic
     np.testing.assert_allclose(g.formation, [[0, 0, 0], [1, 0, 0], [2, 0, 0]])
     dag = fj.from_edges(4, [(1, 0), (2, 1), (3, 1), (3, 2)], np.zeros((4, 3)))

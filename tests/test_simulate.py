@@ -6,7 +6,7 @@ import scipy.integrate
 
 import formation_jax as fj
 
-from .helpers import error_oracle, rebuild_from_local_errors, scenario
+from .helpers import error_oracle, numpy_rhs, rebuild_from_local_errors, scenario
 
 
 def _rel(sim, exact):
@@ -28,52 +28,15 @@ def test_closed_form_network_solution(shape, model):
     assert _rel(qe, direct[..., :3]) < 1e-7
 
 
-def _numpy_rhs(graph, gains, n0, mu):
-    """An independent NumPy vector field of the nonlinear Hill network (MODEL.md)."""
-    K, J, R = (np.asarray(getattr(gains, k)) for k in ("K", "Jbar", "Rbar"))
-    F = J - R
-    r0 = (mu / n0**2) ** (1 / 3)
-    G = np.array([[0, -2 * n0, 0], [2 * n0, 0, 0], [0, 0, 0]])
-    N = graph.num_agents
-    preds = [graph.predecessors(i) for i in range(N)]
-    offs = [graph.formation[i] - graph.formation[preds[i]] for i in range(N)]
-    d = 5.0
-
-    def grad_u(q):
-        r = q + np.array([r0, 0, 0])
-        return mu * r / np.linalg.norm(r) ** 3 - np.array([mu / r0**2, 0, 0]) - n0**2 * np.array([q[0], q[1], 0])
-
-    def rhs(t, y):
-        q = y[: 3 * N].reshape(N, 3)
-        p = y[3 * N :].reshape(N, 3)
-        c, s = np.cos(n0 * t), np.sin(n0 * t)
-        qr = np.array([d / 2 * c, -d * s, np.sqrt(3) / 2 * d * c])
-        vr = n0 * np.array([-d / 2 * s, -d * c, -np.sqrt(3) / 2 * d * s])
-        ar = -(n0**2) * qr
-        pdot = np.zeros((N, 3))
-        for i in range(N):  # C order is a topological order of the mesh
-            drift = -grad_u(q[i]) - G @ p[i]
-            if len(preds[i]) == 0:
-                qs, ps, pds = qr, vr, ar
-            else:
-                qs = np.mean(q[preds[i]] + offs[i], axis=0)
-                ps = np.mean(p[preds[i]], axis=0)
-                pds = np.mean(pdot[preds[i]], axis=0)
-            u = grad_u(q[i]) + G @ p[i] - K @ (q[i] - qs) + F @ (p[i] - ps) + pds
-            pdot[i] = drift + u
-        return np.concatenate([p.ravel(), pdot.ravel()])
-
-    return rhs
-
-
 def test_nonlinear_against_scipy():
     sc = scenario((3, 2), "nonlinear")
     q0, p0 = sc.initial_state(seed=5)
     ts = np.linspace(0.0, sc.t_final, 41)
     traj = fj.simulate(sc.network, (q0, p0), sc.gains, ts=ts, rtol=1e-9, atol=1e-9)
-    rhs = _numpy_rhs(sc.graph, sc.gains, fj.N0, fj.MU)
-    ref = scipy.integrate.solve_ivp(rhs, (0, ts[-1]), np.concatenate([q0.ravel(), p0.ravel()]),
-                                    method="DOP853", t_eval=ts, rtol=1e-9, atol=1e-9)
+    rhs = numpy_rhs(sc.graph, sc.gains, fj.N0, fj.MU)
+    ref = scipy.integrate.solve_ivp(
+        rhs, (0, ts[-1]), np.concatenate([q0.ravel(), p0.ravel()]), method="DOP853", t_eval=ts, rtol=1e-9, atol=1e-9
+    )
     assert ref.success
     N = sc.graph.num_agents
     q_ref = ref.y[: 3 * N].T.reshape(-1, N, 3)
@@ -81,23 +44,13 @@ def test_nonlinear_against_scipy():
     assert np.abs(np.asarray(traj.q) - q_ref).max() < 1e-6
     assert np.abs(np.asarray(traj.p) - p_ref).max() < 1e-6
     # The controls on the grid against the NumPy law.
-    u_np = np.array([rhs(t, np.concatenate([q.ravel(), p.ravel()]))[3 * N :].reshape(N, 3)
-                     for t, q, p in zip(ts, np.asarray(traj.q), np.asarray(traj.p))])
-    u_np = u_np - np.array([[-_hill_grad(q) - _gyro(p) for q, p in zip(qq, pp)]
-                            for qq, pp in zip(np.asarray(traj.q), np.asarray(traj.p))])
+    u_np = np.array(
+        [
+            rhs.parts(t, np.concatenate([q.ravel(), p.ravel()]))[1]
+            for t, q, p in zip(ts, np.asarray(traj.q), np.asarray(traj.p))
+        ]
+    )
     np.testing.assert_allclose(np.asarray(traj.u), u_np, atol=1e-8)
-
-
-def _hill_grad(q):
-    n0, mu = fj.N0, fj.MU
-    r0 = (mu / n0**2) ** (1 / 3)
-    r = q + np.array([r0, 0, 0])
-    return mu * r / np.linalg.norm(r) ** 3 - np.array([mu / r0**2, 0, 0]) - n0**2 * np.array([q[0], q[1], 0])
-
-
-def _gyro(p):
-    n0 = fj.N0
-    return np.array([[0, -2 * n0, 0], [2 * n0, 0, 0], [0, 0, 0]]) @ p
 
 
 def test_long_chain_has_no_amplification():
@@ -124,16 +77,18 @@ def test_long_chain_has_no_amplification():
 def test_heterogeneous_generic_agents_follow_oracle():
     """A generic pH network (n = 2, non-identity M0, damping, per-agent potentials on a
     cyclic digraph): the controller cancels each agent's own model, so the oracle holds."""
-    g = fj.from_edges(4, [(1, 0), (2, 1), (1, 2), (3, 2), (3, 0)],
-                      [[1.0, 0.0], [0.0, 1.0], [0.0, -1.0], [1.0, 1.0], [2.0, 2.0]])
+    g = fj.from_edges(
+        4, [(1, 0), (2, 1), (1, 2), (3, 2), (3, 0)], [[1.0, 0.0], [0.0, 1.0], [0.0, -1.0], [1.0, 1.0], [2.0, 2.0]]
+    )
     M = np.array([[2.0, 0.3], [0.3, 1.0]])
     stiff = np.array([[1.0], [2.0], [0.5], [3.0]])
 
     def U(q, k):
         return 0.5 * k[0] * jnp.sum(q**2) + 0.1 * q[0] ** 4
 
-    agents = fj.mechanical(2, M=M, R=np.diag([0.2, 0.0]), G=np.array([[0.0, 0.4], [-0.4, 0.0]]),
-                           potential=U, potential_params=stiff)
+    agents = fj.mechanical(
+        2, M=M, R=np.diag([0.2, 0.0]), G=np.array([[0.0, 0.4], [-0.4, 0.0]]), potential=U, potential_params=stiff
+    )
     ref = lambda t: jnp.stack([jnp.sin(t), 0.5 * jnp.cos(2 * t)])  # noqa: E731
     net = fj.network(g, agents, ref)
     gains = fj.Gains(np.diag([4.0, 3.0]), np.array([[0.0, 0.5], [-0.5, 0.0]]), np.diag([3.0, 2.5]))
@@ -187,8 +142,9 @@ def test_gradients_against_finite_differences():
     ts = jnp.linspace(0.0, 1.5, 16)
     net, g0 = sc.network, sc.gains
     loss = jax.jit(lambda g, q, p: _loss(net, q, p, g, ts))
-    val, (dg, dq, dp) = jax.jit(jax.value_and_grad(lambda g, q, p: _loss(net, q, p, g, ts),
-                                                   argnums=(0, 1, 2)))(g0, q0, p0)
+    val, (dg, dq, dp) = jax.jit(jax.value_and_grad(lambda g, q, p: _loss(net, q, p, g, ts), argnums=(0, 1, 2)))(
+        g0, q0, p0
+    )
     np.testing.assert_allclose(val, loss(g0, q0, p0), rtol=1e-12)
     rng = np.random.default_rng(0)
     S = rng.normal(size=(3, 3))

@@ -10,7 +10,10 @@
 """
 
 from . import params as params  # noqa: F401
-from ._tune import TuneConfig as TuneConfig, TuneResult as TuneResult, most_square_mesh as most_square_mesh
+from ._tune import TuneConfig as TuneConfig
+from ._tune import TuneResult as TuneResult
+from ._tune import most_square_mesh as most_square_mesh
 from ._tune import tune as tune
 from .objective import Objective as Objective
-from .optimizer import check_feasible as check_feasible, guarded as guarded
+from .optimizer import check_feasible as check_feasible
+from .optimizer import guarded as guarded

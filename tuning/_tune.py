@@ -17,8 +17,8 @@ import formation_jax as fj
 
 from . import params as params_mod
 from .objective import Objective
-from .surrogate import barrier
 from .optimizer import Feasibility, TunerState, check_feasible, guarded, make_optimizer
+from .surrogate import barrier
 
 __all__ = ["TuneConfig", "TuneResult", "tune", "most_square_mesh", "VALIDATION_SEED_OFFSET"]
 
@@ -64,9 +64,17 @@ class TuneConfig:
     command: str = ""
 
     def __post_init__(self):
-        checks = [("steps", self.steps >= 0), ("batch", self.batch >= 1), ("val_batch", self.val_batch >= 1),
-                  ("lr", self.lr > 0), ("rho", self.rho >= 0), ("margin_floor", self.margin_floor > 0),
-                  ("val_every", self.val_every >= 1), ("rtol", self.rtol > 0), ("atol", self.atol > 0)]
+        checks = [
+            ("steps", self.steps >= 0),
+            ("batch", self.batch >= 1),
+            ("val_batch", self.val_batch >= 1),
+            ("lr", self.lr > 0),
+            ("rho", self.rho >= 0),
+            ("margin_floor", self.margin_floor > 0),
+            ("val_every", self.val_every >= 1),
+            ("rtol", self.rtol > 0),
+            ("atol", self.atol > 0),
+        ]
         for name, ok in checks:
             if not ok:
                 raise ValueError(f"`{name}` has an invalid value {getattr(self, name)!r}")
@@ -118,8 +126,15 @@ class Problem:
             self.param = params_mod.field(sc.graph, cfg.field_degree, n)
         self.start_gains = sc.gains if start_gains is None else start_gains
         t_final = sc.t_final if cfg.horizon is None else float(cfg.horizon)
-        self.objective = Objective(sc.network, t_final, rho=cfg.rho, rtol=cfg.rtol, atol=cfg.atol,
-                                   max_steps=cfg.max_steps, checkpoints=cfg.checkpoints)
+        self.objective = Objective(
+            sc.network,
+            t_final,
+            rho=cfg.rho,
+            rtol=cfg.rtol,
+            atol=cfg.atol,
+            max_steps=cfg.max_steps,
+            checkpoints=cfg.checkpoints,
+        )
         q, p = sc.initial_states(cfg.seed, cfg.batch)
         self.train = (jnp.asarray(q), jnp.asarray(p))
         q, p = sc.initial_states(cfg.seed + VALIDATION_SEED_OFFSET, cfg.val_batch)
@@ -134,8 +149,7 @@ class Problem:
         self._vg = jax.jit(jax.value_and_grad(train_loss))
         self._val = jax.jit(lambda th, q0, p0: obj(par.gains(th), q0, p0))
         self.optimizer = make_optimizer(cfg.lr, cfg.schedule, cfg.steps)
-        self.tuner = guarded(self.value_and_grad, self.optimizer, self.gains_of, cfg.margin_floor,
-                             cfg.max_shrink)
+        self.tuner = guarded(self.value_and_grad, self.optimizer, self.gains_of, cfg.margin_floor, cfg.max_shrink)
 
     def gains_of(self, theta):
         return self.param.gains(theta)
@@ -148,6 +162,20 @@ class Problem:
 
     def theta0(self):
         return jnp.asarray(self.param.theta(self.start_gains, self.scenario.graph.num_agents))
+
+
+_PROBLEMS: dict = {}
+
+
+def _problem(cfg: TuneConfig) -> Problem:
+    """A cached Problem per configuration, so repeated or resumed runs in one
+    process reuse the compiled loss and gradient."""
+    key = dataclasses.replace(cfg, command="")
+    if key not in _PROBLEMS:
+        if len(_PROBLEMS) >= 4:
+            _PROBLEMS.pop(next(iter(_PROBLEMS)))
+        _PROBLEMS[key] = Problem(cfg)
+    return _PROBLEMS[key]
 
 
 # -- checkpoints ----------------------------------------------------------------------
@@ -184,9 +212,14 @@ def _write_history(path, rows):
 
 
 # -- the run ----------------------------------------------------------------------------
-def tune(cfg: TuneConfig, out_dir: str | None = None, resume: bool = False,
-         start_gains: fj.Gains | None = None, progress: Callable | None = None,
-         stop_after: int | None = None) -> TuneResult:
+def tune(
+    cfg: TuneConfig,
+    out_dir: str | None = None,
+    resume: bool = False,
+    start_gains: fj.Gains | None = None,
+    progress: Callable | None = None,
+    stop_after: int | None = None,
+) -> TuneResult:
     """Run the guarded optimiser; returns the best feasible iterate by validation loss.
 
     ``out_dir``: checkpoint (every step), history.csv, config.json.
@@ -194,13 +227,14 @@ def tune(cfg: TuneConfig, out_dir: str | None = None, resume: bool = False,
     ``progress(step, total, row)``: called after every step.
     ``stop_after``: stop (as if interrupted) after this many steps of this call.
     """
-    prob = Problem(cfg, start_gains)
+    prob = _problem(cfg) if start_gains is None else Problem(cfg, start_gains)
     ckpt = os.path.join(out_dir, "checkpoint.npz") if out_dir else None
     if resume:
         if not (ckpt and os.path.exists(ckpt)):
             raise ValueError(f"--resume: no checkpoint in {out_dir!r}")
-        template = TunerState(prob.theta0(), prob.optimizer.init(prob.theta0()), jnp.zeros(()),
-                              prob.theta0(), jnp.asarray(0))
+        template = TunerState(
+            prob.theta0(), prob.optimizer.init(prob.theta0()), jnp.zeros(()), prob.theta0(), jnp.asarray(0)
+        )
         state, extra = _load_checkpoint(ckpt, template)
         history = extra["history"]
         best = (extra["best_val"], extra["best_step"], jnp.asarray(extra["best_theta"]))
@@ -210,8 +244,19 @@ def tune(cfg: TuneConfig, out_dir: str | None = None, resume: bool = False,
         state = prob.tuner.init(theta0)  # raises a clear error on an infeasible start
         loss_initial = prob.validation_loss(theta0)
         feas = check_feasible(prob.gains_of(theta0), cfg.margin_floor)
-        history = [dict(step=0, loss=float(state.loss), accepted=1, shrinks=0, margin=feas.margin,
-                        abscissa=feas.abscissa, eps=feas.eps, val_loss=loss_initial, step_time=0.0)]
+        history = [
+            dict(
+                step=0,
+                loss=float(state.loss),
+                accepted=1,
+                shrinks=0,
+                margin=feas.margin,
+                abscissa=feas.abscissa,
+                eps=feas.eps,
+                val_loss=loss_initial,
+                step_time=0.0,
+            )
+        ]
         best = (loss_initial, 0, theta0)
     done_here = 0
     while int(state.step) < cfg.steps:
@@ -225,14 +270,31 @@ def tune(cfg: TuneConfig, out_dir: str | None = None, resume: bool = False,
             val = prob.validation_loss(state.theta)
             if val < best[0]:
                 best = (val, k, state.theta)
-        row = dict(step=k, loss=info.loss, accepted=int(info.accepted), shrinks=info.shrinks,
-                   margin=info.feasibility.margin, abscissa=info.feasibility.abscissa,
-                   eps=info.feasibility.eps, val_loss=val, step_time=time.perf_counter() - t0)
+        row = dict(
+            step=k,
+            loss=info.loss,
+            accepted=int(info.accepted),
+            shrinks=info.shrinks,
+            margin=info.feasibility.margin,
+            abscissa=info.feasibility.abscissa,
+            eps=info.feasibility.eps,
+            val_loss=val,
+            step_time=time.perf_counter() - t0,
+        )
         history.append(row)
         done_here += 1
         if ckpt:
-            _save_checkpoint(ckpt, state, dict(history=history, best_val=best[0], best_step=best[1],
-                                               best_theta=np.asarray(best[2]), loss_initial=loss_initial))
+            _save_checkpoint(
+                ckpt,
+                state,
+                dict(
+                    history=history,
+                    best_val=best[0],
+                    best_step=best[1],
+                    best_theta=np.asarray(best[2]),
+                    loss_initial=loss_initial,
+                ),
+            )
             _write_history(os.path.join(out_dir, "history.csv"), history)
         if progress:
             progress(k, cfg.steps, row)
@@ -244,7 +306,14 @@ def tune(cfg: TuneConfig, out_dir: str | None = None, resume: bool = False,
             best = (val, int(state.step), state.theta)
     best_val, best_step, best_theta = best
     gains = prob.gains_of(best_theta)
-    return TuneResult(gains=gains, theta=np.asarray(best_theta), best_step=int(best_step),
-                      loss_initial=float(loss_initial), loss_final=float(best_val),
-                      feasibility=check_feasible(gains, cfg.margin_floor), history=history,
-                      scenario=prob.scenario, config=cfg)
+    return TuneResult(
+        gains=gains,
+        theta=np.asarray(best_theta),
+        best_step=int(best_step),
+        loss_initial=float(loss_initial),
+        loss_final=float(best_val),
+        feasibility=check_feasible(gains, cfg.margin_floor),
+        history=history,
+        scenario=prob.scenario,
+        config=cfg,
+    )

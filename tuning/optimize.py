@@ -36,7 +36,9 @@ def build_parser():
     ap.add_argument("--schedule", default=d.schedule, choices=("constant", "cosine"))
     ap.add_argument("--rho", type=float, default=d.rho, help="control weight of the loss")
     ap.add_argument("--horizon", type=float, default=None, help="loss horizon in hours (default one orbit)")
-    ap.add_argument("--seed", type=int, default=d.seed, help=f"training seed (validation: seed + {VALIDATION_SEED_OFFSET})")
+    ap.add_argument(
+        "--seed", type=int, default=d.seed, help=f"training seed (validation: seed + {VALIDATION_SEED_OFFSET})"
+    )
     ap.add_argument("--margin-floor", type=float, default=d.margin_floor, help="minimum contractivity margin")
     ap.add_argument("--barrier", type=float, default=d.barrier, help="weight of the smooth contractivity barrier")
     ap.add_argument("--gains-kind", default=d.gains_kind, choices=("shared", "per_agent", "field"))
@@ -77,10 +79,23 @@ def _config_from_args(args, argv) -> TuneConfig:
     if len(shape) != 2 and args.mesh is None:
         raise ValueError("--agents gives a 2-D mesh")
     return TuneConfig(
-        mesh=tuple(shape), model=args.model, steps=args.steps, batch=args.batch, val_batch=args.val_batch,
-        lr=args.lr, schedule=args.schedule, rho=args.rho, horizon=args.horizon, seed=args.seed,
-        margin_floor=args.margin_floor, gains_kind=args.gains_kind, field_degree=args.field_degree,
-        val_every=args.val_every, rtol=args.rtol, atol=args.atol, barrier=args.barrier,
+        mesh=tuple(shape),
+        model=args.model,
+        steps=args.steps,
+        batch=args.batch,
+        val_batch=args.val_batch,
+        lr=args.lr,
+        schedule=args.schedule,
+        rho=args.rho,
+        horizon=args.horizon,
+        seed=args.seed,
+        margin_floor=args.margin_floor,
+        gains_kind=args.gains_kind,
+        field_degree=args.field_degree,
+        val_every=args.val_every,
+        rtol=args.rtol,
+        atol=args.atol,
+        barrier=args.barrier,
         command=" ".join(["python -m tuning.optimize", *map(shlex.quote, argv)]),
     )
 
@@ -142,10 +157,14 @@ def run(argv=None) -> int:
             with open(os.path.join(out_dir, "config.json"), "w") as fh:
                 json.dump({"config": cfg.to_json(), "start": start}, fh, indent=2)
         start_gains = fj.load_gains(start) if start else None
-        print(f"tuning mesh {'x'.join(map(str, cfg.mesh))} ({cfg.model}), {cfg.steps} steps, "
-              f"batch {cfg.batch}, output {out_dir}", file=sys.stderr)
-        result = tune(cfg, out_dir=out_dir, resume=bool(args.resume), start_gains=start_gains,
-                      progress=Progress(cfg.steps))
+        print(
+            f"tuning mesh {'x'.join(map(str, cfg.mesh))} ({cfg.model}), {cfg.steps} steps, "
+            f"batch {cfg.batch}, output {out_dir}",
+            file=sys.stderr,
+        )
+        result = tune(
+            cfg, out_dir=out_dir, resume=bool(args.resume), start_gains=start_gains, progress=Progress(cfg.steps)
+        )
         write_outputs(out_dir, result, plot=not args.no_plot)
     except KeyboardInterrupt:
         print(f"\ninterrupted; continue with: python -m tuning.optimize --resume {out_dir}", file=sys.stderr)

@@ -75,8 +75,14 @@ class Tuner(NamedTuple):
     update: Callable
 
 
-def guarded(value_and_grad: Callable, optimizer: optax.GradientTransformation, gains_of: Callable,
-            margin_floor: float = 1e-3, max_shrink: int = 6, M=None) -> Tuner:
+def guarded(
+    value_and_grad: Callable,
+    optimizer: optax.GradientTransformation,
+    gains_of: Callable,
+    margin_floor: float = 1e-3,
+    max_shrink: int = 6,
+    M=None,
+) -> Tuner:
     """Build ``init(theta) -> TunerState`` and ``update(state) -> (state, StepInfo)``.
 
     ``value_and_grad(theta) -> (loss, grad)`` is the (jitted) objective;

@@ -1,0 +1,216 @@
+import json
+import logging
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.integrate
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import formation_jax as fj
+from tuning import params
+from tuning._tune import TuneConfig, most_square_mesh, tune
+from tuning.objective import Objective
+from tuning.optimize import run as optimize_run
+from tuning.surrogate import hinf_ratio
+
+from .helpers import numpy_rhs, scenario
+
+# One small configuration shared by the run-level tests (compiled once).
+SMALL = dict(mesh=(3, 2), steps=4, batch=2, val_batch=2, horizon=2.0, val_every=2, lr=0.05)
+
+
+def test_loss_matches_independent_scipy_trapezoid():
+    sc = scenario((3, 2), "nonlinear")
+    q0, p0 = sc.initial_states(7, 2)
+    T = sc.t_final
+    obj = Objective(sc.network, T, rho=1e-2, rtol=1e-10, atol=1e-10, max_steps=100_000)
+    loss = float(jax.jit(lambda g, q, p: obj(g, q, p))(sc.gains, jnp.asarray(q0), jnp.asarray(p0)))
+    rhs = numpy_rhs(sc.graph, sc.gains, fj.N0, fj.MU)
+    # Fine grid where the fast modes live (rates up to ~83 /h in |u|^2), coarser later.
+    grid = np.unique(np.concatenate([np.linspace(0, 0.6, 24001), np.linspace(0.6, T, 6001)]))
+    vals = []
+    for b in range(2):
+        sol = scipy.integrate.solve_ivp(
+            rhs,
+            (0, T),
+            np.concatenate([q0[b].ravel(), p0[b].ravel()]),
+            method="DOP853",
+            rtol=1e-11,
+            atol=1e-11,
+            dense_output=True,
+        )
+        assert sol.success
+        ys = sol.sol(grid)
+        f = np.empty(grid.size)
+        for k, t in enumerate(grid):
+            _, u, uff, qref = rhs.parts(t, ys[:, k])
+            q = ys[:18, k].reshape(6, 3)
+            f[k] = np.sum((q - qref) ** 2) + 1e-2 * np.sum((u - uff) ** 2)
+        vals.append(np.trapezoid(f, grid) / (6 * T))
+    assert loss == pytest.approx(np.mean(vals), rel=1e-6)
+
+
+def test_loss_gradient_against_finite_differences():
+    sc = scenario((3, 2), "nonlinear")
+    q0, p0 = (jnp.asarray(a) for a in sc.initial_states(1, 2))
+    obj = Objective(sc.network, 1.5, rtol=1e-11, atol=1e-11, max_steps=20_000)
+    par = params.shared()
+    f = jax.jit(lambda th: obj(par.gains(th), q0, p0))
+    th0 = jnp.asarray(par.theta(sc.gains))
+    g = jax.jit(jax.grad(lambda th: obj(par.gains(th), q0, p0)))(th0)
+    v = np.random.default_rng(3).normal(size=th0.shape)
+    h = 1e-5
+    fd = (f(th0 + h * v) - f(th0 - h * v)) / (2 * h)
+    assert float(jnp.dot(g, v)) == pytest.approx(float(fd), rel=1e-5)
+
+
+def test_parameterisation_round_trip():
+    par = params.shared()
+    g = fj.paper_gains()
+    back = par.gains(par.theta(g))
+    for k in ("K", "Jbar", "Rbar"):
+        np.testing.assert_allclose(getattr(back, k), getattr(g, k), atol=1e-12)
+    field = params.field(fj.mesh((3, 4)), degree=2)
+    th = field.theta(g)
+    assert th.shape == (6, par.size)  # 1 + 2 + 3 monomials in 2-D, degree <= 2
+    fg = field.gains(th)
+    assert fg.K.shape == (12, 3, 3)
+    np.testing.assert_allclose(fg.K, np.broadcast_to(g.K, (12, 3, 3)), atol=1e-12)
+    pa = params.per_agent()
+    assert pa.theta(g, 5).shape == (5, par.size)
+    with pytest.raises(ValueError, match="at or below the floor"):
+        params.shared(floor=10.0).theta(g)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(-6, 6, allow_nan=False), min_size=15, max_size=15))
+def test_parameterisation_is_pd_and_skew(values):
+    par = params.shared()
+    g = par.gains(np.asarray(values))
+    K, J, R = (np.asarray(getattr(g, k)) for k in ("K", "Jbar", "Rbar"))
+    assert np.linalg.eigvalsh(K).min() > 0 and np.linalg.eigvalsh(R).min() > 0
+    np.testing.assert_allclose(K, K.T, atol=0)
+    np.testing.assert_allclose(J, -J.T, atol=0)
+    # Validating construction accepts it, and it round-trips.
+    fj.Gains(K, J, R)
+    np.testing.assert_allclose(par.gains(par.theta(g)).K, K, rtol=1e-9, atol=1e-9)
+
+
+def test_surrogate_agrees_with_eigenvalue_margin():
+    g = fj.paper_gains()
+    assert 0.9 < float(hinf_ratio(g)) < 1.0  # paper gains: feasible, near the edge
+    weak = fj.Gains(g.K, g.Jbar, np.diag([2.0, 2.0, 2.0]))
+    assert float(hinf_ratio(weak)) > 1.0 and fj.contractivity_margin(weak)[0] == 0.0
+
+
+def test_most_square_mesh():
+    assert most_square_mesh(64) == (8, 8)
+    assert most_square_mesh(12) == (3, 4)
+    assert most_square_mesh(7) == (1, 7)
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("run"))
+    cfg = TuneConfig(**SMALL)
+    return cfg, out, tune(cfg, out_dir=out)
+
+
+def test_every_iterate_feasible_and_outputs(small_run):
+    cfg, out, res = small_run
+    assert len(res.history) == cfg.steps + 1
+    for row in res.history:
+        if row["accepted"]:
+            assert row["margin"] >= cfg.margin_floor and row["abscissa"] < 0
+    assert res.feasibility.ok
+    assert res.loss_final <= res.loss_initial
+    assert os.path.exists(os.path.join(out, "history.csv"))
+
+
+def test_resume_equals_uninterrupted(small_run, tmp_path):
+    cfg, _, full = small_run
+    out = str(tmp_path)
+    part = tune(cfg, out_dir=out, stop_after=2)
+    assert len(part.history) == 3  # start + 2 steps: it stopped early
+    resumed = tune(cfg, out_dir=out, resume=True)
+    np.testing.assert_array_equal(resumed.theta, full.theta)
+    assert resumed.loss_final == full.loss_final
+    assert [r["loss"] for r in resumed.history] == [r["loss"] for r in full.history]
+
+
+def test_infeasible_start_rejected():
+    g = fj.paper_gains()
+    weak = fj.Gains(g.K, g.Jbar, np.diag([0.5, 0.5, 0.5]))
+    with pytest.raises(ValueError, match="starting gains are infeasible.*contractivity margin 0"):
+        tune(TuneConfig(**SMALL), start_gains=weak)
+
+
+def test_step_compiles_once(small_run, caplog):
+    from tuning._tune import _problem
+
+    prob = _problem(TuneConfig(**SMALL))
+    state = prob.tuner.init(prob.theta0())
+    state, _ = prob.tuner.update(state)  # first step: may compile the optax update
+    with jax.log_compiles(True), caplog.at_level(logging.WARNING, logger="jax"):
+        caplog.clear()
+        state, info = prob.tuner.update(state)
+        jax.block_until_ready(state.theta)
+    compiles = [r for r in caplog.records if "Compiling" in r.getMessage()]
+    assert info.accepted and compiles == []
+    # Positive control: the same capture does see a fresh compilation.
+    with jax.log_compiles(True), caplog.at_level(logging.WARNING, logger="jax"):
+        jax.jit(lambda x: x * 3.0 + 1.0)(jnp.ones(7)).block_until_ready()
+    assert any("Compiling" in r.getMessage() for r in caplog.records)
+
+
+def test_cli_writes_gains_and_replays(tmp_path, capsys):
+    out = tmp_path / "run"
+    code = optimize_run(
+        [
+            "--mesh",
+            "3x2",
+            "--steps",
+            "4",
+            "--batch",
+            "2",
+            "--val-batch",
+            "2",
+            "--horizon",
+            "2",
+            "--val-every",
+            "2",
+            "--lr",
+            "0.05",
+            "--out",
+            str(out),
+        ]
+    )
+    assert code == 0, capsys.readouterr().err
+    data = json.loads((out / "gains.json").read_text())
+    for key in (
+        "K",
+        "Jbar",
+        "Rbar",
+        "loss_initial",
+        "loss_final",
+        "hurwitz_abscissa",
+        "contractivity_margin",
+        "mesh",
+        "rho",
+        "seeds",
+        "command",
+    ):
+        assert key in data
+    assert data["mesh"] == [3, 2] and data["loss_final"] <= data["loss_initial"]
+    assert (out / "tuning.png").stat().st_size > 10_000
+    rows = (out / "history.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 1 + 4
+    from formation_jax.simulate import run as simulate_run
+
+    assert simulate_run(["--gains", str(out / "gains.json"), "--t-final", "1", "--num-saves", "5"]) == 0
+    assert optimize_run(["--resume", str(tmp_path / "nowhere")]) == 2
+    assert "no config.json" in capsys.readouterr().err
