@@ -49,7 +49,7 @@ class Network(eqx.Module):
     dst: jax.Array  # (E,) int
     src: jax.Array  # (E,) int
     inv_degree: jax.Array  # (N,) 1 / Q_i, 0 for leaders
-    edge_offsets: jax.Array  # (E, n)
+    mean_offsets: jax.Array  # (N, n) mean_j Delta_ij over in-neighbours, 0 for leaders
     formation: jax.Array  # (N, n)
     solver: eqx.Module
     plant: Agents
@@ -74,12 +74,25 @@ class Network(eqx.Module):
         p_ref = _matvec(self.plant.M, jnp.broadcast_to(vr[None, :], (N, self.n)))
         return q_ref, p_ref
 
-    def neighbour_mean(self, x, offsets=None):
-        """mean_j (x_j [+ Delta_ij]) over in-neighbours, (N, n); 0 for leaders."""
-        vals = x[self.src]
-        if offsets is not None:
-            vals = vals + offsets
-        s = jax.ops.segment_sum(vals, self.dst, num_segments=self.num_agents)
+    def neighbour_mean(self, x):
+        """mean_j x_j over in-neighbours, (N, n); 0 for leaders.
+
+        On a mesh the in-neighbours of agent i are i - e_k, so the sum is D
+        zero-padded shifts of the grid (dense, fused); on other graphs a gather
+        and a segment sum over the edges.
+        """
+        if self.shape is not None:
+            grid = x.reshape(self.shape + x.shape[1:])
+            total = jnp.zeros_like(grid)
+            for k, r in enumerate(self.shape):
+                if r == 1:
+                    continue
+                pad = [(0, 0)] * grid.ndim
+                pad[k] = (1, 0)
+                total = total + jax.lax.slice_in_dim(jnp.pad(grid, pad), 0, r, axis=k)
+            s = total.reshape(x.shape)
+        else:
+            s = jax.ops.segment_sum(x[self.src], self.dst, num_segments=self.num_agents)
         return self.inv_degree[:, None] * s
 
     def accelerations(self, t, q, p, gains: Gains):
@@ -95,7 +108,7 @@ class Network(eqx.Module):
         model = self.model
         p_r = _matvec(model.M, jnp.broadcast_to(vr[None, :], (N, n)))
         pdot_r = _matvec(model.M, jnp.broadcast_to(ar[None, :], (N, n)))
-        q_star = jnp.where(lead, qr[None, :] + self.formation, self.neighbour_mean(q, self.edge_offsets))
+        q_star = jnp.where(lead, qr[None, :] + self.formation, self.neighbour_mean(q) + self.mean_offsets)
         p_star = jnp.where(lead, p_r, self.neighbour_mean(p))
         drift = self.plant.drift(q, p)
         u0 = feedback(model, gains, q, p, q_star, p_star)
@@ -149,7 +162,7 @@ def network(
         dst=jnp.asarray(graph.dst),
         src=jnp.asarray(graph.src),
         inv_degree=jnp.asarray(inv),
-        edge_offsets=jnp.asarray(graph.edge_offsets),
+        mean_offsets=jnp.asarray(inv[:, None] * _segment_sum_np(graph.edge_offsets, graph.dst, N)),
         formation=jnp.asarray(graph.formation),
         solver=_loop.make_solver(graph, loop),
         plant=agents,
@@ -158,3 +171,9 @@ def network(
         num_agents=N,
         shape=graph.shape,
     )
+
+
+def _segment_sum_np(vals, idx, N):
+    out = np.zeros((N,) + vals.shape[1:])
+    np.add.at(out, idx, vals)
+    return out

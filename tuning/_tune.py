@@ -18,6 +18,7 @@ import formation_jax as fj
 from . import params as params_mod
 from .objective import Objective
 from .optimizer import Feasibility, TunerState, check_feasible, guarded, make_optimizer
+from .sharding import shard_batch
 from .surrogate import barrier
 
 __all__ = ["TuneConfig", "TuneResult", "tune", "most_square_mesh", "VALIDATION_SEED_OFFSET"]
@@ -136,9 +137,9 @@ class Problem:
             checkpoints=cfg.checkpoints,
         )
         q, p = sc.initial_states(cfg.seed, cfg.batch)
-        self.train = (jnp.asarray(q), jnp.asarray(p))
+        self.train = (shard_batch(jnp.asarray(q)), shard_batch(jnp.asarray(p)))
         q, p = sc.initial_states(cfg.seed + VALIDATION_SEED_OFFSET, cfg.val_batch)
-        self.val = (jnp.asarray(q), jnp.asarray(p))
+        self.val = (shard_batch(jnp.asarray(q)), shard_batch(jnp.asarray(p)))
         obj, par = self.objective, self.param
         mu = cfg.barrier
 

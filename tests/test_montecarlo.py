@@ -1,0 +1,71 @@
+import json
+import os
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import formation_jax as fj
+from tuning.montecarlo import rollouts, run, summarize
+from tuning.objective import Objective
+
+from .helpers import scenario
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def test_rollouts_agree_with_simulate_and_objective():
+    sc = scenario((3, 2), "nonlinear")
+    q0, p0 = sc.initial_states(4, 4)
+    res = rollouts(sc.network, sc.gains, q0, p0, 3.0, num_saves=61, rtol=1e-9, atol=1e-9)
+    obj = Objective(sc.network, 3.0, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(res["loss"], obj.per_sample(sc.gains, jnp.asarray(q0), jnp.asarray(p0)), rtol=1e-7)
+    tr = fj.simulate(sc.network, (q0[1], p0[1]), sc.gains, t_final=3.0, num_saves=61, rtol=1e-9, atol=1e-9)
+    assert res["c_n"][1] == pytest.approx(fj.amplification(tr), rel=1e-7)
+    qe = np.asarray(tr.q_err[-1])
+    assert res["final_error"][1] == pytest.approx(np.linalg.norm(qe, axis=1).max(), rel=1e-6)
+    s = summarize(res)
+    assert s["failed"] == 0 and s["loss_sem"] > 0 and 1.0 <= s["c_n_percentiles"]["50"] <= s["c_n_max"]
+
+
+def test_cli_writes_summary(tmp_path, capsys):
+    out = tmp_path / "mc"
+    assert run(["--mesh", "3x2", "--samples", "8", "--t-final", "3", "--out", str(out)]) == 0
+    data = json.loads((out / "summary.json").read_text())
+    for key in ("loss_mean", "loss_sem", "final_error_percentiles", "c_n_percentiles"):
+        assert key in data
+    assert (out / "montecarlo.png").stat().st_size > 5000
+    assert run(["--mesh", "3x2", "--samples", "1"]) == 2
+    assert "--samples" in capsys.readouterr().err
+
+
+SHARD_SCRIPT = """
+import json, sys
+import jax
+import formation_jax as fj
+from tuning.montecarlo import rollouts, batch_sharding
+sc = fj.paper_sff((3, 2))
+q0, p0 = sc.initial_states(9, 8)
+res = rollouts(sc.network, sc.gains, q0, p0, 2.0, num_saves=21)
+print(json.dumps({"devices": len(jax.devices()), "sharded": batch_sharding(8) is not None,
+                  "loss": res["loss"].tolist(), "c_n": res["c_n"].tolist()}))
+"""
+
+
+def _shard_run(devices):
+    env = dict(os.environ, PYTHONPATH=ROOT, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+    out = subprocess.run(
+        [sys.executable, "-c", SHARD_SCRIPT], capture_output=True, text=True, env=env, cwd=ROOT, timeout=600
+    )
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_sharded_batch_equals_one_device():
+    one, four = _shard_run(1), _shard_run(4)
+    assert one["devices"] == 1 and not one["sharded"]
+    assert four["devices"] == 4 and four["sharded"]
+    np.testing.assert_allclose(four["loss"], one["loss"], rtol=1e-12)
+    np.testing.assert_allclose(four["c_n"], one["c_n"], rtol=1e-12)

@@ -1,0 +1,220 @@
+"""Batched Monte Carlo rollouts: ``python -m tuning.montecarlo --agents 64 --samples 1024``.
+
+Every sample is MODEL.md's seeded perturbation of the reference; every rollout
+integrates the network together with its running cost (the tuning loss
+integrand), and saves on a time grid only two numbers per time: the largest
+agent error norm max_i |(qt_i, pt_i)| (for the SAS amplification c_N) and the
+largest position error max_i |qt_i| (for the final error).  Batches are
+vmapped and, when JAX sees several devices, sharded along the batch axis over
+a 1-D device mesh (``jax.sharding``).  Writes DIR/summary.json and
+DIR/montecarlo.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import formation_jax as fj
+from tuning.objective import running_cost
+from tuning.sharding import batch_sharding, shard_batch
+
+__all__ = ["rollouts", "summarize", "batch_sharding"]  # batch_sharding re-exported
+
+
+def _rollout(net, gains, q0, p0, t_final, rho, num_saves, rtol, atol, max_steps):
+    ts = jnp.linspace(0.0, t_final, num_saves)
+
+    def f(t, y, args):
+        q, p, _ = y
+        c, pdot = running_cost(net, t, q, p, gains, rho)
+        return net.plant.velocity(p), pdot, c
+
+    def save(t, y, args):
+        q, p, c = y
+        q_ref, p_ref = net.reference(t)
+        qe, pe = q - q_ref, p - p_ref
+        x = jnp.sqrt(jnp.sum(qe**2, axis=-1) + jnp.sum(pe**2, axis=-1))
+        return jnp.max(x), jnp.max(jnp.sqrt(jnp.sum(qe**2, axis=-1))), c
+
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(f),
+        diffrax.Tsit5(),
+        t0=0.0,
+        t1=t_final,
+        dt0=None,
+        y0=(q0, p0, jnp.zeros((), q0.dtype)),
+        saveat=diffrax.SaveAt(ts=ts, fn=save),
+        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
+        max_steps=max_steps,
+        throw=False,
+    )
+    xmax, qmax, cost = sol.ys
+    ok = sol.result == diffrax.RESULTS.successful
+    return dict(
+        loss=jnp.where(ok, cost[-1] / t_final, jnp.nan),
+        c_n=jnp.where(ok, jnp.max(xmax) / xmax[0], jnp.nan),
+        final_error=jnp.where(ok, qmax[-1], jnp.nan),
+        steps=sol.stats["num_accepted_steps"],
+    )
+
+
+_cache: dict = {}
+
+
+def rollouts(
+    net: fj.Network,
+    gains: fj.Gains,
+    q0,
+    p0,
+    t_final: float,
+    rho: float = 1e-2,
+    num_saves: int = 201,
+    rtol: float = 1e-6,
+    atol: float = 1e-6,
+    max_steps: int = 8192,
+    chunk: int | None = None,
+):
+    """Per-sample loss, c_N, final max |q error| and solver steps for a batch (B, N, n).
+
+    ``chunk`` bounds how many samples are integrated at once (memory); each
+    chunk is sharded over the devices when there are several.
+    """
+    B = int(np.shape(q0)[0])
+    chunk = B if chunk is None else int(chunk)
+    key = (id(net), net.num_agents, float(t_final), float(rho), int(num_saves), float(rtol), float(atol), max_steps)
+    fn = _cache.get(key)
+    if fn is None:
+        fn = jax.jit(
+            jax.vmap(
+                lambda g, q, p: _rollout(net, g, q, p, t_final, rho, num_saves, rtol, atol, max_steps),
+                in_axes=(None, 0, 0),
+            )
+        )
+        _cache.clear()
+        _cache[key] = fn
+    outs = []
+    for s in range(0, B, chunk):
+        q, p = jnp.asarray(q0[s : s + chunk]), jnp.asarray(p0[s : s + chunk])
+        q, p = shard_batch(q), shard_batch(p)
+        outs.append(jax.device_get(fn(gains, q, p)))
+    return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+
+
+def summarize(res: dict) -> dict:
+    loss = res["loss"]
+    pct = (5, 50, 95, 99)
+    failed = int(np.sum(~np.isfinite(loss)))
+    good = np.isfinite(loss)
+    return dict(
+        samples=int(loss.size),
+        failed=failed,
+        loss_mean=float(np.mean(loss[good])),
+        loss_sem=float(np.std(loss[good], ddof=1) / np.sqrt(good.sum())) if good.sum() > 1 else float("nan"),
+        final_error_percentiles={str(p): float(np.percentile(res["final_error"][good], p)) for p in pct},
+        c_n_percentiles={str(p): float(np.percentile(res["c_n"][good], p)) for p in pct},
+        c_n_max=float(np.max(res["c_n"][good])),
+        steps_max=int(np.max(res["steps"])),
+    )
+
+
+def _figure(res, path, title):
+    from formation_jax.plotting import _plt
+
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
+    for ax, key, label in zip(
+        axes, ("loss", "c_n", "final_error"), ("loss (MODEL.md)", "amplification c_N", "final max |q error| [km]")
+    ):
+        v = res[key][np.isfinite(res[key])]
+        ax.hist(v, bins=40, color="C0")
+        ax.set_xlabel(label)
+        ax.set_ylabel("samples")
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def run(argv=None) -> int:
+    from tuning._tune import most_square_mesh
+
+    ap = argparse.ArgumentParser(prog="python -m tuning.montecarlo", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--agents", type=int, default=64)
+    ap.add_argument("--mesh", default=None, help="mesh shape, overrides --agents")
+    ap.add_argument("--model", default="nonlinear", choices=("nonlinear", "cw"))
+    ap.add_argument("--samples", type=int, default=1024)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--gains", default=None, help="gains.json (default: the paper gains)")
+    ap.add_argument("--rho", type=float, default=1e-2)
+    ap.add_argument("--t-final", type=float, default=None, help="hours (default one orbit)")
+    ap.add_argument("--num-saves", type=int, default=201, help="grid on which c_N's sup is taken")
+    ap.add_argument("--rtol", type=float, default=1e-6)
+    ap.add_argument("--atol", type=float, default=1e-6)
+    ap.add_argument("--chunk", type=int, default=None, help="samples integrated at once (default all)")
+    ap.add_argument("--out", default=None, help="output directory (default runs/mc-<timestamp>)")
+    try:
+        args = ap.parse_args(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+    t0 = time.perf_counter()
+    try:
+        if args.samples < 2:
+            raise ValueError(f"--samples must be >= 2, got {args.samples}")
+        shape = fj.graphs.parse_mesh(args.mesh) if args.mesh else most_square_mesh(args.agents)
+        sc = fj.paper_sff(shape, model=args.model)
+        gains = sc.gains if args.gains is None else fj.load_gains(args.gains)
+        out = args.out or os.path.join("runs", time.strftime("mc-%Y%m%d-%H%M%S"))
+        os.makedirs(out, exist_ok=True)
+        q0, p0 = sc.initial_states(args.seed, args.samples)
+        res = rollouts(
+            sc.network,
+            gains,
+            q0,
+            p0,
+            args.t_final or sc.t_final,
+            args.rho,
+            args.num_saves,
+            args.rtol,
+            args.atol,
+            chunk=args.chunk,
+        )
+    except (ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    summary = summarize(res)
+    summary.update(
+        mesh=list(shape),
+        model=args.model,
+        seed=args.seed,
+        rho=args.rho,
+        devices=len(jax.devices()),
+        seconds=time.perf_counter() - t0,
+        gains=args.gains or "paper",
+    )
+    with open(os.path.join(out, "summary.json"), "w") as fh:
+        json.dump(summary, fh, indent=2)
+    _figure(res, os.path.join(out, "montecarlo.png"), f"{args.samples} samples, mesh {'x'.join(map(str, shape))}")
+    print(
+        f"{args.samples} samples on {summary['devices']} device(s): loss {summary['loss_mean']:.6g} "
+        f"+- {summary['loss_sem']:.2g}, c_N median {summary['c_n_percentiles']['50']:.4f} "
+        f"max {summary['c_n_max']:.4f}; {summary['seconds']:.1f} s; wrote {out}/summary.json"
+    )
+    return 0
+
+
+def main():
+    sys.exit(run())
+
+
+if __name__ == "__main__":
+    main()
