@@ -18,6 +18,7 @@ from ._simulate import Trajectory as Trajectory
 from ._simulate import save_trajectory as save_trajectory
 from ._simulate import simulate as simulate
 from ._simulate import solve as solve
+from ._solvers import FusedTsit5 as FusedTsit5
 from .agents import MU as MU  # noqa: E402
 from .agents import N0 as N0
 from .agents import Agents as Agents

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._checks import concrete
+from ._solvers import FusedTsit5
 from .agents import orbit_period
 from .control import Gains
 from .network import Network
@@ -97,11 +98,12 @@ def solve(
     """The pure diffrax solve: returns ``(q, p, result, num_steps)`` on the grid ``ts``.
 
     Usable under ``jit``, ``grad`` and ``vmap``.  ``ts`` (T,) is the save grid,
-    from ``ts[0]`` to ``ts[-1]``; ``stepsize_controller`` defaults to
+    from ``ts[0]`` to ``ts[-1]``; ``solver`` defaults to :class:`FusedTsit5` (diffrax's Tsit5
+    tableau with fused stages), ``stepsize_controller`` to
     ``diffrax.PIDController(rtol, atol)``; for a fixed-step run pass
     ``diffrax.ConstantStepSize()`` and ``dt0``.
     """
-    solver = diffrax.Tsit5() if solver is None else solver
+    solver = FusedTsit5() if solver is None else solver
     if stepsize_controller is None:
         stepsize_controller = diffrax.PIDController(rtol=rtol, atol=atol)
     kwargs = {}
@@ -184,7 +186,8 @@ def simulate(
         t_final: horizon in hours (default one orbit, 2 pi / n0).
         num_saves: points of the save grid from 0 to ``t_final`` inclusive.
         ts: an explicit increasing save grid instead (first point is t0).
-        solver: a diffrax solver (default ``Tsit5()``).
+        solver: a diffrax solver (default :class:`formation_jax.FusedTsit5`, Tsit5 with
+            fused stages; ``diffrax.Tsit5()`` gives the same steps, slower on CPU).
         rtol, atol: tolerances of the default ``PIDController``.
         stepsize_controller: any diffrax step controller (overrides rtol/atol).
         max_steps: solver step budget.
@@ -221,7 +224,7 @@ def simulate(
             raise ValueError("`ts` must be a strictly increasing 1-D grid with at least 2 points")
     if stepsize_controller is None:
         stepsize_controller = diffrax.PIDController(rtol=rtol, atol=atol)
-    solver = diffrax.Tsit5() if solver is None else solver
+    solver = FusedTsit5() if solver is None else solver
     q, p, u, q_ref, p_ref, result, steps = _run(
         net, gains, q0, p0, ts, solver, stepsize_controller, dt0, int(max_steps), bool(save_controls)
     )

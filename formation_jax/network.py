@@ -57,6 +57,7 @@ class Network(eqx.Module):
     ref: Callable
     num_agents: int = eqx.field(static=True)
     shape: tuple[int, ...] | None = eqx.field(static=True)
+    exact_model: bool = eqx.field(static=True, default=False)
 
     @property
     def n(self) -> int:
@@ -95,12 +96,18 @@ class Network(eqx.Module):
             s = jax.ops.segment_sum(x[self.src], self.dst, num_segments=self.num_agents)
         return self.inv_degree[:, None] * s
 
-    def accelerations(self, t, q, p, gains: Gains):
+    def accelerations(self, t, q, p, gains: Gains, controls: bool = True):
         """Solve the closed loop at one instant: returns (pdot, u), each (N, n).
 
         ``pdot`` solves ``(I - W) pdot = b`` exactly (see module doc), ``u`` is
         the tIDA-PBC control [controller-2] with pdot*_i the neighbours' mean
-        actual acceleration.
+        actual acceleration (``u = pdot - drift``; None unless ``controls``).
+
+        When the controller's model is the plant itself (``exact_model``, the
+        default), ``drift + feedback`` is formed with the cancellation done
+        symbolically: ``b = -K (q - q*) + (Jb - Rb) M0^-1 (p - p*)`` (+ pdot_r on
+        leaders), the same closed loop without evaluating grad U and (G + R) p
+        twice only to subtract them.  With a separate model both are evaluated.
         """
         qr, vr, ar = self.leader_state(t)
         N, n = self.num_agents, self.n
@@ -110,16 +117,20 @@ class Network(eqx.Module):
         pdot_r = _matvec(model.M, jnp.broadcast_to(ar[None, :], (N, n)))
         q_star = jnp.where(lead, qr[None, :] + self.formation, self.neighbour_mean(q) + self.mean_offsets)
         p_star = jnp.where(lead, p_r, self.neighbour_mean(p))
-        drift = self.plant.drift(q, p)
-        u0 = feedback(model, gains, q, p, q_star, p_star)
-        b = drift + u0 + jnp.where(lead, pdot_r, 0.0)
-        pdot = self.solver(b)
-        return pdot, pdot - drift
+        if self.exact_model:
+            F = gains.Jbar - gains.Rbar
+            b = -_matvec(gains.K, q - q_star) + _matvec(F, model.velocity(p - p_star))
+            drift = self.plant.drift(q, p) if controls else None
+        else:
+            drift = self.plant.drift(q, p)
+            b = drift + feedback(model, gains, q, p, q_star, p_star)
+        pdot = self.solver(b + jnp.where(lead, pdot_r, 0.0))
+        return pdot, (pdot - drift if controls else None)
 
     def vector_field(self, t, y, gains: Gains):
         """d/dt (q, p) = (M0^-1 p, pdot) of the whole network; y = (q, p) each (N, n)."""
         q, p = y
-        pdot, _ = self.accelerations(t, q, p, gains)
+        pdot, _ = self.accelerations(t, q, p, gains, controls=False)
         return self.plant.velocity(p), pdot
 
     def control(self, t, q, p, gains: Gains):
@@ -143,7 +154,7 @@ def network(
         raise ValueError(f"`graph` must be a formation_jax Graph, got {type(graph).__name__}")
     if not isinstance(agents, Agents):
         raise ValueError(f"`agents` must be formation_jax Agents, got {type(agents).__name__}")
-    model = agents if model is None else model
+    model = agents if model is None else model  # `model is agents` enables the fused cancellation
     if not isinstance(model, Agents):
         raise ValueError(f"`model` must be formation_jax Agents, got {type(model).__name__}")
     if not callable(reference):
@@ -170,6 +181,7 @@ def network(
         ref=reference,
         num_agents=N,
         shape=graph.shape,
+        exact_model=model is agents,
     )
 
 

@@ -171,3 +171,29 @@ def test_trajectory_file_format(tmp_path):
     assert data["t"].shape == (11,) and data["t"][-1] == 1.0
     assert data["leaders"].dtype == bool and data["leaders"].tolist() == [True] + [False] * 5
     assert data["shape"].tolist() == [3, 2]
+
+
+def test_fused_cancellation_equals_separate_model():
+    """With model = plant the vector field forms b without evaluating the cancelling
+    grad U and G p terms; a distinct (equal) model object takes the general path."""
+    sc = scenario((4, 4, 3), "nonlinear")
+    sep = fj.network(sc.graph, fj.hill("nonlinear"), fj.gco(), model=fj.hill("nonlinear"))
+    assert sc.network.exact_model and not sep.exact_model
+    q, p = sc.initial_state(6)
+    for t in (0.0, 1.7):
+        a1, u1 = sc.network.accelerations(t, jnp.asarray(q), jnp.asarray(p), sc.gains)
+        a2, u2 = sep.accelerations(t, jnp.asarray(q), jnp.asarray(p), sc.gains)
+        np.testing.assert_allclose(a1, a2, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(u1, u2, rtol=0, atol=1e-9)
+
+
+def test_fused_tsit5_is_diffrax_tsit5():
+    import diffrax
+
+    sc = scenario((3, 2), "nonlinear")
+    x0 = sc.initial_state(8)
+    a = fj.simulate(sc.network, x0, sc.gains, num_saves=51, solver=diffrax.Tsit5())
+    b = fj.simulate(sc.network, x0, sc.gains, num_saves=51)  # default: FusedTsit5
+    assert int(a.num_steps) == int(b.num_steps)
+    np.testing.assert_allclose(np.asarray(b.q), np.asarray(a.q), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(b.u), np.asarray(a.u), rtol=0, atol=1e-10)

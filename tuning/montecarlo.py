@@ -47,7 +47,7 @@ def _rollout(net, gains, q0, p0, t_final, rho, num_saves, rtol, atol, max_steps)
 
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(f),
-        diffrax.Tsit5(),
+        fj.FusedTsit5(),
         t0=0.0,
         t1=t_final,
         dt0=None,

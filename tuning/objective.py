@@ -60,7 +60,7 @@ class Objective(eqx.Module):
 
         sol = diffrax.diffeqsolve(
             diffrax.ODETerm(f),
-            diffrax.Tsit5(),
+            fj.FusedTsit5(),
             t0=0.0,
             t1=self.t_final,
             dt0=None,

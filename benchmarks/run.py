@@ -1,0 +1,328 @@
+"""Side-by-side benchmarks: ``python -m benchmarks.run [--quick]``.
+
+formation_jax against the NumPy/SciPy peer of :mod:`benchmarks.peer`, measured
+in the same run on the same machine: the paper's network on square meshes, one
+orbit, rtol = atol = 1e-6.  Each measurement runs in its own subprocess, so
+compile time, run time and peak memory (max RSS) are those of that job alone.
+Writes ``benchmarks/RESULTS.md`` (or ``--out``).  Timings are never asserted
+in tests; ``--quick`` is a small subset that finishes in about a minute.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TOL = 1e-6
+
+
+def _peak_mb():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _shape(mesh):
+    return tuple(int(r) for r in mesh.split("x"))
+
+
+# -- workers (run in a subprocess, print one JSON line) -------------------------------
+def worker_forward_jax(mesh, repeats):
+    import diffrax
+    import jax
+    import jax.numpy as jnp
+
+    import formation_jax as fj
+
+    sc = fj.paper_sff(_shape(mesh))
+    q0, p0 = (jnp.asarray(a) for a in sc.initial_state(0))
+    ts = jnp.asarray([0.0, sc.t_final])
+
+    def run(q0, p0):
+        q, p, result, steps = fj.solve(sc.network, sc.gains, q0, p0, ts, rtol=TOL, atol=TOL, max_steps=20_000)
+        return q[-1], result, steps
+
+    t = time.perf_counter()
+    compiled = jax.jit(run).lower(q0, p0).compile()
+    compile_s = time.perf_counter() - t
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        qf, result, steps = jax.block_until_ready(compiled(q0, p0))
+        times.append(time.perf_counter() - t)
+    q_ref, _ = sc.network.reference(sc.t_final)
+    return dict(
+        compile_s=compile_s,
+        run_s=min(times),
+        steps=int(steps),
+        N=sc.graph.num_agents,
+        ok=bool(result == diffrax.RESULTS.successful),
+        final_err=float(jnp.abs(qf - q_ref).max()),
+        peak_mb=_peak_mb(),
+    )
+
+
+def worker_forward_peer(mesh, repeats):
+    from benchmarks.peer import N0, PeerNetwork
+
+    net = PeerNetwork(_shape(mesh))
+    q0, p0 = net.initial_state(0)
+    T = 2 * np.pi / N0
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        y, steps, nfev = net.solve(q0, p0, T, TOL, TOL)
+        times.append(time.perf_counter() - t)
+    qf = y[: 3 * net.N].reshape(-1, 3)
+    err = float(np.abs(qf - (net.reference(T)[0] + net.formation)).max())
+    return dict(run_s=min(times), steps=steps, nfev=nfev, N=net.N, final_err=err, peak_mb=_peak_mb())
+
+
+def worker_grad_jax(mesh, batch):
+    import jax
+    import jax.numpy as jnp
+
+    import formation_jax as fj
+    from tuning import params
+    from tuning.objective import Objective
+
+    sc = fj.paper_sff(_shape(mesh))
+    q0, p0 = (jnp.asarray(a) for a in sc.initial_states(0, batch))
+    obj = Objective(sc.network, sc.t_final, rtol=TOL, atol=TOL, max_steps=20_000, checkpoints=64)
+    par = params.shared()
+    th = jnp.asarray(par.theta(sc.gains))
+    f = lambda th, q, p: obj(par.gains(th), q, p)  # noqa: E731
+    t = time.perf_counter()
+    fwd = jax.jit(f).lower(th, q0, p0).compile()
+    vg = jax.jit(jax.value_and_grad(f)).lower(th, q0, p0).compile()
+    compile_s = time.perf_counter() - t
+    t = time.perf_counter()
+    loss = float(jax.block_until_ready(fwd(th, q0, p0)))
+    fwd_s = time.perf_counter() - t
+    t = time.perf_counter()
+    _, g = jax.block_until_ready(vg(th, q0, p0))
+    grad_s = time.perf_counter() - t
+    return dict(
+        compile_s=compile_s,
+        forward_s=fwd_s,
+        grad_s=grad_s,
+        loss=loss,
+        params=int(th.size),
+        N=sc.graph.num_agents,
+        peak_mb=_peak_mb(),
+    )
+
+
+def worker_fd_peer(mesh, nparams):
+    from benchmarks.peer import JB0, K0, N0, RB0, PeerNetwork
+
+    shape = _shape(mesh)
+    T = 2 * np.pi / N0
+    net = PeerNetwork(shape)
+    q0, p0 = net.initial_state(0)
+    t = time.perf_counter()
+    base = net.loss(q0, p0, T)
+    one = time.perf_counter() - t
+    # Central differences need 2 * nparams loss evaluations; run them for real.
+    t = time.perf_counter()
+    h = 1e-5
+    for k in range(nparams):
+        for sgn in (1, -1):
+            dK = np.zeros((3, 3))
+            dK[k % 3, k % 3] = sgn * h
+            PeerNetwork(shape, K=K0 + dK, Jbar=JB0, Rbar=RB0).loss(q0, p0, T)
+    fd_s = time.perf_counter() - t
+    return dict(loss_s=one, fd_s=fd_s, loss=float(base), N=net.N, peak_mb=_peak_mb())
+
+
+WORKERS = {
+    "forward-jax": worker_forward_jax,
+    "forward-peer": worker_forward_peer,
+    "grad-jax": worker_grad_jax,
+    "fd-peer": worker_fd_peer,
+}
+
+
+def _spawn(kind, *args, timeout=3600):
+    cmd = [sys.executable, "-m", "benchmarks.run", "--worker", kind, *map(str, args)]
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, timeout=timeout)
+    if out.returncode != 0:
+        return dict(error=out.stderr.strip().splitlines()[-1] if out.stderr.strip() else "failed")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _wall(cmd, until=None, timeout=3600):
+    """Wall time of a whole command (or until a line containing `until` appears on stderr)."""
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    t = time.perf_counter()
+    if until is None:
+        out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, timeout=timeout)
+        return time.perf_counter() - t, out.returncode, out.stdout.strip()
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, cwd=ROOT, env=env)
+    buf = ""
+    while True:
+        ch = proc.stderr.read(1)
+        if not ch:
+            break
+        buf += ch
+        if until in buf:
+            dt = time.perf_counter() - t
+            proc.kill()
+            proc.wait()
+            return dt, 0, ""
+    proc.wait()
+    return time.perf_counter() - t, proc.returncode, buf[-300:]
+
+
+def _machine():
+    cpu = "unknown"
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    import jax
+    import scipy
+
+    mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    return (
+        f"{cpu}, {os.cpu_count()} cores, {mem:.0f} GiB; Python {platform.python_version()}, "
+        f"jax {jax.__version__}, numpy {np.__version__}, scipy {scipy.__version__}"
+    )
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.run")
+    ap.add_argument("--quick", action="store_true", help="small subset, about a minute")
+    ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "RESULTS.md"))
+    ap.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.worker:
+        kind, *rest = args.worker
+        print(json.dumps(WORKERS[kind](rest[0], int(rest[1]))))
+        return 0
+
+    meshes = ["8x8", "32x32"] if args.quick else ["8x8", "32x32", "128x128", "512x512"]
+    lines = [
+        f"# Benchmarks\n\nMachine: {_machine()}.\n",
+        f"Command: `python -m benchmarks.run{' --quick' if args.quick else ''}` "
+        f"({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}). One orbit (11.84 h), Tsit5 (formation_jax) vs "
+        f"RK45 (peer), rtol = atol = {TOL:g}, float64; each row's jobs run in fresh subprocesses.\n",
+        "## Forward solve\n",
+        "| N | mesh | compile s | run s | steps | agent-steps/s | peak MB | peer run s | peer steps | "
+        "peer peak MB | speed-up (peer s / ours s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    fwd = {}
+    for mesh in meshes:
+        rep = 3 if _shape(mesh)[0] <= 32 else 1
+        ours = _spawn("forward-jax", mesh, rep)
+        peer = _spawn("forward-peer", mesh, rep)
+        fwd[mesh] = (ours, peer)
+        print(mesh, ours, peer, flush=True)
+        if "error" in ours or "error" in peer:
+            lines.append(f"| {mesh} | error: {ours.get('error', '')} {peer.get('error', '')} |")
+            continue
+        rate = ours["N"] * ours["steps"] / ours["run_s"]
+        lines.append(
+            f"| {ours['N']} | {mesh} | {ours['compile_s']:.2f} | {ours['run_s']:.3f} | {ours['steps']} | {rate:.3g} | "
+            f"{ours['peak_mb']:.0f} | {peer['run_s']:.3f} | {peer['steps']} | {peer['peak_mb']:.0f} | "
+            f"{peer['run_s'] / ours['run_s']:.2f}x |"
+        )
+    big = [m for m in meshes if _shape(m)[0] >= 32]
+    if len(big) >= 2:
+        ns = [fwd[m][0]["N"] for m in big if "run_s" in fwd[m][0]]
+        ts = [fwd[m][0]["run_s"] for m in big if "run_s" in fwd[m][0]]
+        slope = np.polyfit(np.log(ns), np.log(ts), 1)[0]
+        lines.append(f"\nLog-log slope of our run time from N = {ns[0]} to {ns[-1]}: **{slope:.2f}**.\n")
+
+    gmesh = "8x8" if args.quick else "32x32"
+    g = _spawn("grad-jax", gmesh, 1)
+    fd = _spawn("fd-peer", gmesh, 15 if not args.quick else 3)
+    print("grad", g, fd, flush=True)
+    lines += ["## Gradient of the loss (MODEL.md, one initial state)\n"]
+    if "error" not in g and "error" not in fd:
+        nfd = 15 if not args.quick else 3
+        fd_total = fd["fd_s"] * (15 / nfd)
+        lines += [
+            "| N | params | compile s | forward s | value+grad s | grad / forward | peer loss s | "
+            "peer central differences s (30 solves) | speed-up vs peer FD |",
+            "|---|---|---|---|---|---|---|---|---|",
+            f"| {g['N']} | {g['params']} | {g['compile_s']:.1f} | {g['forward_s']:.3f} | {g['grad_s']:.3f} | "
+            f"{g['grad_s'] / g['forward_s']:.2f} | {fd['loss_s']:.3f} | {fd_total:.2f}"
+            f"{'' if nfd == 15 else ' (extrapolated from 6)'} | {fd_total / g['grad_s']:.1f}x |",
+            f"\nLoss values: ours {g['loss']:.8g}, peer {fd['loss']:.8g}.\n",
+        ]
+    else:
+        lines.append(f"error: {g.get('error', '')} {fd.get('error', '')}\n")
+
+    if not args.quick:
+        lines += ["## Whole processes (import and compile included)\n", "| job | wall s | note |", "|---|---|---|"]
+        a, rc_a, _ = _wall(
+            [
+                sys.executable,
+                "-m",
+                "formation_jax.simulate",
+                "--mesh",
+                "128x128",
+                "--num-saves",
+                "2",
+                "--rtol",
+                str(TOL),
+                "--atol",
+                str(TOL),
+            ]
+        )
+        b, rc_b, _ = _wall([sys.executable, "-m", "benchmarks.peer", "--mesh", "128x128"])
+        lines.append(f"| `python -m formation_jax.simulate --mesh 128x128` (rtol 1e-6) | {a:.1f} | exit {rc_a} |")
+        lines.append(
+            f"| `python -m benchmarks.peer --mesh 128x128` | {b:.1f} | exit {rc_b}; ratio peer/ours {b / a:.2f}x |"
+        )
+        with tempfile.TemporaryDirectory() as tmp:
+            c, rc_c, out = _wall(
+                [sys.executable, "-m", "tuning.montecarlo", "--agents", "64", "--samples", "1024", "--out", tmp]
+            )
+            lines.append(f"| `python -m tuning.montecarlo --agents 64 --samples 1024` | {c:.1f} | exit {rc_c} |")
+            d, _, _ = _wall(
+                [sys.executable, "-m", "tuning.optimize", "--agents", "64", "--out", tmp + "/opt"], until="step    1/"
+            )
+            lines.append(f"| `python -m tuning.optimize --agents 64`, until its first step is shown | {d:.1f} | |")
+        print("whole", a, b, c, d, flush=True)
+        big1 = _spawn("forward-jax", "1000x1000", 1)
+        print("1e6", big1, flush=True)
+        lines += ["\n## N = 10^6 (1000x1000), one orbit\n"]
+        if "error" not in big1:
+            lines.append(
+                f"compile {big1['compile_s']:.1f} s, run {big1['run_s']:.1f} s, {big1['steps']} steps, "
+                f"{big1['N'] * big1['steps'] / big1['run_s']:.3g} agent-steps/s, peak {big1['peak_mb']:.0f} MB, "
+                f"final max |q error| {big1['final_err']:.3g} km.\n"
+            )
+        else:
+            lines.append(f"error: {big1['error']}\n")
+        g64 = _spawn("grad-jax", "256x256", 1)
+        print("grad 65536", g64, flush=True)
+        if "error" not in g64:
+            lines.append(
+                f"Gradient at N = 65536 (256x256, one state): value+grad {g64['grad_s']:.1f} s, forward "
+                f"{g64['forward_s']:.1f} s, peak {g64['peak_mb']:.0f} MB.\n"
+            )
+    with open(args.out, "w") as fh:
+        fh.write("\n".join(lines) + "\n")
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
