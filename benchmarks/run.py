@@ -25,6 +25,30 @@ import numpy as np
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TOL = 1e-6
 
+LEVERS = """
+## What was tried, and what it gave
+
+Measured with short timing scripts during development on this machine (not re-run by this command):
+
+* Per-step profile at N = 16384 with diffrax's `Tsit5`: about 15 ms per step, of which the 6 vector-field
+  evaluations were about 6 ms. diffrax runs RK stages in an inner loop that writes each stage into a
+  (stages, *y) buffer; on CPU those buffer updates were the rest. `FusedTsit5` (same tableau, stages
+  unrolled so each stage is one fused expression) took it to 9.3 ms per step with identical steps and
+  results (1e-12, tested). `scan_kind="lax"` / `"bounded"` on diffrax's Tsit5 gave no gain.
+* Neighbour means on a mesh as D zero-padded grid shifts instead of gather + segment sum: the 128x128
+  vector field went from about 2.2 ms to 1.0 ms together with the next item.
+* With the controller's model equal to the plant, `b = -K (q - q*) + (Jb - Rb) M0^-1 (p - p*)` is formed
+  without evaluating the cancelling grad U and G p terms (tested equal to the general path).
+* The exact acceleration loop on a 2-D mesh (wavefront forward substitution, `sum r^k - 1` sequential
+  steps) costs about 0.75 ms per evaluation at 128x128 and 25 ms at 512x512: the per-step cost of a
+  sequential `lax.scan` on CPU, dominated by writing each wavefront row. Tried without gain: `unroll`
+  4 and 16 (slower), a (3, P) layout (same), a fully unrolled program (did not finish compiling in 10
+  minutes). Not tried yet: an FFT-based exact solve in the frequency domain along one axis, a blocked
+  multi-level wavefront.
+* (N, 3) versus (3, N) layouts of the elementwise work: no measurable difference (the potential's
+  gradient is transcendental-bound, about 0.25 ms for 16384 agents).
+"""
+
 
 def _peak_mb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -140,7 +164,7 @@ def worker_fd_peer(mesh, nparams):
             dK[k % 3, k % 3] = sgn * h
             PeerNetwork(shape, K=K0 + dK, Jbar=JB0, Rbar=RB0).loss(q0, p0, T)
     fd_s = time.perf_counter() - t
-    return dict(loss_s=one, fd_s=fd_s, loss=float(base), N=net.N, peak_mb=_peak_mb())
+    return dict(loss_s=one, fd_s=fd_s, nparams=nparams, loss=float(base), N=net.N, peak_mb=_peak_mb())
 
 
 WORKERS = {
@@ -201,6 +225,62 @@ def _machine():
         f"{cpu}, {os.cpu_count()} cores, {mem:.0f} GiB; Python {platform.python_version()}, "
         f"jax {jax.__version__}, numpy {np.__version__}, scipy {scipy.__version__}"
     )
+
+
+def _targets(fwd, slope, g, fd, whole, big1, g64):
+    """The performance issue's targets against this run's numbers."""
+    rows = []
+
+    def add(name, value, ok):
+        rows.append(f"| {name} | {value} | {'yes' if ok else 'no'} |")
+
+    o, p = fwd.get("128x128", ({}, {}))
+    if "run_s" in o and "run_s" in p:
+        add("forward N = 16384: >= 20x the peer", f"{p['run_s'] / o['run_s']:.2f}x", p["run_s"] / o["run_s"] >= 20)
+        rate = o["N"] * o["steps"] / o["run_s"]
+        add("forward N = 16384: >= 4e6 agent-steps/s", f"{rate:.3g}", rate >= 4e6)
+    if slope is not None:
+        add("run-time log-log slope N = 1024 -> 262144 <= 1.1", f"{slope:.2f}", slope <= 1.1)
+    if g and fd and "grad_s" in g and "fd_s" in fd:
+        r = g["grad_s"] / g["forward_s"]
+        add(f"gradient <= 3x the forward solve (N = {g['N']})", f"{r:.2f}x", r <= 3)
+        if fd.get("N") == g["N"]:
+            fd_total = fd["fd_s"] * 15 / fd.get("nparams", 15)  # 2 x 15 solves (extrapolated in --quick)
+            add(
+                "gradient >= 10x faster than central differences with the peer",
+                f"{fd_total / g['grad_s']:.1f}x",
+                fd_total / g["grad_s"] >= 10,
+            )
+    if whole:
+        add(
+            "whole process 128x128 >= 3x faster than the peer's",
+            f"{whole['peer'] / whole['ours']:.2f}x",
+            whole["peer"] / whole["ours"] >= 3,
+        )
+        add("montecarlo --agents 64 --samples 1024 within 30 s", f"{whole['mc']:.1f} s", whole["mc"] <= 30)
+        add(
+            "optimize --agents 64 shows its first step within 30 s",
+            f"{whole['first_step']:.1f} s",
+            whole["first_step"] <= 30,
+        )
+    if big1 and "run_s" in big1:
+        add(
+            "N = 10^6 one orbit within 5 min",
+            f"{big1['run_s']:.0f} s run + {big1['compile_s']:.0f} s compile",
+            big1["run_s"] + big1["compile_s"] <= 300,
+        )
+        add("N = 10^6 within 4 GB peak", f"{big1['peak_mb']:.0f} MB", big1["peak_mb"] <= 4096)
+    if g64 and "peak_mb" in g64:
+        add("gradient at N = 65536 within 8 GB", f"{g64['peak_mb']:.0f} MB", g64["peak_mb"] <= 8192)
+    if not rows:
+        return []
+    return [
+        "## Targets (from the performance issue) against this run\n",
+        "| target | measured | met |",
+        "|---|---|---|",
+        *rows,
+        "",
+    ]
 
 
 def main(argv=None):
@@ -300,6 +380,7 @@ def main(argv=None):
             )
             lines.append(f"| `python -m tuning.optimize --agents 64`, until its first step is shown | {d:.1f} | |")
         print("whole", a, b, c, d, flush=True)
+        whole = dict(ours=a, peer=b, mc=c, first_step=d)
         big1 = _spawn("forward-jax", "1000x1000", 1)
         print("1e6", big1, flush=True)
         lines += ["\n## N = 10^6 (1000x1000), one orbit\n"]
@@ -318,8 +399,17 @@ def main(argv=None):
                 f"Gradient at N = 65536 (256x256, one state): value+grad {g64['grad_s']:.1f} s, forward "
                 f"{g64['forward_s']:.1f} s, peak {g64['peak_mb']:.0f} MB.\n"
             )
+    lines += _targets(
+        fwd,
+        slope if len(big) >= 2 else None,
+        locals().get("g"),
+        locals().get("fd"),
+        locals().get("whole"),
+        locals().get("big1"),
+        locals().get("g64"),
+    )
     with open(args.out, "w") as fh:
-        fh.write("\n".join(lines) + "\n")
+        fh.write("\n".join(lines) + "\n" + LEVERS)
     print(f"wrote {args.out}")
     return 0
 

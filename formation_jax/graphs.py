@@ -200,9 +200,9 @@ def from_edges(num_agents: int, edges, offsets, leaders=(0,), leader_offsets=Non
         num_agents: N.
         edges: (E, 2) pairs ``(i, j)``: agent i receives from agent j.
         offsets: (E, n) offsets ``Delta_ij = q_i - q_j`` on the formation.
-        leaders: indices of the leaders (at least one). Leaders ignore their
-            in-edges? No: a leader may not have in-edges (it tracks its own
-            reference); passing one is an error.
+        leaders: indices of the leaders (at least one). A leader tracks its
+            own reference and receives from nobody: an edge into a leader is
+            an error.
         leader_offsets: optional (len(leaders), n) formation positions f_l of
             the leaders; where a leader's position follows from the edges it
             must agree.

@@ -214,3 +214,38 @@ def test_cli_writes_gains_and_replays(tmp_path, capsys):
     assert simulate_run(["--gains", str(out / "gains.json"), "--t-final", "1", "--num-saves", "5"]) == 0
     assert optimize_run(["--resume", str(tmp_path / "nowhere")]) == 2
     assert "no config.json" in capsys.readouterr().err
+
+
+def test_cli_killed_then_resumed_equals_uninterrupted(tmp_path):
+    """SIGKILL mid-run (no cleanup at all), then --resume: same gains.json numbers."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, PYTHONPATH=root)
+    args = ["--mesh", "3x2", "--steps", "6", "--batch", "2", "--val-batch", "2", "--horizon", "2",
+            "--val-every", "3", "--lr", "0.05", "--no-plot"]
+    base = [sys.executable, "-m", "tuning.optimize"]
+    full, part = tmp_path / "full", tmp_path / "part"
+    assert subprocess.run([*base, *args, "--out", str(full)], env=env, cwd=root, capture_output=True,
+                          timeout=600).returncode == 0
+    proc = subprocess.Popen([*base, *args, "--out", str(part)], env=env, cwd=root, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    hist = part / "history.csv"
+    deadline = time.time() + 300
+    while time.time() < deadline and (not hist.exists() or len(hist.read_text().splitlines()) < 4):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = len(hist.read_text().splitlines()) - 2  # header and the start row
+    assert 1 <= done < 6, "the run was not interrupted mid-way"
+    assert not (part / "gains.json").exists()
+    res = subprocess.run([*base, "--resume", str(part)], env=env, cwd=root, capture_output=True, text=True,
+                         timeout=600)
+    assert res.returncode == 0, res.stderr
+    a = json.loads((full / "gains.json").read_text())
+    b = json.loads((part / "gains.json").read_text())
+    for k in ("K", "Jbar", "Rbar", "loss_final", "loss_initial", "best_step"):
+        assert a[k] == b[k]

@@ -1,0 +1,40 @@
+"""The notebooks execute from a clean kernel and are lint-clean (python-control's habit)."""
+
+import glob
+import os
+import shutil
+import subprocess
+import sys
+
+import nbformat
+import pytest
+from nbclient import NotebookClient
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+NOTEBOOKS = sorted(glob.glob(os.path.join(ROOT, "notebooks", "*.ipynb")))
+
+
+def test_there_are_notebooks():
+    names = [os.path.basename(p) for p in NOTEBOOKS]
+    assert names == ["01_paper_example.ipynb", "02_scalability.ipynb", "03_tuning.ipynb", "04_monte_carlo.ipynb"]
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=os.path.basename)
+def test_notebook_executes(path, tmp_path):
+    book = nbformat.read(path, as_version=4)
+    client = NotebookClient(book, timeout=900, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}})
+    env_path = os.environ.get("PYTHONPATH", "")
+    os.environ["PYTHONPATH"] = ROOT + (os.pathsep + env_path if env_path else "")
+    try:
+        client.execute()
+    finally:
+        os.environ["PYTHONPATH"] = env_path
+    errors = [o for c in book.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.output_type == "error"]
+    assert errors == []
+
+
+def test_notebooks_are_lint_clean():
+    ruff = shutil.which("ruff")
+    cmd = [ruff] if ruff else [sys.executable, "-m", "ruff"]
+    out = subprocess.run([*cmd, "check", "notebooks"], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0, out.stdout + out.stderr
