@@ -120,7 +120,7 @@ def worker_grad_jax(mesh, batch):
 
     sc = fj.paper_sff(_shape(mesh))
     q0, p0 = (jnp.asarray(a) for a in sc.initial_states(0, batch))
-    obj = Objective(sc.network, sc.t_final, rtol=TOL, atol=TOL, max_steps=20_000, checkpoints=64)
+    obj = Objective(sc.network, sc.t_final, rtol=TOL, atol=TOL, max_steps=20_000)
     par = params.shared()
     th = jnp.asarray(par.theta(sc.gains))
     f = lambda th, q, p: obj(par.gains(th), q, p)  # noqa: E731

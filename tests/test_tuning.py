@@ -107,6 +107,17 @@ def test_surrogate_agrees_with_eigenvalue_margin():
     assert float(hinf_ratio(weak)) > 1.0 and fj.contractivity_margin(weak)[0] == 0.0
 
 
+def test_checkpoints_sized_to_memory():
+    sc = scenario((3, 2), "nonlinear")
+    obj = Objective(sc.network, 1.0, max_steps=4096)
+    assert obj.num_checkpoints(100) == 1024  # small states: capped
+    assert obj.num_checkpoints(2 * 1_000_000 * 3) == 16  # huge states: floor
+    mid = obj.num_checkpoints(2 * 65536 * 3)
+    assert 16 < mid < 1024 and mid * 64 * 2 * 65536 * 3 <= 2**30
+    assert Objective(sc.network, 1.0, checkpoints=7).num_checkpoints(100) == 7
+    assert Objective(sc.network, 1.0, max_steps=100).num_checkpoints(100) == 100
+
+
 def test_most_square_mesh():
     assert most_square_mesh(64) == (8, 8)
     assert most_square_mesh(12) == (3, 4)
@@ -225,14 +236,34 @@ def test_cli_killed_then_resumed_equals_uninterrupted(tmp_path):
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = dict(os.environ, PYTHONPATH=root)
-    args = ["--mesh", "3x2", "--steps", "6", "--batch", "2", "--val-batch", "2", "--horizon", "2",
-            "--val-every", "3", "--lr", "0.05", "--no-plot"]
+    args = [
+        "--mesh",
+        "3x2",
+        "--steps",
+        "6",
+        "--batch",
+        "2",
+        "--val-batch",
+        "2",
+        "--horizon",
+        "2",
+        "--val-every",
+        "3",
+        "--lr",
+        "0.05",
+        "--no-plot",
+    ]
     base = [sys.executable, "-m", "tuning.optimize"]
     full, part = tmp_path / "full", tmp_path / "part"
-    assert subprocess.run([*base, *args, "--out", str(full)], env=env, cwd=root, capture_output=True,
-                          timeout=600).returncode == 0
-    proc = subprocess.Popen([*base, *args, "--out", str(part)], env=env, cwd=root, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+    assert (
+        subprocess.run(
+            [*base, *args, "--out", str(full)], env=env, cwd=root, capture_output=True, timeout=600
+        ).returncode
+        == 0
+    )
+    proc = subprocess.Popen(
+        [*base, *args, "--out", str(part)], env=env, cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     hist = part / "history.csv"
     deadline = time.time() + 300
     while time.time() < deadline and (not hist.exists() or len(hist.read_text().splitlines()) < 4):
@@ -242,8 +273,7 @@ def test_cli_killed_then_resumed_equals_uninterrupted(tmp_path):
     done = len(hist.read_text().splitlines()) - 2  # header and the start row
     assert 1 <= done < 6, "the run was not interrupted mid-way"
     assert not (part / "gains.json").exists()
-    res = subprocess.run([*base, "--resume", str(part)], env=env, cwd=root, capture_output=True, text=True,
-                         timeout=600)
+    res = subprocess.run([*base, "--resume", str(part)], env=env, cwd=root, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr
     a = json.loads((full / "gains.json").read_text())
     b = json.loads((part / "gains.json").read_text())

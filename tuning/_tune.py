@@ -59,7 +59,7 @@ class TuneConfig:
     rtol: float = 1e-6
     atol: float = 1e-6
     max_steps: int = 4096
-    checkpoints: int = 64
+    checkpoints: int | None = None  # reverse-mode checkpoints; None sizes them to 1 GiB
     max_shrink: int = 6
     barrier: float = 1e-3
     command: str = ""

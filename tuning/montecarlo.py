@@ -81,12 +81,14 @@ def rollouts(
     rtol: float = 1e-6,
     atol: float = 1e-6,
     max_steps: int = 8192,
-    chunk: int | None = None,
+    chunk: int | None = 256,
 ):
     """Per-sample loss, c_N, final max |q error| and solver steps for a batch (B, N, n).
 
-    ``chunk`` bounds how many samples are integrated at once (memory); each
-    chunk is sharded over the devices when there are several.
+    ``chunk`` bounds how many samples are integrated at once (memory, and
+    cache: 256 was faster than 1024 at 64 agents, 31 s against 35 s for the
+    1024-sample CLI run); None integrates all at once.  Each chunk is
+    sharded over the devices when there are several.
     """
     B = int(np.shape(q0)[0])
     chunk = B if chunk is None else int(chunk)
@@ -160,7 +162,7 @@ def run(argv=None) -> int:
     ap.add_argument("--num-saves", type=int, default=201, help="grid on which c_N's sup is taken")
     ap.add_argument("--rtol", type=float, default=1e-6)
     ap.add_argument("--atol", type=float, default=1e-6)
-    ap.add_argument("--chunk", type=int, default=None, help="samples integrated at once (default all)")
+    ap.add_argument("--chunk", type=int, default=256, help="samples integrated at once (256)")
     ap.add_argument("--out", default=None, help="output directory (default runs/mc-<timestamp>)")
     try:
         args = ap.parse_args(argv)
