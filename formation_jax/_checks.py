@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -57,3 +58,21 @@ def skew(a, name: str, tol: float = 1e-9):
     err = np.abs(a + np.swapaxes(a, -1, -2)).max()
     if err > tol * _scale(a):
         raise ValueError(f"`{name}` must be skew-symmetric ({name} = -{name}^T), got |{name} + {name}^T| = {err:.3g}")
+
+
+def validate_fields(obj, spec):
+    """Check and convert matrix fields of a module during its ``__post_init__``.
+
+    ``spec`` is a sequence of (field name, kind) with kind one of "pd", "psd",
+    "skew"; the first field fixes n.  Each field must be (n, n) or (N, n, n)
+    and is replaced by a JAX array.
+    """
+    n = None
+    for name, kind in spec:
+        val = matrix_stack(getattr(obj, name), name, n)
+        n = int(np.shape(getattr(obj, name))[-1]) if n is None else n
+        if kind == "skew":
+            skew(val, name)
+        else:
+            positive_definite(val, name, semi=(kind == "psd"))
+        setattr(obj, name, jnp.asarray(getattr(obj, name)))

@@ -85,16 +85,7 @@ class Agents(eqx.Module):
     potential_params: Any = None
 
     def __post_init__(self):
-        m = _checks.matrix_stack(self.M, "M")
-        n = int(np.shape(self.M)[-1])
-        r = _checks.matrix_stack(self.R, "R", n)
-        g = _checks.matrix_stack(self.G, "G", n)
-        _checks.positive_definite(m, "M")
-        _checks.positive_definite(r, "R", semi=True)
-        _checks.skew(g, "G")
-        self.M = jnp.asarray(self.M)
-        self.R = jnp.asarray(self.R)
-        self.G = jnp.asarray(self.G)
+        _checks.validate_fields(self, (("M", "pd"), ("R", "psd"), ("G", "skew")))
 
     @property
     def M_inv(self):

@@ -23,7 +23,6 @@ import os
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
@@ -44,16 +43,7 @@ class Gains(eqx.Module):
     Rbar: jax.Array
 
     def __post_init__(self):
-        k = _checks.matrix_stack(self.K, "K")
-        n = int(np.shape(self.K)[-1])
-        j = _checks.matrix_stack(self.Jbar, "Jbar", n)
-        r = _checks.matrix_stack(self.Rbar, "Rbar", n)
-        _checks.positive_definite(k, "K")
-        _checks.skew(j, "Jbar")
-        _checks.positive_definite(r, "Rbar")
-        self.K = jnp.asarray(self.K)
-        self.Jbar = jnp.asarray(self.Jbar)
-        self.Rbar = jnp.asarray(self.Rbar)
+        _checks.validate_fields(self, (("K", "pd"), ("Jbar", "skew"), ("Rbar", "pd")))
 
     @property
     def n(self) -> int:

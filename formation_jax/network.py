@@ -75,6 +75,15 @@ class Network(eqx.Module):
         p_ref = _matvec(self.plant.M, jnp.broadcast_to(vr[None, :], (N, self.n)))
         return q_ref, p_ref
 
+    def feedforward(self, t):
+        """u_i^ff(t) = pdot_i^ref - drift_i(q_i^ref, p_i^ref), (N, n): the gain-independent
+        control that keeps every agent exactly on its reference (MODEL.md's tuning loss;
+        for the spacecraft pdot_r + grad U_i(q_i^ref) + G p_r)."""
+        q_ref, p_ref = self.reference(t)
+        _, _, ar = self.leader_state(t)
+        pdot_ref = _matvec(self.plant.M, jnp.broadcast_to(ar[None, :], q_ref.shape))
+        return pdot_ref - self.plant.drift(q_ref, p_ref)
+
     def neighbour_mean(self, x):
         """mean_j x_j over in-neighbours, (N, n); 0 for leaders.
 

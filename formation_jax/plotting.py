@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["paper_figure", "plot_errors", "plot_paths"]
+__all__ = ["paper_figure", "plot_errors", "plot_paths", "pyplot"]
 
 
-def _plt():
+def pyplot():
+    """matplotlib.pyplot, with the Agg backend unless a notebook or GUI backend is active."""
     import matplotlib
 
     if matplotlib.get_backend().lower() not in ("agg", "module://matplotlib_inline.backend_inline"):
@@ -61,7 +62,7 @@ def plot_paths(ax, traj, elev=25, azim=-60):
 
 def paper_figure(traj, path=None, title=None):
     """Errors and controls of followers 1 and 2, and 3-D paths from two viewing angles."""
-    plt = _plt()
+    plt = pyplot()
     fig = plt.figure(figsize=(13, 8.5))
     ax_e = fig.add_subplot(2, 2, 1)
     ax_u = fig.add_subplot(2, 2, 2)

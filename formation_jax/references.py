@@ -7,7 +7,7 @@ write the position.  Units: km and hours for the spacecraft examples.
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, ClassVar
 
 import equinox as eqx
 import jax
@@ -29,24 +29,18 @@ class GCO(eqx.Module):
     d: float = 5.0
     n0: float = N0
     phase: float = 0.0
+    z_scale: ClassVar[float] = 0.5 * 3.0**0.5
 
     def __call__(self, t):
         th = self.n0 * t + self.phase
         c, s = jnp.cos(th), jnp.sin(th)
-        return jnp.stack([0.5 * self.d * c, -self.d * s, 0.5 * jnp.sqrt(3.0) * self.d * c])
+        return jnp.stack([0.5 * self.d * c, -self.d * s, self.z_scale * self.d * c])
 
 
-class PCO(eqx.Module):
+class PCO(GCO):
     """Projected circular orbit: [d/2 cos, -d sin, d cos](n0 t + phase); natural for CW."""
 
-    d: float = 5.0
-    n0: float = N0
-    phase: float = 0.0
-
-    def __call__(self, t):
-        th = self.n0 * t + self.phase
-        c, s = jnp.cos(th), jnp.sin(th)
-        return jnp.stack([0.5 * self.d * c, -self.d * s, self.d * c])
+    z_scale: ClassVar[float] = 1.0
 
 
 class FunctionReference(eqx.Module):

@@ -114,3 +114,12 @@ def test_control_is_jittable_and_vmappable():
     q, p = sc.initial_states(0, 2)
     f = jax.jit(jax.vmap(lambda qq, pp: sc.network.control(0.0, qq, pp, sc.gains)))
     assert f(q, p).shape == (2, 6, 3)
+
+
+def test_pco_is_a_natural_cw_orbit():
+    net = fj.network(fj.mesh((2,)), fj.hill("cw"), fj.pco(d=3.0))
+    for t in (0.0, 4.2):
+        q_ref, p_ref = net.reference(jnp.asarray(t))
+        u = np.asarray(net.control(jnp.asarray(t), q_ref, p_ref, fj.paper_gains()))
+        np.testing.assert_allclose(u[0], 0.0, atol=1e-12)
+    np.testing.assert_allclose(fj.pco(d=2.0)(0.0), [1.0, 0.0, 2.0])

@@ -178,28 +178,29 @@ def test_step_compiles_once(small_run, caplog):
     assert any("Compiling" in r.getMessage() for r in caplog.records)
 
 
+def _small_cli(steps, val_every):
+    """CLI arguments of a tiny tuning run (3x2 mesh, 2-hour horizon)."""
+    return [
+        "--mesh",
+        "3x2",
+        "--steps",
+        str(steps),
+        "--batch",
+        "2",
+        "--val-batch",
+        "2",
+        "--horizon",
+        "2",
+        "--val-every",
+        str(val_every),
+        "--lr",
+        "0.05",
+    ]
+
+
 def test_cli_writes_gains_and_replays(tmp_path, capsys):
     out = tmp_path / "run"
-    code = optimize_run(
-        [
-            "--mesh",
-            "3x2",
-            "--steps",
-            "4",
-            "--batch",
-            "2",
-            "--val-batch",
-            "2",
-            "--horizon",
-            "2",
-            "--val-every",
-            "2",
-            "--lr",
-            "0.05",
-            "--out",
-            str(out),
-        ]
-    )
+    code = optimize_run([*_small_cli(steps=4, val_every=2), "--out", str(out)])
     assert code == 0, capsys.readouterr().err
     data = json.loads((out / "gains.json").read_text())
     for key in (
@@ -236,23 +237,7 @@ def test_cli_killed_then_resumed_equals_uninterrupted(tmp_path):
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = dict(os.environ, PYTHONPATH=root)
-    args = [
-        "--mesh",
-        "3x2",
-        "--steps",
-        "6",
-        "--batch",
-        "2",
-        "--val-batch",
-        "2",
-        "--horizon",
-        "2",
-        "--val-every",
-        "3",
-        "--lr",
-        "0.05",
-        "--no-plot",
-    ]
+    args = [*_small_cli(steps=6, val_every=3), "--no-plot"]
     base = [sys.executable, "-m", "tuning.optimize"]
     full, part = tmp_path / "full", tmp_path / "part"
     assert (

@@ -129,9 +129,9 @@ def summarize(res: dict) -> dict:
 
 
 def _figure(res, path, title):
-    from formation_jax.plotting import _plt
+    from formation_jax.plotting import pyplot
 
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
     for ax, key, label in zip(
         axes, ("loss", "c_n", "final_error"), ("loss (MODEL.md)", "amplification c_N", "final max |q error| [km]")

@@ -19,7 +19,6 @@ import jax
 import jax.numpy as jnp
 
 import formation_jax as fj
-from formation_jax.agents import _matvec
 
 __all__ = ["Objective", "running_cost"]
 
@@ -27,10 +26,8 @@ __all__ = ["Objective", "running_cost"]
 def running_cost(net: fj.Network, t, q, p, gains: fj.Gains, rho: float):
     """(1/N) sum_i |q_i - q_i^ref|^2 + rho |u_i - u_i^ff|^2 at one instant; also returns pdot."""
     pdot, u = net.accelerations(t, q, p, gains)
-    q_ref, p_ref = net.reference(t)
-    _, _, ar = net.leader_state(t)
-    pdot_ref = _matvec(net.plant.M, jnp.broadcast_to(ar[None, :], q.shape))
-    u_ff = pdot_ref - net.plant.drift(q_ref, p_ref)
+    q_ref, _ = net.reference(t)
+    u_ff = net.feedforward(t)
     cost = jnp.sum((q - q_ref) ** 2) + rho * jnp.sum((u - u_ff) ** 2)
     return cost / net.num_agents, pdot
 

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 
 import formation_jax as fj
-from formation_jax.plotting import _plt
+from formation_jax.plotting import pyplot
 
 
 def tuning_figure(result, path):
     """Loss and margin against step; follower errors before and after (one validation state)."""
-    plt = _plt()
+    plt = pyplot()
     h = result.history
     steps = np.array([r["step"] for r in h])
     loss = np.array([r["loss"] for r in h], dtype=float)
