@@ -264,3 +264,8 @@ def test_cli_killed_then_resumed_equals_uninterrupted(tmp_path):
     b = json.loads((part / "gains.json").read_text())
     for k in ("K", "Jbar", "Rbar", "loss_final", "loss_initial", "best_step"):
         assert a[k] == b[k]
+
+
+def test_cli_rejects_bad_numbers(capsys):
+    assert optimize_run(["--batch", "0", "--out", "/nonexistent/never"]) == 2
+    assert "`batch` must be >= 1, got 0" in capsys.readouterr().err

@@ -66,19 +66,19 @@ class TuneConfig:
 
     def __post_init__(self):
         checks = [
-            ("steps", self.steps >= 0),
-            ("batch", self.batch >= 1),
-            ("val_batch", self.val_batch >= 1),
-            ("lr", self.lr > 0),
-            ("rho", self.rho >= 0),
-            ("margin_floor", self.margin_floor > 0),
-            ("val_every", self.val_every >= 1),
-            ("rtol", self.rtol > 0),
-            ("atol", self.atol > 0),
+            ("steps", self.steps >= 0, ">= 0"),
+            ("batch", self.batch >= 1, ">= 1"),
+            ("val_batch", self.val_batch >= 1, ">= 1"),
+            ("lr", self.lr > 0, "> 0"),
+            ("rho", self.rho >= 0, ">= 0"),
+            ("margin_floor", self.margin_floor > 0, "> 0"),
+            ("val_every", self.val_every >= 1, ">= 1"),
+            ("rtol", self.rtol > 0, "> 0"),
+            ("atol", self.atol > 0, "> 0"),
         ]
-        for name, ok in checks:
+        for name, ok, want in checks:
             if not ok:
-                raise ValueError(f"`{name}` has an invalid value {getattr(self, name)!r}")
+                raise ValueError(f"`{name}` must be {want}, got {getattr(self, name)!r}")
         if self.horizon is not None and not self.horizon > 0:
             raise ValueError(f"`horizon` must be > 0 hours, got {self.horizon}")
         if self.gains_kind not in ("shared", "per_agent", "field"):
