@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import formation_jax as fj
-from tuning.objective import running_cost
+from tuning.objective import cost_term
 from tuning.sharding import batch_sharding, shard_batch
 
 __all__ = ["rollouts", "summarize", "batch_sharding"]  # batch_sharding re-exported
@@ -32,11 +32,6 @@ __all__ = ["rollouts", "summarize", "batch_sharding"]  # batch_sharding re-expor
 
 def _rollout(net, gains, q0, p0, t_final, rho, num_saves, rtol, atol, max_steps):
     ts = jnp.linspace(0.0, t_final, num_saves)
-
-    def f(t, y, args):
-        q, p, _ = y
-        c, pdot = running_cost(net, t, q, p, gains, rho)
-        return net.plant.velocity(p), pdot, c
 
     def save(t, y, args):
         q, p, c = y
@@ -46,7 +41,7 @@ def _rollout(net, gains, q0, p0, t_final, rho, num_saves, rtol, atol, max_steps)
         return jnp.max(x), jnp.max(jnp.sqrt(jnp.sum(qe**2, axis=-1))), c
 
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(f),
+        cost_term(net, gains, rho),
         fj.FusedTsit5(),
         t0=0.0,
         t1=t_final,

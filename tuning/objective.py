@@ -32,6 +32,17 @@ def running_cost(net: fj.Network, t, q, p, gains: fj.Gains, rho: float):
     return cost / net.num_agents, pdot
 
 
+def cost_term(net: fj.Network, gains: fj.Gains, rho: float) -> diffrax.ODETerm:
+    """The network augmented with its running cost: y = (q, p, c), dc/dt = :func:`running_cost`."""
+
+    def f(t, y, args):
+        q, p, _ = y
+        c, pdot = running_cost(net, t, q, p, gains, rho)
+        return net.plant.velocity(p), pdot, c
+
+    return diffrax.ODETerm(f)
+
+
 class Objective(eqx.Module):
     """The loss of a batch of initial states as a pure function of the gains.
 
@@ -62,13 +73,8 @@ class Objective(eqx.Module):
     def _one(self, gains, q0, p0, checkpoints):
         net = self.net
 
-        def f(t, y, args):
-            q, p, _ = y
-            c, pdot = running_cost(net, t, q, p, gains, self.rho)
-            return net.plant.velocity(p), pdot, c
-
         sol = diffrax.diffeqsolve(
-            diffrax.ODETerm(f),
+            cost_term(net, gains, self.rho),
             fj.FusedTsit5(),
             t0=0.0,
             t1=self.t_final,
