@@ -33,6 +33,9 @@ from .analysis import closed_loop_matrix as closed_loop_matrix
 from .analysis import contractivity_margin as contractivity_margin
 from .analysis import desired_interconnection as desired_interconnection
 from .analysis import spectral_abscissa as spectral_abscissa
+from .comm import Comm as Comm  # noqa: E402
+from .comm import Noise as Noise
+from .comm import Saturation as Saturation
 from .control import Gains as Gains  # noqa: E402
 from .control import gains_from_dict as gains_from_dict
 from .control import load_gains as load_gains

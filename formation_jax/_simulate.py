@@ -10,9 +10,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _discrete
 from ._checks import concrete
 from ._solvers import FusedTsit5
 from .agents import orbit_period
+from .comm import Comm, Noise, Saturation
 from .control import Gains
 from .network import Network
 
@@ -179,6 +181,10 @@ def simulate(
     dt0=None,
     max_steps: int = 100_000,
     save_controls: bool = True,
+    comm: Comm | None = None,
+    saturation: Saturation | None = None,
+    noise: Noise | None = None,
+    dt: float | None = None,
 ) -> Trajectory:
     """Simulate the closed-loop network from ``x0 = (q0, p0)`` (absolute values, (N, n) each).
 
@@ -192,6 +198,14 @@ def simulate(
         stepsize_controller: any diffrax step controller (overrides rtol/atol).
         max_steps: solver step budget.
         save_controls: also evaluate u on the grid (memory T x N x n).
+        comm: a :class:`formation_jax.Comm` (default ideal: the paper).
+        saturation: a :class:`formation_jax.Saturation` of the controls (default none).
+        noise: a :class:`formation_jax.Noise` on the agents' own measurements (default none).
+        dt: largest fixed step in hours of the non-ideal simulator (default 0.005).
+
+    Any non-ideal ``comm``, a ``saturation`` or active ``noise`` runs the fixed-step RK4
+    simulator of :mod:`formation_jax._discrete` on the save grid from 0 to ``t_final``
+    (``ts``, ``solver``, tolerances and step controllers do not apply there).
 
     Raises:
         SimulationError: the solver did not reach ``t_final`` (max steps, step
@@ -209,6 +223,18 @@ def simulate(
         if g.ndim == 3 and g.shape[0] != net.num_agents:
             raise ValueError(f"`gains.{name}` has {g.shape[0]} per-agent entries, expected {net.num_agents}")
     q0, p0 = _as_state(net, x0)
+    for name, val, cls in (("comm", comm, Comm), ("saturation", saturation, Saturation), ("noise", noise, Noise)):
+        if val is not None and not isinstance(val, cls):
+            raise ValueError(f"`{name}` must be a formation_jax {cls.__name__}, got {type(val).__name__}")
+    if needs_discrete(comm, saturation, noise):
+        if ts is not None:
+            raise ValueError(
+                "`ts` is not supported with non-ideal `comm`, `saturation` or `noise`; give "
+                "`t_final` and `num_saves` (the fixed-step grid must contain the save grid)"
+            )
+        return _simulate_discrete(net, gains, q0, p0, comm or Comm(), saturation, noise, t_final, num_saves, dt)
+    if dt is not None:
+        raise ValueError("`dt` is the step of the non-ideal simulator; with ideal communication use `dt0`")
     if ts is None:
         if t_final is None:
             t_final = orbit_period(getattr(net.ref, "n0", None) or 0.5307)
@@ -234,6 +260,47 @@ def simulate(
         _raise_on_failure(result, q, p, ts, steps, max_steps)
     return Trajectory(
         t=ts, q=q, p=p, u=u, q_ref=q_ref, p_ref=p_ref, leaders=net.leaders, num_steps=steps, shape=net.shape
+    )
+
+
+def needs_discrete(comm, saturation, noise) -> bool:
+    """True when the setting leaves the paper's ideal, unsaturated, noise-free network."""
+    return (comm is not None and not comm.is_ideal) or saturation is not None or (noise is not None and noise.active)
+
+
+@eqx.filter_jit
+def _run_discrete(net, gains, q0, p0, comm, plan, loop, saturation, noise):
+    return _discrete.rollout(net, gains, q0, p0, comm, plan, loop, saturation, noise, save=True)
+
+
+def _simulate_discrete(net, gains, q0, p0, comm, saturation, noise, t_final, num_saves, dt):
+    if t_final is None:
+        t_final = orbit_period(getattr(net.ref, "n0", None) or 0.5307)
+    if not np.isfinite(t_final) or t_final <= 0:
+        raise ValueError(f"`t_final` must be a positive number of hours, got {t_final!r}")
+    plan = _discrete.make_plan(comm, t_final, num_saves, dt)
+    loop = _discrete.make_loop(net)
+    res = _run_discrete(net, gains, q0, p0, comm, plan, loop, saturation, noise)
+    ts = jnp.linspace(0.0, float(t_final), int(num_saves))
+    q, p = res["q"], res["p"]
+    finite = np.all(np.isfinite(np.asarray(q)), axis=(1, 2)) & np.all(np.isfinite(np.asarray(p)), axis=(1, 2))
+    if not finite.all():
+        last = int(np.nonzero(finite)[0][-1]) if finite.any() else 0
+        raise SimulationError(
+            f"simulation produced a non-finite state after t = {float(ts[last]):.6g} h (the network "
+            f"diverged, or the fixed step dt = {plan.dt:.3g} h is too large for these gains: lower `dt`)"
+        )
+    q_ref, p_ref = jax.vmap(net.reference)(ts)
+    return Trajectory(
+        t=ts,
+        q=q,
+        p=p,
+        u=res["u"],
+        q_ref=q_ref,
+        p_ref=p_ref,
+        leaders=net.leaders,
+        num_steps=jnp.asarray(plan.num_steps),
+        shape=net.shape,
     )
 
 

@@ -1,0 +1,446 @@
+"""Fixed-step simulator for non-ideal communication, saturation and noise.
+
+The settings of :mod:`formation_jax.comm` make the network a hybrid system:
+delay equations (``"delayed"``), held packets (``"sampled"``, drops), a filter
+state (``"estimated"``), piecewise-constant noise.  Adaptive ODE solvers are
+the wrong tool for that, so these runs use classical RK4 on a fixed grid
+inside one ``lax.scan`` (differentiable, vmappable, jit-compiled once per shape):
+
+* the step ``dt`` divides the save interval and is at most ``dt_max``,
+  ``delay / 4`` and the packet period;
+* packets ("ticks") fall at k * tick, independent of ``dt``: a step that
+  contains a tick is split there into two RK4 sub-steps, so the integration
+  never crosses a jump of the held data (the result converges at RK4 order
+  as ``dt -> 0``; the tick schedule does not move with ``dt``);
+* delayed signals are read from a ring buffer of the senders' transmitted
+  (q, p, pdot) at the step grid by 4-point (cubic) Lagrange interpolation;
+* with ideal communication the acceleration loop is still solved exactly:
+  the network's loop solver when nothing else changes, a masked forward
+  substitution over the edges that are up when packets drop, and a nonlinear
+  forward substitution ``pdot_i = drift_i + sat(v_i + mean_j pdot_j)`` by
+  topological levels under saturation;
+* the running cost of MODEL.md's loss is an extra RK4 state, and the sup of
+  max_i |(qt_i, pt_i)| over the step grid is carried for c_N.
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .agents import _matvec
+from .comm import Comm, Noise, Saturation
+from .control import Gains, feedback
+from .network import Network
+
+__all__ = ["Plan", "make_plan", "rollout", "edge_levels"]
+
+
+class Plan(eqx.Module):
+    """The static schedule of one discrete run."""
+
+    dt: float = eqx.field(static=True)
+    num_saves: int = eqx.field(static=True)  # save points including t = 0
+    stride: int = eqx.field(static=True)  # steps between saves
+    slots: int = eqx.field(static=True)  # delay-buffer slots (0: no delay)
+
+    @property
+    def num_steps(self) -> int:
+        return (self.num_saves - 1) * self.stride
+
+    @property
+    def t_final(self) -> float:
+        return self.num_steps * self.dt
+
+
+def make_plan(comm: Comm, t_final: float, num_saves: int, dt_max: float | None = None) -> Plan:
+    """Choose ``dt``: the largest step <= ``dt_max`` (default 0.005 h), ``delay / 4`` and the
+    packet period that divides ``t_final / (num_saves - 1)``."""
+    dt_max = 0.005 if dt_max is None else dt_max
+    if not (isinstance(dt_max, (int, float)) and math.isfinite(dt_max) and dt_max > 0):
+        raise ValueError(f"`dt` must be a positive number of hours, got {dt_max!r}")
+    if int(num_saves) < 2:
+        raise ValueError(f"`num_saves` must be >= 2, got {num_saves!r}")
+    cap = float(dt_max)
+    if comm.mode == "delayed":
+        cap = min(cap, comm.delay / 4.0)
+    if comm.mode == "sampled" or comm.drop_prob > 0:
+        cap = min(cap, comm.tick)
+    interval = float(t_final) / (int(num_saves) - 1)
+    stride = max(1, math.ceil(interval / cap - 1e-9))
+    dt = interval / stride
+    slots = int(math.floor(comm.delay / dt)) + 6 if comm.mode == "delayed" else 0
+    return Plan(dt=dt, num_saves=int(num_saves), stride=stride, slots=slots)
+
+
+class EdgeLevels(eqx.Module):
+    """Forward substitution by topological levels with per-edge weights given at call time."""
+
+    nodes: jax.Array  # (L, W) agents per level, padded with N
+    src: jax.Array  # (L, W, Q) their in-neighbours, padded with N
+    edge: jax.Array  # (L, W, Q) the edge ids, padded with E
+
+    def __call__(self, b, edge_w, post=None):
+        """Solve ``a_i = post_i(sum_e w_e a_src(e))`` (linear: ``b_i + sum_e w_e a_src(e)``) level by level.
+
+        ``b`` (N, n), ``edge_w`` (E,); ``post(idx, m)`` returns the agents' values from their
+        incoming sums (``idx`` padded with N)."""
+        N, n = b.shape
+        a0 = jnp.zeros((N + 1, n), b.dtype)
+        w_pad = jnp.concatenate([edge_w, jnp.zeros((1,), edge_w.dtype)])
+        b_pad = jnp.concatenate([b, jnp.zeros((1, n), b.dtype)], axis=0)
+        if post is None:
+
+            def post(idx, m):
+                return b_pad[idx] + m
+
+        def step(a, xs):
+            nodes, src, edge = xs
+            m = jnp.sum(w_pad[edge][..., None] * a[src], axis=1)
+            val = post(nodes, m)
+            return a.at[nodes].set(val, mode="drop"), None
+
+        a, _ = jax.lax.scan(step, a0, (self.nodes, self.src, self.edge))
+        return a[:N]
+
+
+def edge_levels(net: Network) -> EdgeLevels | None:
+    """Level structure of the network's graph, or None when followers form a directed cycle."""
+    N = net.num_agents
+    dst = np.asarray(net.dst)
+    src = np.asarray(net.src)
+    E = dst.size
+    indeg = np.bincount(dst, minlength=N)
+    level = np.full(N, -1)
+    level[indeg == 0] = 0
+    order = np.argsort(dst, kind="stable")
+    starts = np.searchsorted(dst[order], np.arange(N + 1))
+    # Longest-path levels by repeated relaxation (Kahn's algorithm on the reversed view).
+    remaining = indeg.copy()
+    frontier = list(np.nonzero(indeg == 0)[0])
+    out_order = np.argsort(src, kind="stable")
+    out_starts = np.searchsorted(src[out_order], np.arange(N + 1))
+    while frontier:
+        nxt = []
+        for j in frontier:
+            for e in out_order[out_starts[j] : out_starts[j + 1]]:
+                i = dst[e]
+                level[i] = max(level[i], level[j] + 1)
+                remaining[i] -= 1
+                if remaining[i] == 0:
+                    nxt.append(i)
+        frontier = nxt
+    if np.any(remaining > 0):
+        return None
+    L = int(level.max()) + 1
+    counts = np.bincount(level, minlength=L)
+    W = int(counts.max())
+    Q = max(int(indeg.max()), 1)
+    nodes = np.full((L, W), N, np.int64)
+    srcs = np.full((L, W, Q), N, np.int64)
+    edges = np.full((L, W, Q), E, np.int64)
+    fill = np.zeros(L, np.int64)
+    for i in np.argsort(level, kind="stable"):
+        lv, c = level[i], fill[level[i]]
+        nodes[lv, c] = i
+        es = order[starts[i] : starts[i + 1]]
+        srcs[lv, c, : es.size] = src[es]
+        edges[lv, c, : es.size] = es
+        fill[lv] += 1
+    return EdgeLevels(jnp.asarray(nodes), jnp.asarray(srcs), jnp.asarray(edges))
+
+
+def _chain_edges(net: Network) -> jax.Array | None:
+    """For a chain in C order (edge i-1 -> i for every i >= 1): the edge id into each agent."""
+    dst = np.asarray(net.dst)
+    src = np.asarray(net.src)
+    N = net.num_agents
+    if dst.size != N - 1 or not np.array_equal(np.sort(dst), np.arange(1, N)):
+        return None
+    if not np.array_equal(src[np.argsort(dst)], np.arange(N - 1)):
+        return None
+    into = np.full(N, dst.size, np.int64)
+    into[dst] = np.arange(dst.size)
+    return jnp.asarray(into)
+
+
+class Loop(eqx.Module):
+    """The acceleration loop solvers available to a discrete run."""
+
+    levels: EdgeLevels | None
+    chain_into: jax.Array | None
+
+    def masked(self, b, edge_w):
+        """Exact ``a = b + W_w a`` with edge weights ``edge_w`` (lower triangular after ordering)."""
+        if self.chain_into is not None:
+            w = jnp.concatenate([edge_w, jnp.zeros((1,), edge_w.dtype)])[self.chain_into]
+
+            def combine(x, y):
+                return x[0] * y[0], y[0][..., None] * x[1] + y[1]
+
+            _, a = jax.lax.associative_scan(combine, (w, b))
+            return a
+        return self.levels(b, edge_w)
+
+
+def make_loop(net: Network) -> Loop:
+    return Loop(levels=edge_levels(net), chain_into=_chain_edges(net))
+
+
+def _lagrange(theta):
+    """Weights of the 4-point Lagrange interpolant on nodes -1, 0, 1, 2 at ``theta``."""
+    t = theta
+    return jnp.stack(
+        [
+            -t * (t - 1) * (t - 2) / 6,
+            (t + 1) * (t - 1) * (t - 2) / 2,
+            -(t + 1) * t * (t - 2) / 2,
+            (t + 1) * t * (t - 1) / 6,
+        ]
+    )
+
+
+def rollout(
+    net: Network,
+    gains: Gains,
+    q0,
+    p0,
+    comm: Comm,
+    plan: Plan,
+    loop: Loop | None = None,
+    saturation: Saturation | None = None,
+    noise: Noise | None = None,
+    rho: float = 1e-2,
+    save: bool = True,
+):
+    """One fixed-step run (pure; jit/grad/vmap it).
+
+    Returns a dict: ``cost`` (the integral of (1/N) sum_i |qt_i|^2 + rho |u_i - u_i^ff|^2 over
+    [0, t_final]), ``peak`` (sup over the step grid of max_i |(qt_i, pt_i)|), ``peak0``
+    (max_i |(qt_i, pt_i)(0)|), and when ``save``: ``q``, ``p``, ``u`` on the save grid (T, N, n).
+    """
+    N, n = net.num_agents, net.n
+    dt = plan.dt
+    mode = comm.mode
+    per_edge = comm.drop_prob > 0
+    ticks = mode == "sampled" or per_edge or (noise is not None and noise.active)
+    tick = comm.tick
+    E = int(net.dst.shape[0])
+    lead = net.leaders[:, None]
+    sat = saturation
+    ideal_plain = mode == "ideal" and not per_edge and sat is None
+    if mode == "ideal" and not ideal_plain and loop is None:
+        raise ValueError("`loop` is needed for ideal communication with drops or saturation")
+    if mode == "ideal" and sat is not None and (loop is None or loop.levels is None) and not ideal_plain:
+        raise ValueError(
+            "saturation with ideal communication needs an acyclic graph: on a directed cycle of followers "
+            "the saturated acceleration loop has no forward substitution; use another `comm` mode"
+        )
+    if mode == "ideal" and per_edge and loop.levels is None and loop.chain_into is None:
+        raise ValueError("packet drops with ideal communication need an acyclic graph (the masked loop)")
+    key_drop = jax.random.PRNGKey(comm.seed)
+    key_noise = jax.random.PRNGKey(noise.seed if noise is not None else 0)
+    inv_deg = net.inv_degree
+    dst, src = net.dst, net.src
+
+    def edge_mean(R):
+        return inv_deg[:, None] * jax.ops.segment_sum(R, dst, num_segments=N)
+
+    def arrivals(k):
+        return jax.random.bernoulli(jax.random.fold_in(key_drop, k), 1.0 - comm.drop_prob, (E,))
+
+    def draw_noise(k):
+        z = jax.random.normal(jax.random.fold_in(key_noise, k), (N, 2 * n), q0.dtype)
+        return z * jnp.concatenate([jnp.full((n,), noise.q_std), jnp.full((n,), noise.p_std)])[None, :]
+
+    def measured(q, p, d):
+        if noise is None or not noise.active:
+            return q, p
+        return q + d["nu"][:, :n], p + d["nu"][:, n:]
+
+    def delayed(hist, s):
+        u = s / dt
+        j0 = jnp.floor(u)
+        w = _lagrange(u - j0)
+        idx = jnp.mod(j0.astype(jnp.int32) + jnp.arange(-1, 3), plan.slots)
+        return tuple(jnp.tensordot(w, h[idx], axes=1) for h in hist)
+
+    def evaluate(t, y, d, hist):
+        """Right-hand side and what the ticks need, at one instant."""
+        q, p = y["q"], y["p"]
+        qm, pm = measured(q, p, d)
+        qr, vr, ar = net.leader_state(t)
+        Mm = net.model.M
+        p_r = _matvec(Mm, jnp.broadcast_to(vr[None, :], (N, n)))
+        pdot_r = _matvec(Mm, jnp.broadcast_to(ar[None, :], (N, n)))
+        drift = net.plant.drift(q, p)
+        out = {}
+        # Signals the senders put on the channel (per node), or their values at t - H.
+        if mode == "delayed":
+            sq, sp, sa = delayed(hist, t - comm.delay)
+        elif mode == "sampled":
+            sq = sp = sa = None
+        else:
+            sq, sp, sa = qm, pm, None  # ideal: sa is the loop's unknown; estimated: not sent
+        if per_edge:
+            live = d["live"][:, None]
+            held = d["held"]  # (E, 3n)
+            if mode == "sampled":
+                rq, rp, ra = held[:, :n], held[:, n : 2 * n], held[:, 2 * n :]
+            else:
+                rq = jnp.where(live, sq[src], held[:, :n])
+                rp = jnp.where(live, sp[src], held[:, n : 2 * n])
+                ra = None if sa is None else jnp.where(live, sa[src], held[:, 2 * n :])
+            mq, mp = edge_mean(rq), edge_mean(rp)
+        else:
+            if mode == "sampled":
+                held = d["held"]  # (N, 3n)
+                sq, sp, sa = held[:, :n], held[:, n : 2 * n], held[:, 2 * n :]
+            mq, mp = net.neighbour_mean(sq), net.neighbour_mean(sp)
+            ra = None
+        dw = None
+        if mode == "estimated":
+            w = y["w"]
+            est = ((rp if per_edge else pm) - w) / comm.filter_tau
+            dw = est
+            ma = edge_mean(est) if per_edge else net.neighbour_mean(est)
+            if per_edge:
+                ra = est
+        elif mode in ("delayed", "sampled"):
+            ma = edge_mean(ra) if per_edge else net.neighbour_mean(sa)
+        q_star = jnp.where(lead, qr[None, :] + net.formation, mq + net.mean_offsets)
+        p_star = jnp.where(lead, p_r, mp)
+        v = feedback(net.model, gains, qm, pm, q_star, p_star)
+        if mode != "ideal":
+            u_raw = v + jnp.where(lead, pdot_r, ma)
+            u = u_raw if sat is None else sat(u_raw)
+            a = drift + u
+        else:
+            if ideal_plain:
+                a = net.solver(drift + v + jnp.where(lead, pdot_r, 0.0))
+            else:
+                if per_edge:
+                    c = edge_mean((1.0 - live) * held[:, 2 * n :])
+                    ew = d["live"].astype(q.dtype) * inv_deg[dst]
+                else:
+                    c = jnp.zeros_like(q)
+                    ew = inv_deg[dst]
+                c = jnp.where(lead, pdot_r, c)
+                if sat is None:
+                    a = loop.masked(drift + v + c, ew)
+                else:
+                    vc = jnp.concatenate([v + c, jnp.zeros((1, n), v.dtype)], axis=0)
+                    dr = jnp.concatenate([drift, jnp.zeros((1, n), v.dtype)], axis=0)
+                    a = loop.levels(drift, ew, post=lambda idx, m: dr[idx] + sat(vc[idx] + m))
+                if per_edge:
+                    ra = jnp.where(live, a[src], held[:, 2 * n :])
+            u = a - drift
+        q_ref = qr[None, :] + net.formation
+        u_ff = net.feedforward(t)
+        dy = {"q": net.plant.velocity(p), "p": a}
+        if dw is not None:
+            dy["w"] = dw
+        if "c" in y:
+            dy["c"] = (jnp.sum((q - q_ref) ** 2) + rho * jnp.sum((u - u_ff) ** 2)) / N
+        out.update(u=u, a=a, qm=qm, pm=pm)
+        if per_edge:
+            out["recv"] = jnp.concatenate([rq, rp, ra], axis=1)
+        return dy, out
+
+    def rk4(t, h, y, d, hist):
+        k1, aux = evaluate(t, y, d, hist)
+        add = lambda yy, kk, c: jax.tree_util.tree_map(lambda a, b: a + c * b, yy, kk)  # noqa: E731
+        k2, _ = evaluate(t + h / 2, add(y, k1, h / 2), d, hist)
+        k3, _ = evaluate(t + h / 2, add(y, k2, h / 2), d, hist)
+        k4, _ = evaluate(t + h, add(y, k3, h), d, hist)
+        y_new = jax.tree_util.tree_map(
+            lambda a, b1, b2, b3, b4: a + h / 6 * (b1 + 2 * b2 + 2 * b3 + b4), y, k1, k2, k3, k4
+        )
+        return y_new, aux
+
+    def on_tick(d, out, k):
+        d = dict(d)
+        if mode == "sampled":
+            sample = jnp.concatenate([out["qm"], out["pm"], out["a"]], axis=1)
+            if per_edge:
+                d["held"] = jnp.where(arrivals(k)[:, None], sample[src], d["held"])
+            else:
+                d["held"] = sample
+        elif per_edge:
+            d["held"] = out["recv"]
+        if per_edge:
+            d["live"] = arrivals(k)
+        if noise is not None and noise.active:
+            d["nu"] = draw_noise(k)
+        return d
+
+    def err_norm(t, y):
+        q_ref, p_ref = net.reference(t)
+        e = jnp.sum((y["q"] - q_ref) ** 2, axis=-1) + jnp.sum((y["p"] - p_ref) ** 2, axis=-1)
+        return jnp.sqrt(jnp.max(e))
+
+    # Initial discrete state: packet 0 at t = 0; before it nothing was sent (q(0), p(0), 0).
+    d0 = {}
+    if noise is not None and noise.active:
+        d0["nu"] = draw_noise(0)
+    qm0, pm0 = measured(q0, p0, d0)
+    sig0 = jnp.concatenate([qm0, pm0, jnp.zeros_like(q0)], axis=1)
+    if mode == "sampled" or per_edge:
+        d0["held"] = sig0[src] if per_edge else sig0
+    if per_edge:
+        d0["live"] = arrivals(0) if mode != "sampled" else jnp.ones((E,), bool)
+    y0 = {"q": q0, "p": p0, "c": jnp.zeros((), q0.dtype)}
+    if mode == "estimated":
+        y0["w"] = pm0[src] if per_edge else pm0
+    hist0 = None
+    if mode == "delayed":
+        hist0 = tuple(jnp.broadcast_to(x[None], (plan.slots, N, n)) for x in (qm0, pm0, jnp.zeros_like(q0)))
+
+    def step(carry, _):
+        y, d, hist, k, ti, peak = carry
+        t = k * dt
+        if ticks:
+            tau = ti * tick
+            inside = tau <= t + dt
+            h1 = jnp.where(inside, jnp.clip(tau - t, 0.0, dt), dt)
+            y1, aux = rk4(t, h1, y, d, hist)
+            _, out = evaluate(t + h1, y1, d, hist)
+            d_new = on_tick(d, out, ti)
+            d = jax.tree_util.tree_map(lambda a, b: jnp.where(inside, a, b), d_new, d)
+            ti = ti + inside.astype(ti.dtype)
+            y2, _ = rk4(t + h1, dt - h1, y1, d, hist)
+        else:
+            y2, aux = rk4(t, dt, y, d, hist)
+        if hist is not None:
+            slot = jnp.mod(k, plan.slots)
+            hist = tuple(h.at[slot].set(x) for h, x in zip(hist, (aux["qm"], aux["pm"], aux["a"])))
+        peak = jnp.maximum(peak, err_norm(t + dt, y2))
+        return (y2, d, hist, k + 1, ti, peak), (aux["u"] if save else None)
+
+    peak0 = err_norm(0.0, y0)
+    carry = (y0, d0, hist0, jnp.zeros((), jnp.int32), jnp.ones((), jnp.int32), peak0)
+    result = {"peak0": peak0}
+    if save:
+
+        def block(carry, _):
+            y = carry[0]
+            carry, us = jax.lax.scan(step, carry, None, length=plan.stride)
+            return carry, (y["q"], y["p"], us[0])
+
+        carry, (qs, ps, us) = jax.lax.scan(block, carry, None, length=plan.num_saves - 1)
+        y, d, hist = carry[0], carry[1], carry[2]
+        _, out = evaluate(carry[3] * dt, y, d, hist)
+        result.update(
+            q=jnp.concatenate([qs, y["q"][None]]),
+            p=jnp.concatenate([ps, y["p"][None]]),
+            u=jnp.concatenate([us, out["u"][None]]),
+        )
+    else:
+        carry, _ = jax.lax.scan(step, carry, None, length=plan.num_steps)
+    result["cost"] = carry[0]["c"]
+    result["peak"] = carry[5]
+    return result

@@ -1,0 +1,154 @@
+"""Communication as it really is, actuators and sensors: the settings.
+
+The paper (and :func:`formation_jax.simulate` by default) assumes ideal
+communication: follower i sees its in-neighbours' q_j, p_j and *actual*
+accelerations pdot_j at the same instant, which closes an algebraic loop that
+is solved exactly.  The settings here break that assumption in the ways a
+real network does; :func:`formation_jax.simulate` routes any non-ideal
+setting to the fixed-step simulator of :mod:`formation_jax._discrete`.
+
+Modes (``Comm.mode``), for every quantity a follower receives (q_j, p_j, pdot_j):
+
+* ``"ideal"``: the neighbour's value now (the paper).
+* ``"delayed"``: the neighbour's value at ``t - delay``.  Before t = 0 nothing
+  was sent: a receiver uses the neighbour's initial q_j(0), p_j(0) and zero
+  acceleration (the constant initial function of a delay equation).
+* ``"sampled"``: every ``sample_period`` all agents send their current q_j,
+  p_j and acceleration pdot_j(t_k^-) (computed with the data they held just
+  before the sample, so no loop closes); receivers hold it (zero-order hold)
+  until the next sample.
+* ``"estimated"``: q_j and p_j are received as in ``"ideal"`` but no
+  acceleration is sent; the receiver differentiates the received momentum
+  through a first-order filter, ``pdot_hat = s / (filter_tau s + 1) p_j``
+  (started at rest: pdot_hat(0) = 0).
+
+``drop_prob`` (with any mode): messages are packets, sent every
+``sample_period`` (sampled) or every ``packet_period`` (the other modes); each
+packet on each edge is lost with probability ``drop_prob`` (seeded, drawn
+independently per edge and packet).  A receiver whose packet was lost keeps
+the value it had just before (held constant) until a packet arrives again.
+With ideal communication an arrived packet means the live value, so the
+acceleration loop over the edges that are up is still solved exactly.
+
+:class:`Saturation` clips each agent's control (per axis or in norm),
+:class:`Noise` adds seeded zero-mean Gaussian errors to the q and p an agent
+measures of itself (and therefore sends), redrawn every packet period.
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax.numpy as jnp
+
+__all__ = ["Comm", "Saturation", "Noise", "MODES"]
+
+MODES = ("ideal", "delayed", "sampled", "estimated")
+
+
+def _positive(name, value, mode=None):
+    if value is None or not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        where = f" with mode={mode!r}" if mode else ""
+        raise ValueError(f"`{name}` must be a positive number of hours{where}, got {value!r}")
+
+
+class Comm(eqx.Module):
+    """How followers receive their neighbours' data (see the module doc).
+
+    Args:
+        mode: ``"ideal"`` (default), ``"delayed"``, ``"sampled"`` or ``"estimated"``.
+        delay: H in hours (``"delayed"`` only).
+        sample_period: hold period in hours (``"sampled"`` only).
+        filter_tau: time constant of the differentiating filter, hours (``"estimated"`` only).
+        drop_prob: probability in [0, 1) that one packet on one edge is lost.
+        packet_period: hours between packets in the modes other than ``"sampled"``;
+            used by ``drop_prob`` and by :class:`Noise`.
+        seed: seeds the packet losses.
+    """
+
+    mode: str = eqx.field(static=True, default="ideal")
+    delay: float | None = eqx.field(static=True, default=None)
+    sample_period: float | None = eqx.field(static=True, default=None)
+    filter_tau: float | None = eqx.field(static=True, default=None)
+    drop_prob: float = eqx.field(static=True, default=0.0)
+    packet_period: float = eqx.field(static=True, default=0.01)
+    seed: int = eqx.field(static=True, default=0)
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"`mode` must be one of {MODES}, got {self.mode!r}")
+        own = {"delayed": "delay", "sampled": "sample_period", "estimated": "filter_tau"}
+        for mode, name in own.items():
+            value = getattr(self, name)
+            if self.mode == mode:
+                _positive(name, value, mode)
+            elif value is not None:
+                raise ValueError(f"`{name}` is only used with mode={mode!r}, but mode={self.mode!r}; remove it")
+        p = self.drop_prob
+        if not (isinstance(p, (int, float)) and 0.0 <= p < 1.0):
+            raise ValueError(f"`drop_prob` must be a probability in [0, 1), got {p!r}")
+        _positive("packet_period", self.packet_period)
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
+            raise ValueError(f"`seed` must be a non-negative int, got {self.seed!r}")
+
+    @property
+    def is_ideal(self) -> bool:
+        """True for the paper's setting (ideal and lossless)."""
+        return self.mode == "ideal" and self.drop_prob == 0.0
+
+    @property
+    def tick(self) -> float:
+        """Hours between packets (the sample period in ``"sampled"`` mode)."""
+        return float(self.sample_period if self.mode == "sampled" else self.packet_period)
+
+    def describe(self) -> str:
+        extra = {
+            "delayed": f" H={self.delay}",
+            "sampled": f" Ts={self.sample_period}",
+            "estimated": f" tau={self.filter_tau}",
+        }
+        s = self.mode + extra.get(self.mode, "")
+        return s + (f" drop={self.drop_prob}" if self.drop_prob > 0 else "")
+
+
+class Saturation(eqx.Module):
+    """Actuator limits: ``kind="axis"`` clips every component to [-umax, umax] (km/h^2),
+    ``kind="norm"`` scales u down to |u| <= umax."""
+
+    umax: float = eqx.field(static=True)
+    kind: str = eqx.field(static=True, default="axis")
+
+    def __post_init__(self):
+        if not (isinstance(self.umax, (int, float)) and math.isfinite(self.umax) and self.umax > 0):
+            raise ValueError(f"`umax` must be a positive number (km/h^2), got {self.umax!r}")
+        if self.kind not in ("axis", "norm"):
+            raise ValueError(f"`kind` must be 'axis' or 'norm', got {self.kind!r}")
+
+    def __call__(self, u):
+        if self.kind == "axis":
+            return jnp.clip(u, -self.umax, self.umax)
+        norm = jnp.sqrt(jnp.sum(u**2, axis=-1, keepdims=True))
+        scale = jnp.where(norm > self.umax, self.umax / jnp.where(norm > 0, norm, 1.0), 1.0)
+        return u * scale
+
+
+class Noise(eqx.Module):
+    """Seeded zero-mean Gaussian measurement errors: standard deviations ``q_std`` (km) and
+    ``p_std`` (km/h, on M0 qdot) per component, redrawn every packet period and held between."""
+
+    q_std: float = eqx.field(static=True, default=0.0)
+    p_std: float = eqx.field(static=True, default=0.0)
+    seed: int = eqx.field(static=True, default=0)
+
+    def __post_init__(self):
+        for name in ("q_std", "p_std"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"`{name}` must be a number >= 0, got {v!r}")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
+            raise ValueError(f"`seed` must be a non-negative int, got {self.seed!r}")
+
+    @property
+    def active(self) -> bool:
+        return self.q_std > 0 or self.p_std > 0

@@ -1,0 +1,266 @@
+"""Non-ideal communication, saturation and noise: cases with known answers."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import formation_jax as fj
+from formation_jax import _discrete
+
+from .helpers import scenario
+
+CHAIN = (8,)
+MESH = (4, 3)
+
+
+def _qr(sc, t):
+    return np.asarray(jax.vmap(sc.network.ref)(jnp.asarray(t)))
+
+
+def _gco_phasor(d=5.0):
+    """q_r(t) = Re(c exp(j n0 t)) for MODEL.md's GCO."""
+    return np.array([d / 2, 1j * d, np.sqrt(3) / 2 * d])
+
+
+def test_gco_phasor_matches_reference():
+    sc = scenario(CHAIN, "nonlinear")
+    t = np.linspace(0, 10, 7)
+    np.testing.assert_allclose(np.real(_gco_phasor()[None] * np.exp(1j * fj.N0 * t[:, None])), _qr(sc, t), atol=1e-12)
+
+
+def test_delayed_chain_follows_the_delayed_link_response():
+    """One delayed link passes its neighbour's trajectory as exp(-s H): gain 1, phase lag.
+    In steady state agent i (depth i) therefore sits at q_r(t - i H) + i Delta, and its
+    tracking error is q_r(t - i H) - q_r(t), growing with depth though no disturbance grows."""
+    sc = scenario(CHAIN, "nonlinear")
+    H = 0.05
+    T = 2 * sc.t_final
+    traj = fj.simulate(
+        sc.network, sc.initial_state(0), sc.gains, t_final=T, num_saves=201, comm=fj.Comm("delayed", delay=H)
+    )
+    t = np.asarray(traj.t)
+    late = t > 1.5 * sc.t_final
+    pred = np.stack([_qr(sc, t - i * H) - _qr(sc, t) for i in range(CHAIN[0])], axis=1)
+    err = np.asarray(traj.q_err)
+    assert np.abs(pred).max() > 0.5  # the lag is a real error of the last agents
+    assert np.abs(err - pred)[late].max() < 2e-4 * np.abs(pred).max()
+    # The amplitude of agent i's steady error is |exp(-j n0 i H) - 1| |c| per axis.
+    amp = np.abs(err[late]).max(axis=0)[:, 1]
+    want = np.abs(np.exp(-1j * fj.N0 * H * np.arange(CHAIN[0])) - 1) * 5.0
+    np.testing.assert_allclose(amp[1:], want[1:], rtol=2e-2)
+
+
+def test_estimated_chain_follows_the_filter_link_response():
+    """No acceleration sent; the receiver filters s / (tau s + 1) p_j.  Then one link maps
+    its neighbour's trajectory through T(s) = (s^2 I - F s + K)^-1 (s^2/(tau s + 1) I - F s + K),
+    so in steady state agent i's error is Re((T(j n0)^i - I) c exp(j n0 t))."""
+    sc = scenario(CHAIN, "nonlinear")
+    tau = 0.05
+    T = 2 * sc.t_final
+    traj = fj.simulate(
+        sc.network, sc.initial_state(0), sc.gains, t_final=T, num_saves=201, comm=fj.Comm("estimated", filter_tau=tau)
+    )
+    t = np.asarray(traj.t)
+    late = t > 1.5 * sc.t_final
+    K = np.asarray(sc.gains.K)
+    F = np.asarray(sc.gains.Jbar - sc.gains.Rbar)
+    s = 1j * fj.N0
+    link = np.linalg.solve(s * s * np.eye(3) - F * s + K, s * s / (tau * s + 1) * np.eye(3) - F * s + K)
+    c = _gco_phasor()
+    pred = np.stack(
+        [
+            np.real((np.linalg.matrix_power(link, i) - np.eye(3)) @ c * np.exp(1j * fj.N0 * t[:, None]))
+            for i in range(8)
+        ],
+        axis=1,
+    )
+    err = np.asarray(traj.q_err)
+    assert np.abs(pred).max() > 5e-3
+    assert np.abs(err - pred)[late].max() < 2e-2 * np.abs(pred).max()
+
+
+def test_zero_order_hold_tends_to_ideal():
+    sc = scenario(CHAIN, "nonlinear")
+    x0 = sc.initial_state(1)
+    T = sc.t_final / 4
+    ideal = fj.simulate(sc.network, x0, sc.gains, t_final=T, num_saves=41)
+    gaps = []
+    for Ts in (0.04, 0.02, 0.01):
+        tr = fj.simulate(sc.network, x0, sc.gains, t_final=T, num_saves=41, comm=fj.Comm("sampled", sample_period=Ts))
+        gaps.append(float(np.abs(np.asarray(tr.q) - np.asarray(ideal.q)).max()))
+    assert gaps[0] > 0.1  # holding 0.04 h is visibly not ideal
+    np.testing.assert_allclose(gaps[1] / gaps[0], 0.5, rtol=0.05)  # first order in Ts
+    np.testing.assert_allclose(gaps[2] / gaps[1], 0.5, rtol=0.05)
+
+
+def test_fixed_step_ideal_matches_adaptive():
+    """The discrete simulator with its drop machinery on but (almost surely) no drops is the
+    ideal network: RK4 at dt = 0.005 h against diffrax at 1e-8."""
+    sc = scenario(MESH, "nonlinear")
+    x0 = sc.initial_state(2)
+    ideal = fj.simulate(sc.network, x0, sc.gains, num_saves=41)
+    tr = fj.simulate(sc.network, x0, sc.gains, num_saves=41, comm=fj.Comm(drop_prob=1e-12))
+    assert np.abs(np.asarray(tr.q) - np.asarray(ideal.q)).max() < 1e-6
+    assert np.abs(np.asarray(tr.u) - np.asarray(ideal.u)).max() < 1e-4
+
+
+@pytest.mark.parametrize("mode,kw", [("sampled", {"sample_period": 0.02}), ("delayed", {"delay": 0.05})])
+def test_drop_probability_zero_equals_no_drops(mode, kw):
+    sc = scenario(CHAIN, "nonlinear")
+    x0 = sc.initial_state(3)
+    T = 2.0  # dt = 0.005 h divides the packet period: the same steps with and without packets
+    plain = fj.simulate(sc.network, x0, sc.gains, t_final=T, num_saves=41, comm=fj.Comm(mode, **kw))
+    lossless = fj.simulate(
+        sc.network, x0, sc.gains, t_final=T, num_saves=41, comm=fj.Comm(mode, drop_prob=1e-12, packet_period=0.02, **kw)
+    )
+    # Per-edge held packets that always arrive reproduce the per-node channel.
+    assert np.abs(np.asarray(lossless.q) - np.asarray(plain.q)).max() < 1e-9
+    lossy = fj.simulate(
+        sc.network, x0, sc.gains, t_final=T, num_saves=41, comm=fj.Comm(mode, drop_prob=0.5, packet_period=0.02, **kw)
+    )
+    assert np.abs(np.asarray(lossy.q) - np.asarray(plain.q)).max() > 1e-3
+
+
+def test_seeded_runs_are_reproducible_bit_for_bit():
+    sc = scenario(CHAIN, "nonlinear")
+    x0 = sc.initial_state(4)
+    T = sc.t_final / 4
+    kw = dict(t_final=T, num_saves=21, noise=fj.Noise(q_std=0.01, p_std=0.005, seed=3))
+    a = fj.simulate(sc.network, x0, sc.gains, comm=fj.Comm("sampled", sample_period=0.02, drop_prob=0.3, seed=7), **kw)
+    b = fj.simulate(sc.network, x0, sc.gains, comm=fj.Comm("sampled", sample_period=0.02, drop_prob=0.3, seed=7), **kw)
+    c = fj.simulate(sc.network, x0, sc.gains, comm=fj.Comm("sampled", sample_period=0.02, drop_prob=0.3, seed=8), **kw)
+    assert np.array_equal(np.asarray(a.q), np.asarray(b.q)) and np.array_equal(np.asarray(a.u), np.asarray(b.u))
+    assert not np.array_equal(np.asarray(a.q), np.asarray(c.q))
+
+
+def test_noise_zero_is_noise_free_and_noise_scales():
+    sc = scenario(CHAIN, "nonlinear")
+    x0 = sc.initial_state(4)
+    T = sc.t_final / 4
+    comm = fj.Comm("sampled", sample_period=0.02)
+    base = fj.simulate(sc.network, x0, sc.gains, t_final=T, num_saves=21, comm=comm)
+    quiet = fj.simulate(sc.network, x0, sc.gains, t_final=T, num_saves=21, comm=comm, noise=fj.Noise(0.0, 0.0, 1))
+    assert np.array_equal(np.asarray(base.q), np.asarray(quiet.q))
+    d1, d2 = (
+        np.abs(
+            np.asarray(
+                fj.simulate(sc.network, x0, sc.gains, t_final=T, num_saves=21, comm=comm, noise=fj.Noise(s, 0.0, 1)).q
+            )
+            - np.asarray(base.q)
+        ).max()
+        for s in (1e-3, 2e-3)
+    )
+    assert d1 > 1e-5
+    np.testing.assert_allclose(d2 / d1, 2.0, rtol=1e-6)  # the closed loop is linear in the noise
+
+
+@pytest.mark.parametrize("kind", ["axis", "norm"])
+def test_saturation_limits_and_large_limit_is_unsaturated(kind):
+    sc = scenario(MESH, "nonlinear")
+    x0 = sc.initial_state(5)
+    T = sc.t_final / 4
+    ideal = fj.simulate(sc.network, x0, sc.gains, t_final=T, num_saves=41)
+    free = fj.simulate(sc.network, x0, sc.gains, t_final=T, num_saves=41, saturation=fj.Saturation(1e6, kind))
+    assert np.abs(np.asarray(free.q) - np.asarray(ideal.q)).max() < 1e-6
+    umax = 0.5 * float(np.abs(np.asarray(ideal.u)).max())
+    tight = fj.simulate(sc.network, x0, sc.gains, t_final=T, num_saves=41, saturation=fj.Saturation(umax, kind))
+    u = np.asarray(tight.u)
+    size = np.abs(u).max(axis=-1) if kind == "axis" else np.linalg.norm(u, axis=-1)
+    assert size.max() <= umax * (1 + 1e-12)
+    assert size.max() >= umax * (1 - 1e-9)  # it binds
+
+
+def _dense_masked(dst, src, inv_deg, b, w):
+    N = b.shape[0]
+    W = np.zeros((N, N))
+    np.add.at(W, (dst, src), w)
+    return np.linalg.solve(np.eye(N) - W, b)
+
+
+@pytest.mark.parametrize("shape", [CHAIN, MESH])
+def test_masked_loop_is_exact(shape):
+    net = scenario(shape, "nonlinear").network
+    loop = _discrete.make_loop(net)
+    rng = np.random.default_rng(0)
+    b = rng.normal(size=(net.num_agents, 3))
+    live = rng.random(net.dst.shape[0]) < 0.6
+    w = live * np.asarray(net.inv_degree)[np.asarray(net.dst)]
+    want = _dense_masked(np.asarray(net.dst), np.asarray(net.src), None, b, w)
+    np.testing.assert_allclose(np.asarray(loop.masked(jnp.asarray(b), jnp.asarray(w))), want, atol=1e-12)
+    # The generic level scan agrees with the chain's associative scan.
+    lv = _discrete.edge_levels(net)
+    np.testing.assert_allclose(np.asarray(lv(jnp.asarray(b), jnp.asarray(w))), want, atol=1e-12)
+
+
+def test_saturated_loop_is_solved_by_forward_substitution():
+    """pdot_i = drift_i + sat(v_i + mean_j pdot_j): the level scan against a NumPy sweep."""
+    net = scenario(MESH, "nonlinear").network
+    lv = _discrete.edge_levels(net)
+    rng = np.random.default_rng(1)
+    N = net.num_agents
+    drift, v = rng.normal(size=(N, 3)), 3 * rng.normal(size=(N, 3))
+    sat = fj.Saturation(1.5)
+    w = np.asarray(net.inv_degree)[np.asarray(net.dst)]
+    vp = jnp.asarray(np.concatenate([v, np.zeros((1, 3))]))
+    dp = jnp.asarray(np.concatenate([drift, np.zeros((1, 3))]))
+    got = np.asarray(lv(jnp.asarray(drift), jnp.asarray(w), post=lambda i, m: dp[i] + sat(vp[i] + m)))
+    want = np.zeros((N, 3))
+    dst, src = np.asarray(net.dst), np.asarray(net.src)
+    for i in range(N):  # C order is topological on a mesh
+        m = sum(w[e] * want[src[e]] for e in np.nonzero(dst == i)[0])
+        want[i] = drift[i] + np.clip(v[i] + m, -1.5, 1.5)
+    np.testing.assert_allclose(got, want, atol=1e-12)
+
+
+def test_gradients_through_the_discrete_simulator():
+    sc = scenario(CHAIN, "nonlinear")
+    q0, p0 = (jnp.asarray(x) for x in sc.initial_state(6))
+    comm = fj.Comm("delayed", delay=0.05)
+    plan = _discrete.make_plan(comm, 2.0, 2)
+    loop = _discrete.make_loop(sc.network)
+
+    def loss(scale):
+        g = fj.Gains(K=sc.gains.K * scale, Jbar=sc.gains.Jbar, Rbar=sc.gains.Rbar)
+        return _discrete.rollout(sc.network, g, q0, p0, comm, plan, loop, save=False)["cost"]
+
+    grad = jax.grad(loss)(1.0)
+    h = 1e-5
+    fd = (loss(1.0 + h) - loss(1.0 - h)) / (2 * h)
+    np.testing.assert_allclose(grad, fd, rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        ({"mode": "radio"}, "`mode` must be one of"),
+        ({"mode": "delayed"}, "`delay` must be a positive number of hours with mode='delayed', got None"),
+        ({"mode": "delayed", "delay": -1.0}, "`delay` must be a positive"),
+        ({"mode": "ideal", "delay": 0.1}, "`delay` is only used with mode='delayed'"),
+        ({"mode": "sampled"}, "`sample_period` must be a positive"),
+        ({"mode": "estimated", "filter_tau": 0.0}, "`filter_tau` must be a positive"),
+        ({"drop_prob": 1.0}, r"`drop_prob` must be a probability in \[0, 1\), got 1.0"),
+        ({"packet_period": 0.0}, "`packet_period` must be a positive"),
+        ({"seed": -1}, "`seed` must be a non-negative int"),
+    ],
+)
+def test_comm_validation(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        fj.Comm(**kwargs)
+
+
+def test_other_setting_validation():
+    with pytest.raises(ValueError, match="`umax` must be a positive number"):
+        fj.Saturation(0.0)
+    with pytest.raises(ValueError, match="`kind` must be 'axis' or 'norm', got 'box'"):
+        fj.Saturation(1.0, "box")
+    with pytest.raises(ValueError, match="`q_std` must be a number >= 0"):
+        fj.Noise(q_std=-1.0)
+    sc = scenario(CHAIN, "nonlinear")
+    x0 = sc.initial_state(0)
+    with pytest.raises(ValueError, match="`comm` must be a formation_jax Comm, got str"):
+        fj.simulate(sc.network, x0, sc.gains, comm="delayed")
+    with pytest.raises(ValueError, match="`ts` is not supported with non-ideal"):
+        fj.simulate(sc.network, x0, sc.gains, ts=np.linspace(0, 1, 5), comm=fj.Comm("delayed", delay=0.1))
+    with pytest.raises(ValueError, match="`dt` must be a positive number of hours"):
+        fj.simulate(sc.network, x0, sc.gains, comm=fj.Comm("delayed", delay=0.1), dt=-1.0)
