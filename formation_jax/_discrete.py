@@ -191,6 +191,13 @@ def make_loop(net: Network) -> Loop:
     return Loop(levels=edge_levels(net), chain_into=_chain_edges(net))
 
 
+def _mass_maps(net: Network):
+    """(M^-1 x, M x) with per-agent masses; identities when the mass is shared (MODEL.md)."""
+    if not net.hetero_mass:
+        return (lambda x: x), (lambda x: x)
+    return (lambda x: _matvec(net.model.M_inv, x)), (lambda x: _matvec(net.model.M, x))
+
+
 def _lagrange(theta):
     """Weights of the 4-point Lagrange interpolant on nodes -1, 0, 1, 2 at ``theta``."""
     t = theta
@@ -279,13 +286,16 @@ def rollout(
         pdot_r = _matvec(Mm, jnp.broadcast_to(ar[None, :], (N, n)))
         drift = net.plant.drift(q, p)
         out = {}
+        # With per-agent masses agents exchange velocities and accelerations (M^-1 p, M^-1 pdot)
+        # and scale what they receive by their own mass (Network.received_momentum).
+        to_v, from_v = _mass_maps(net)
         # Signals the senders put on the channel (per node), or their values at t - H.
         if mode == "delayed":
             sq, sp, sa = delayed(hist, t - comm.delay)
         elif mode == "sampled":
             sq = sp = sa = None
         else:
-            sq, sp, sa = qm, pm, None  # ideal: sa is the loop's unknown; estimated: not sent
+            sq, sp, sa = qm, to_v(pm), None  # ideal: sa is the loop's unknown; estimated: not sent
         if per_edge:
             live = d["live"][:, None]
             held = d["held"]  # (E, 3n)
@@ -295,23 +305,22 @@ def rollout(
                 rq = jnp.where(live, sq[src], held[:, :n])
                 rp = jnp.where(live, sp[src], held[:, n : 2 * n])
                 ra = None if sa is None else jnp.where(live, sa[src], held[:, 2 * n :])
-            mq, mp = edge_mean(rq), edge_mean(rp)
+            mq, mp = edge_mean(rq), from_v(edge_mean(rp))
         else:
             if mode == "sampled":
                 held = d["held"]  # (N, 3n)
                 sq, sp, sa = held[:, :n], held[:, n : 2 * n], held[:, 2 * n :]
-            mq, mp = net.neighbour_mean(sq), net.neighbour_mean(sp)
+            mq, mp = net.neighbour_mean(sq), from_v(net.neighbour_mean(sp))
             ra = None
         dw = None
         if mode == "estimated":
-            w = y["w"]
-            est = ((rp if per_edge else pm) - w) / comm.filter_tau
+            est = ((rp if per_edge else sp) - y["w"]) / comm.filter_tau
             dw = est
-            ma = edge_mean(est) if per_edge else net.neighbour_mean(est)
+            ma = from_v(edge_mean(est) if per_edge else net.neighbour_mean(est))
             if per_edge:
                 ra = est
         elif mode in ("delayed", "sampled"):
-            ma = edge_mean(ra) if per_edge else net.neighbour_mean(sa)
+            ma = from_v(edge_mean(ra) if per_edge else net.neighbour_mean(sa))
         q_star = jnp.where(lead, qr[None, :] + net.formation, mq + net.mean_offsets)
         p_star = jnp.where(lead, p_r, mp)
         v = feedback(net.model, gains, qm, pm, q_star, p_star)
@@ -320,24 +329,38 @@ def rollout(
             u = u_raw if sat is None else sat(u_raw)
             a = drift + u
         else:
+            base = drift + v + jnp.where(lead, pdot_r, 0.0)
             if ideal_plain:
-                a = net.solver(drift + v + jnp.where(lead, pdot_r, 0.0))
+                a = from_v(net.solver(to_v(base)))
             else:
+                # In accelerations alpha = M^-1 pdot: alpha_i = M_i^-1 base_i + mean over edges of
+                # (alpha_src if the packet arrived, else the held alpha).
                 if per_edge:
                     c = edge_mean((1.0 - live) * held[:, 2 * n :])
                     ew = d["live"].astype(q.dtype) * inv_deg[dst]
                 else:
                     c = jnp.zeros_like(q)
                     ew = inv_deg[dst]
-                c = jnp.where(lead, pdot_r, c)
                 if sat is None:
-                    a = loop.masked(drift + v + c, ew)
+                    alpha = loop.masked(to_v(base) + c, ew)
                 else:
-                    vc = jnp.concatenate([v + c, jnp.zeros((1, n), v.dtype)], axis=0)
-                    dr = jnp.concatenate([drift, jnp.zeros((1, n), v.dtype)], axis=0)
-                    a = loop.levels(drift, ew, post=lambda idx, m: dr[idx] + sat(vc[idx] + m))
+                    pad = lambda x: jnp.concatenate([x, jnp.zeros((1,) + x.shape[1:], x.dtype)], axis=0)  # noqa: E731
+                    vr_pad, dr_pad, c_pad = pad(v + jnp.where(lead, pdot_r, 0.0)), pad(drift), pad(c)
+                    if net.hetero_mass:
+                        M_pad, Mi_pad = pad(net.model.M), pad(net.model.M_inv)
+
+                        def post(idx, m):
+                            acc = dr_pad[idx] + sat(vr_pad[idx] + jnp.einsum("wij,wj->wi", M_pad[idx], c_pad[idx] + m))
+                            return jnp.einsum("wij,wj->wi", Mi_pad[idx], acc)
+                    else:
+
+                        def post(idx, m):
+                            return dr_pad[idx] + sat(vr_pad[idx] + c_pad[idx] + m)
+
+                    alpha = loop.levels(drift, ew, post=post)
+                a = from_v(alpha)
                 if per_edge:
-                    ra = jnp.where(live, a[src], held[:, 2 * n :])
+                    ra = jnp.where(live, alpha[src], held[:, 2 * n :])
             u = a - drift
         q_ref = qr[None, :] + net.formation
         u_ff = net.feedforward(t)
@@ -365,7 +388,8 @@ def rollout(
     def on_tick(d, out, k):
         d = dict(d)
         if mode == "sampled":
-            sample = jnp.concatenate([out["qm"], out["pm"], out["a"]], axis=1)
+            to_v, _ = _mass_maps(net)
+            sample = jnp.concatenate([out["qm"], to_v(out["pm"]), to_v(out["a"])], axis=1)
             if per_edge:
                 d["held"] = jnp.where(arrivals(k)[:, None], sample[src], d["held"])
             else:
@@ -388,17 +412,18 @@ def rollout(
     if noise is not None and noise.active:
         d0["nu"] = draw_noise(0)
     qm0, pm0 = measured(q0, p0, d0)
-    sig0 = jnp.concatenate([qm0, pm0, jnp.zeros_like(q0)], axis=1)
+    vm0 = _mass_maps(net)[0](pm0)
+    sig0 = jnp.concatenate([qm0, vm0, jnp.zeros_like(q0)], axis=1)
     if mode == "sampled" or per_edge:
         d0["held"] = sig0[src] if per_edge else sig0
     if per_edge:
         d0["live"] = arrivals(0) if mode != "sampled" else jnp.ones((E,), bool)
     y0 = {"q": q0, "p": p0, "c": jnp.zeros((), q0.dtype)}
     if mode == "estimated":
-        y0["w"] = pm0[src] if per_edge else pm0
+        y0["w"] = vm0[src] if per_edge else vm0
     hist0 = None
     if mode == "delayed":
-        hist0 = tuple(jnp.broadcast_to(x[None], (plan.slots, N, n)) for x in (qm0, pm0, jnp.zeros_like(q0)))
+        hist0 = tuple(jnp.broadcast_to(x[None], (plan.slots, N, n)) for x in (qm0, vm0, jnp.zeros_like(q0)))
 
     def step(carry, _):
         y, d, hist, k, ti, peak = carry
@@ -417,7 +442,9 @@ def rollout(
             y2, aux = rk4(t, dt, y, d, hist)
         if hist is not None:
             slot = jnp.mod(k, plan.slots)
-            hist = tuple(h.at[slot].set(x) for h, x in zip(hist, (aux["qm"], aux["pm"], aux["a"])))
+            to_v, _ = _mass_maps(net)
+            sent = (aux["qm"], to_v(aux["pm"]), to_v(aux["a"]))
+            hist = tuple(h.at[slot].set(x) for h, x in zip(hist, sent))
         peak = jnp.maximum(peak, err_norm(t + dt, y2))
         return (y2, d, hist, k + 1, ti, peak), (aux["u"] if save else None)
 

@@ -34,6 +34,11 @@ __all__ = [
     "hill",
     "HillPotential",
     "CWPotential",
+    "SSPotential",
+    "ScaledPotential",
+    "ss_coefficient",
+    "J2",
+    "R_EARTH",
     "MU_KM3_S2",
     "MU",
     "N0",
@@ -47,6 +52,9 @@ MU_KM3_S2 = 398600.4418
 MU = MU_KM3_S2 * 3600.0**2
 #: Mean motion of the paper's reference orbit, rad/h.
 N0 = 0.5307
+#: Earth's second zonal harmonic and equatorial radius (km), for the J2 model.
+J2 = 1.08262668e-3
+R_EARTH = 6378.137
 
 
 def orbit_radius(n0: float = N0, mu: float = MU) -> float:
@@ -185,13 +193,69 @@ class CWPotential(eqx.Module):
         return -1.5 * self.n0**2 * q[0] ** 2 + 0.5 * self.n0**2 * q[2] ** 2
 
 
-def hill(model: str = "nonlinear", n0: float = N0, mu: float = MU) -> Agents:
+class SSPotential(eqx.Module):
+    """Schweighart-Sedwick linearised J2 potential in the Hill frame:
+
+    U(q) = -(5 c^2 - 2) n0^2 x^2 / 2 + (n0 c)^2 z^2 / 2,  with G = [[0, -2 n0 c, 0], [2 n0 c, 0, 0], 0],
+
+    i.e. xdd - 2 n0 c yd - (5 c^2 - 2) n0^2 x = u_x, ydd + 2 n0 c xd = u_y, zdd + (n0 c)^2 z = u_z
+    (Schweighart and Sedwick, J. Guid. Control Dyn. 25(6), 2002), c = :func:`ss_coefficient`.
+    The cross-track equation is the in-plane limit of theirs: the deputy shares the chief's
+    inclination and node, so the differential forcing 2 l q cos(q t + phi) vanishes and q = n0 c.
+    """
+
+    n0: float = N0
+    c: float = 1.0
+
+    def __call__(self, q):
+        return -0.5 * (5 * self.c**2 - 2) * self.n0**2 * q[0] ** 2 + 0.5 * (self.n0 * self.c) ** 2 * q[2] ** 2
+
+
+def ss_coefficient(inclination_deg: float, n0: float = N0, mu: float = MU) -> float:
+    """c = sqrt(1 + s), s = 3 J2 Re^2 / (8 r0^2) (1 + 3 cos 2i), of the Schweighart-Sedwick model."""
+    r0 = orbit_radius(n0, mu)
+    s = 3.0 * J2 * R_EARTH**2 / (8.0 * r0**2) * (1.0 + 3.0 * np.cos(2.0 * np.radians(inclination_deg)))
+    return float(np.sqrt(1.0 + s))
+
+
+class ScaledPotential(eqx.Module):
+    """U_i(q) = theta_i U(q): the potential of an agent of mass theta_i (per-agent ``theta``)."""
+
+    base: Callable[..., Any]
+
+    def __call__(self, q, theta):
+        return theta * self.base(q)
+
+
+def hill(model: str = "nonlinear", n0: float = N0, mu: float = MU, mass=None, inclination: float = 55.0) -> Agents:
     """Spacecraft in the Hill frame: n = 3, M0 = I, R = 0, G = [[0,-2n0,0],[2n0,0,0],[0,0,0]].
 
-    ``model``: ``"nonlinear"`` (default) or ``"cw"`` (linear Clohessy-Wiltshire).
+    ``model``: ``"nonlinear"`` (default), ``"cw"`` (linear Clohessy-Wiltshire) or ``"j2"``
+    (Schweighart-Sedwick J2-linearised, :class:`SSPotential`, at ``inclination`` degrees).
+    ``mass``: optional per-agent masses (N,) > 0; then M_i = m_i I, G_i = m_i G and
+    U_i = m_i U (momenta p_i = m_i qdot_i, every force per unit mass unchanged).
     """
-    if model not in ("nonlinear", "cw"):
-        raise ValueError(f"`model` must be 'nonlinear' or 'cw', got {model!r}")
-    G = np.array([[0.0, -2.0 * n0, 0.0], [2.0 * n0, 0.0, 0.0], [0.0, 0.0, 0.0]])
-    potential = HillPotential(n0=n0, mu=mu) if model == "nonlinear" else CWPotential(n0=n0)
-    return Agents(M=np.eye(3), R=np.zeros((3, 3)), G=G, potential=potential)
+    if model not in ("nonlinear", "cw", "j2"):
+        raise ValueError(f"`model` must be 'nonlinear', 'cw' or 'j2', got {model!r}")
+    w = 2.0 * n0
+    if model == "nonlinear":
+        potential = HillPotential(n0=n0, mu=mu)
+    elif model == "cw":
+        potential = CWPotential(n0=n0)
+    else:
+        c = ss_coefficient(inclination, n0, mu)
+        potential = SSPotential(n0=n0, c=c)
+        w = 2.0 * n0 * c
+    G = np.array([[0.0, -w, 0.0], [w, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    if mass is None:
+        return Agents(M=np.eye(3), R=np.zeros((3, 3)), G=G, potential=potential)
+    m = np.asarray(mass, dtype=float)
+    if m.ndim != 1 or not np.all(np.isfinite(m)) or np.any(m <= 0):
+        raise ValueError(f"`mass` must be a 1-D array of positive masses, got shape {m.shape} with min {m.min()!r}")
+    return Agents(
+        M=m[:, None, None] * np.eye(3),
+        R=np.zeros((m.size, 3, 3)),
+        G=m[:, None, None] * G,
+        potential=ScaledPotential(potential),
+        potential_params=jnp.asarray(m),
+    )

@@ -9,7 +9,8 @@ Jbar, Rbar (and the initial state through the solve).
 
 Followers' references ([Frefrence]): q*_i = mean_j (q_j + Delta_ij),
 p*_i = mean_j p_j, pdot*_i = mean_j pdot_j (neighbours' actual accelerations
-at the same instant); leaders track q_r + f_i, p_r = M0 qdot_r,
+at the same instant; with per-agent masses, velocities and accelerations are
+matched instead, see :meth:`Network.received_momentum`); leaders track q_r + f_i, p_r = M0 qdot_r,
 pdot_r = M0 qddot_r.  Each agent's momentum rate is
 
     pdot_i = drift_i(q_i, p_i) + u_i,    u_i = feedback_i + pdot*_i,
@@ -105,6 +106,23 @@ class Network(eqx.Module):
             s = jax.ops.segment_sum(x[self.src], self.dst, num_segments=self.num_agents)
         return self.inv_degree[:, None] * s
 
+    @property
+    def hetero_mass(self) -> bool:
+        """Per-agent mass matrices: followers then match velocities (see :meth:`received_momentum`)."""
+        return self.model.M.ndim == 3
+
+    def received_momentum(self, x):
+        """p*_i from the neighbours' momenta (or pdot*_i from their momentum rates), (N, n).
+
+        MODEL.md: the mean of the neighbours' values.  With per-agent masses M_i (outside
+        MODEL.md, whose M0 is shared) following a neighbour's *momentum* would make the
+        formation drift, so agents exchange velocities: M_i mean_j M_j^-1 x_j, which is the
+        plain mean when the masses are equal.
+        """
+        if self.hetero_mass:
+            return _matvec(self.model.M, self.neighbour_mean(self.model.velocity(x)))
+        return self.neighbour_mean(x)
+
     def accelerations(self, t, q, p, gains: Gains, controls: bool = True):
         """Solve the closed loop at one instant: returns (pdot, u), each (N, n).
 
@@ -125,7 +143,7 @@ class Network(eqx.Module):
         p_r = _matvec(model.M, jnp.broadcast_to(vr[None, :], (N, n)))
         pdot_r = _matvec(model.M, jnp.broadcast_to(ar[None, :], (N, n)))
         q_star = jnp.where(lead, qr[None, :] + self.formation, self.neighbour_mean(q) + self.mean_offsets)
-        p_star = jnp.where(lead, p_r, self.neighbour_mean(p))
+        p_star = jnp.where(lead, p_r, self.received_momentum(p))
         if self.exact_model:
             F = gains.Jbar - gains.Rbar
             b = -_matvec(gains.K, q - q_star) + _matvec(F, model.velocity(p - p_star))
@@ -133,7 +151,11 @@ class Network(eqx.Module):
         else:
             drift = self.plant.drift(q, p)
             b = drift + feedback(model, gains, q, p, q_star, p_star)
-        pdot = self.solver(b + jnp.where(lead, pdot_r, 0.0))
+        b = b + jnp.where(lead, pdot_r, 0.0)
+        if self.hetero_mass:  # solve for accelerations qdd = M^-1 pdot: alpha = M^-1 b + W alpha
+            pdot = _matvec(model.M, self.solver(model.velocity(b)))
+        else:
+            pdot = self.solver(b)
         return pdot, (pdot - drift if controls else None)
 
     def vector_field(self, t, y, gains: Gains):

@@ -58,15 +58,45 @@ class Scenario:
         return perturbed_states(*self.reference_state(0.0), seed, batch)
 
 
-def paper_sff(shape=(3, 2), model: str = "nonlinear", offsets=None, n0: float = N0, d: float = 5.0) -> Scenario:
+def paper_sff(
+    shape=(3, 2),
+    model: str = "nonlinear",
+    offsets=None,
+    n0: float = N0,
+    d: float = 5.0,
+    *,
+    truth: str | None = None,
+    mass_spread: float = 0.0,
+    gain_spread: float = 0.0,
+    hetero_seed: int = 0,
+    inclination: float = 55.0,
+) -> Scenario:
     """The paper's example on any mesh: Hill-frame spacecraft, GCO leader reference
     (d = 5 km), MODEL.md's offsets, the paper gains, one orbit.
 
     ``shape``: mesh shape, e.g. (3, 2) (the paper), (64,), (8, 8), (4, 4, 3).
-    ``model``: ``"nonlinear"`` (default) or ``"cw"``.
+    ``model``: the controller's model, ``"nonlinear"`` (default), ``"cw"`` or ``"j2"``.
+    ``truth``: the plant when it differs from the controller's model (model mismatch), e.g.
+    ``model="cw", truth="nonlinear"`` or ``truth="j2"`` (Schweighart-Sedwick, at ``inclination``).
+    ``mass_spread``: heterogeneous agents, masses m_i ~ U[1 - s, 1 + s] (seeded by
+    ``hetero_seed``), known to the controller.  ``gain_spread``: heterogeneous gains,
+    K_i = k_i K0 and Rb_i = r_i Rb0 with k_i, r_i ~ U[1 - s, 1 + s].
     """
     graph = mesh(shape, offsets)
     if graph.n != 3:
         raise ValueError(f"`offsets` must be 3-vectors for spacecraft, got length {graph.n}")
-    net = network(graph, hill(model, n0=n0), gco(d=d, n0=n0))
-    return Scenario(graph=graph, network=net, gains=paper_gains(), t_final=orbit_period(n0), model=model)
+    for name, v in (("mass_spread", mass_spread), ("gain_spread", gain_spread)):
+        if not (0.0 <= v < 1.0):
+            raise ValueError(f"`{name}` must be in [0, 1) (a relative spread), got {v!r}")
+    N = graph.num_agents
+    rng = np.random.default_rng(int(hetero_seed))
+    mass = rng.uniform(1 - mass_spread, 1 + mass_spread, N) if mass_spread > 0 else None
+    ctrl = hill(model, n0=n0, mass=mass, inclination=inclination)
+    plant = ctrl if truth is None or truth == model else hill(truth, n0=n0, mass=mass, inclination=inclination)
+    net = network(graph, plant, gco(d=d, n0=n0), model=None if plant is ctrl else ctrl)
+    gains = paper_gains()
+    if gain_spread > 0:
+        k = rng.uniform(1 - gain_spread, 1 + gain_spread, N)[:, None, None]
+        r = rng.uniform(1 - gain_spread, 1 + gain_spread, N)[:, None, None]
+        gains = Gains(K=k * np.asarray(gains.K), Jbar=np.asarray(gains.Jbar), Rbar=r * np.asarray(gains.Rbar))
+    return Scenario(graph=graph, network=net, gains=gains, t_final=orbit_period(n0), model=model)

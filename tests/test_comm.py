@@ -264,3 +264,28 @@ def test_other_setting_validation():
         fj.simulate(sc.network, x0, sc.gains, ts=np.linspace(0, 1, 5), comm=fj.Comm("delayed", delay=0.1))
     with pytest.raises(ValueError, match="`dt` must be a positive number of hours"):
         fj.simulate(sc.network, x0, sc.gains, comm=fj.Comm("delayed", delay=0.1), dt=-1.0)
+
+
+def test_heterogeneous_masses_match_velocities():
+    """Per-agent masses M_i = m_i I: followers match their neighbours' velocities, so each
+    follower's local error e_i = qt_i - qt_(i-1) obeys its own LTI system
+    M_i e'' = -K e + F e' (A_i below), and the discrete simulator agrees with the adaptive one."""
+    import scipy.linalg
+
+    sc = fj.paper_sff(CHAIN, mass_spread=0.3, hetero_seed=2)
+    m = np.asarray(sc.network.plant.M)[:, 0, 0]
+    assert m.std() > 0.05
+    x0 = sc.initial_state(7)
+    traj = fj.simulate(sc.network, x0, sc.gains, t_final=4.0, num_saves=41)
+    qe = np.asarray(traj.q_err)
+    ve = np.asarray(traj.p_err) / m[None, :, None]  # velocity errors
+    K = np.asarray(sc.gains.K)
+    F = np.asarray(sc.gains.Jbar - sc.gains.Rbar)
+    for i in range(1, CHAIN[0]):
+        A = np.block([[np.zeros((3, 3)), np.eye(3)], [-K / m[i], F / m[i]]])
+        e0 = np.concatenate([qe[0, i] - qe[0, i - 1], ve[0, i] - ve[0, i - 1]])
+        want = np.stack([scipy.linalg.expm(A * t) @ e0 for t in np.asarray(traj.t)])
+        got = np.concatenate([qe[:, i] - qe[:, i - 1], ve[:, i] - ve[:, i - 1]], axis=1)
+        assert np.abs(got - want).max() < 1e-6 * np.abs(want).max()
+    disc = fj.simulate(sc.network, x0, sc.gains, t_final=4.0, num_saves=41, comm=fj.Comm(drop_prob=1e-12))
+    assert np.abs(np.asarray(disc.q) - np.asarray(traj.q)).max() < 1e-6
