@@ -15,6 +15,7 @@ _jax.config.update("jax_enable_x64", True)
 from . import graphs as graphs  # noqa: E402
 from ._simulate import SimulationError as SimulationError  # noqa: E402
 from ._simulate import Trajectory as Trajectory
+from ._simulate import needs_discrete as needs_discrete
 from ._simulate import save_trajectory as save_trajectory
 from ._simulate import simulate as simulate
 from ._simulate import solve as solve
@@ -28,6 +29,7 @@ from .agents import hill as hill
 from .agents import mechanical as mechanical
 from .agents import orbit_period as orbit_period
 from .agents import orbit_radius as orbit_radius
+from .agents import ss_coefficient as ss_coefficient
 from .analysis import amplification as amplification  # noqa: E402
 from .analysis import closed_loop_matrix as closed_loop_matrix
 from .analysis import contractivity_margin as contractivity_margin

@@ -226,9 +226,10 @@ def rollout(
 ):
     """One fixed-step run (pure; jit/grad/vmap it).
 
-    Returns a dict: ``cost`` (the integral of (1/N) sum_i |qt_i|^2 + rho |u_i - u_i^ff|^2 over
-    [0, t_final]), ``peak`` (sup over the step grid of max_i |(qt_i, pt_i)|), ``peak0``
-    (max_i |(qt_i, pt_i)(0)|), and when ``save``: ``q``, ``p``, ``u`` on the save grid (T, N, n).
+    Returns a dict: ``final`` (max_i |(qt_i, pt_i)(t_final)|), ``cost`` (the integral of
+    (1/N) sum_i |qt_i|^2 + rho |u_i - u_i^ff|^2 over [0, t_final]), ``peak`` (sup over the step
+    grid of max_i |(qt_i, pt_i)|), ``peak0`` (max_i |(qt_i, pt_i)(0)|), and when ``save``: ``q``,
+    ``p``, ``u`` on the save grid (T, N, n).
     """
     N, n = net.num_agents, net.n
     dt = plan.dt
@@ -470,4 +471,5 @@ def rollout(
         carry, _ = jax.lax.scan(step, carry, None, length=plan.num_steps)
     result["cost"] = carry[0]["c"]
     result["peak"] = carry[5]
+    result["final"] = err_norm(plan.t_final, carry[0])
     return result

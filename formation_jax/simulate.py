@@ -16,6 +16,7 @@ import warnings
 import numpy as np
 
 import formation_jax as fj
+from formation_jax import _cli
 
 
 def parse_offsets(text: str, dims: int) -> np.ndarray:
@@ -60,7 +61,6 @@ def build_parser():
     )
     ap.add_argument("--mesh", default="3x2", help="mesh shape: '16' (chain), '3x2', '4x4x3' (default 3x2)")
     ap.add_argument("--offsets", default=None, help="per-axis offsets 'x,y,z;x,y,z' (default MODEL.md's)")
-    ap.add_argument("--model", default="nonlinear", choices=("nonlinear", "cw"))
     ap.add_argument("--t-final", type=float, default=None, help="horizon in hours (default one orbit)")
     ap.add_argument("--num-saves", type=int, default=1001, help="save points from 0 to t-final inclusive")
     ap.add_argument("--x0", default=None, help="initial state .npz with q, p (N, 3)")
@@ -71,6 +71,8 @@ def build_parser():
     ap.add_argument("--max-steps", type=int, default=100_000)
     ap.add_argument("--out", default=None, help="write the trajectory (MODEL.md out.npz)")
     ap.add_argument("--plot", default=None, help="write the paper's figures (PNG)")
+    _cli.add_plant_args(ap)
+    _cli.add_setting_args(ap)
     return ap
 
 
@@ -116,13 +118,24 @@ def run(argv=None) -> int:
                 raise ValueError(f"--{name} must be a positive number, got {v}")
         if args.out and not args.out.endswith(".npz"):
             raise ValueError(f"--out must end in .npz, got {args.out!r}")
-        sc = fj.paper_sff(shape, model=args.model, offsets=offsets)
+        comm, saturation, noise = _cli.setting_from_args(args)
+        if args.gains is not None and args.gain_spread > 0:
+            raise ValueError("--gain-spread spreads the paper gains; it cannot be combined with --gains")
+        sc = fj.paper_sff(shape, offsets=offsets, **_cli.plant_kwargs(args))
         gains = sc.gains if args.gains is None else fj.load_gains(args.gains)
         if gains.n != 3:
             raise ValueError(f"gains must be 3 x 3 for spacecraft, got {gains.n} x {gains.n}")
         x0 = sc.initial_state(args.seed) if args.x0 is None else load_state(args.x0, sc.graph.num_agents, 3)
         absc = fj.spectral_abscissa(gains)
         margin, eps = fj.contractivity_margin(gains)
+        discrete = fj.needs_discrete(comm, saturation, noise)
+        if discrete and (args.rtol != 1e-8 or args.atol != 1e-8 or args.max_steps != 100_000):
+            raise ValueError(
+                "--rtol/--atol/--max-steps set the adaptive solver of the ideal network; "
+                "this setting runs fixed-step RK4 (use --dt)"
+            )
+        if args.dt is not None and not discrete:
+            raise ValueError("--dt is the step of the non-ideal simulator; the ideal network is adaptive (use --rtol)")
         if absc >= 0:
             warnings.warn(f"F_d is not Hurwitz (spectral abscissa {absc:.3g}); running anyway", stacklevel=2)
         if margin <= 0:
@@ -140,6 +153,10 @@ def run(argv=None) -> int:
             rtol=args.rtol,
             atol=args.atol,
             max_steps=args.max_steps,
+            comm=comm if discrete else None,
+            saturation=saturation,
+            noise=noise,
+            dt=args.dt,
         )
         c_n = fj.amplification(traj)
         if args.out:
@@ -147,14 +164,17 @@ def run(argv=None) -> int:
         if args.plot:
             from formation_jax.plotting import paper_figure
 
-            title = f"mesh {args.mesh}, {args.model} model, c_N = {c_n:.3f}"
+            title = f"mesh {args.mesh}, {args.model} model, {comm.describe()}, c_N = {c_n:.3f}"
             _atomic_write(args.plot, lambda p: paper_figure(traj, p, title=title))
     except (ValueError, OSError, fj.SimulationError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     qe = np.asarray(traj.q_err)
     print(
-        f"mesh {args.mesh} (N={sc.graph.num_agents}), {args.model}, t_final={float(traj.t[-1]):.4g} h, "
+        f"mesh {args.mesh} (N={sc.graph.num_agents}), {args.model}"
+        f"{'' if args.truth in (None, args.model) else ' controller on ' + args.truth + ' truth'}, "
+        f"comm {comm.describe()}{'' if saturation is None else f', umax {saturation.umax} ({saturation.kind})'}"
+        f"{'' if noise is None else f', noise q {noise.q_std} p {noise.p_std}'}, t_final={float(traj.t[-1]):.4g} h, "
         f"{int(traj.num_steps)} steps; abscissa(F_d)={absc:.4g}, contractivity margin={margin:.4g} "
         f"(eps={eps:.2g}); max |q err| at t0={np.abs(qe[0]).max():.4g} km, at t_final="
         f"{np.abs(qe[-1]).max():.3g} km; c_N={c_n:.4f}"

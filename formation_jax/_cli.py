@@ -1,0 +1,115 @@
+"""Command-line options shared by the simulators, the sweep and the tuner.
+
+``add_setting_args`` adds the communication / actuator / sensor options,
+``setting_from_args`` turns them into ``(comm, saturation, noise)`` with
+errors that name the flag; ``add_plant_args`` / ``plant_kwargs`` do the same
+for model mismatch and heterogeneity (``paper_sff`` keywords).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from .comm import MODES, Comm, Noise, Saturation
+
+__all__ = ["add_setting_args", "setting_from_args", "add_plant_args", "plant_kwargs", "setting_to_json"]
+
+
+def add_setting_args(ap: argparse.ArgumentParser, comm_default: str = "ideal"):
+    g = ap.add_argument_group("communication, actuators and sensors (default: the paper's ideal network)")
+    g.add_argument("--comm", default=comm_default, choices=MODES, help=f"communication mode (default {comm_default})")
+    g.add_argument("--delay", type=float, default=None, help="hours, with --comm delayed")
+    g.add_argument("--sample-period", type=float, default=None, help="hours, with --comm sampled")
+    g.add_argument("--filter-tau", type=float, default=None, help="hours, with --comm estimated")
+    g.add_argument("--drop-prob", type=float, default=0.0, help="probability that a packet on an edge is lost")
+    g.add_argument("--packet-period", type=float, default=0.01, help="hours between packets (drops, noise)")
+    g.add_argument("--comm-seed", type=int, default=0, help="seed of the packet losses")
+    g.add_argument("--umax", type=float, default=None, help="actuator limit, km/h^2")
+    g.add_argument("--saturation", default="axis", choices=("axis", "norm"), help="per axis or in norm")
+    g.add_argument("--noise-q", type=float, default=0.0, help="position measurement noise std, km")
+    g.add_argument("--noise-p", type=float, default=0.0, help="momentum measurement noise std, km/h")
+    g.add_argument("--noise-seed", type=int, default=0)
+    g.add_argument("--dt", type=float, default=None, help="largest fixed step of the non-ideal simulator, h")
+
+
+def _flag(msg: str) -> str:
+    """Name the CLI flag instead of the Python argument in a settings error."""
+    for py, cli in (
+        ("`delay`", "--delay"),
+        ("`sample_period`", "--sample-period"),
+        ("`filter_tau`", "--filter-tau"),
+        ("`drop_prob`", "--drop-prob"),
+        ("`packet_period`", "--packet-period"),
+        ("`seed`", "--comm-seed/--noise-seed"),
+        ("`umax`", "--umax"),
+        ("`q_std`", "--noise-q"),
+        ("`p_std`", "--noise-p"),
+        ("mode=", "--comm "),
+    ):
+        msg = msg.replace(py, cli)
+    return msg
+
+
+def setting_from_args(args):
+    """``(comm, saturation, noise)`` from parsed options (ValueError naming the flag)."""
+    try:
+        comm = Comm(
+            mode=args.comm,
+            delay=args.delay,
+            sample_period=args.sample_period,
+            filter_tau=args.filter_tau,
+            drop_prob=args.drop_prob,
+            packet_period=args.packet_period,
+            seed=args.comm_seed,
+        )
+        saturation = None if args.umax is None else Saturation(args.umax, args.saturation)
+        noise = Noise(args.noise_q, args.noise_p, args.noise_seed)
+    except ValueError as exc:
+        raise ValueError(_flag(str(exc))) from None
+    if args.dt is not None and not args.dt > 0:
+        raise ValueError(f"--dt must be a positive number of hours, got {args.dt}")
+    return comm, saturation, (noise if noise.active else None)
+
+
+def setting_to_json(comm, saturation, noise) -> dict:
+    return {
+        "comm": comm.mode,
+        "delay": comm.delay,
+        "sample_period": comm.sample_period,
+        "filter_tau": comm.filter_tau,
+        "drop_prob": comm.drop_prob,
+        "packet_period": comm.packet_period,
+        "comm_seed": comm.seed,
+        "umax": None if saturation is None else saturation.umax,
+        "saturation": "axis" if saturation is None else saturation.kind,
+        "noise_q": 0.0 if noise is None else noise.q_std,
+        "noise_p": 0.0 if noise is None else noise.p_std,
+        "noise_seed": 0 if noise is None else noise.seed,
+    }
+
+
+def add_plant_args(ap: argparse.ArgumentParser):
+    g = ap.add_argument_group("plant realism")
+    g.add_argument(
+        "--model", default="nonlinear", choices=("nonlinear", "cw", "j2"), help="the controller's model of the agents"
+    )
+    g.add_argument("--truth", default=None, choices=("nonlinear", "cw", "j2"), help="the plant, if not --model")
+    g.add_argument("--inclination", type=float, default=55.0, help="degrees, for the j2 model")
+    g.add_argument("--mass-spread", type=float, default=0.0, help="per-agent masses U[1-s, 1+s]")
+    g.add_argument("--gain-spread", type=float, default=0.0, help="per-agent K, Rbar scaled by U[1-s, 1+s]")
+    g.add_argument("--hetero-seed", type=int, default=0, help="seed of the mass and gain spreads")
+
+
+def plant_kwargs(args) -> dict:
+    for name in ("mass_spread", "gain_spread"):
+        v = getattr(args, name)
+        if not 0.0 <= v < 1.0:
+            raise ValueError(f"--{name.replace('_', '-')} must be in [0, 1), got {v}")
+    return {
+        "model": args.model,
+        "truth": args.truth,
+        "inclination": args.inclination,
+        "mass_spread": args.mass_spread,
+        "gain_spread": args.gain_spread,
+        "hetero_seed": args.hetero_seed,
+    }

@@ -1,0 +1,277 @@
+"""The SAS sweep: c_N against N for every communication mode.
+
+``python -m formation_jax.scalability --out DIR`` runs the controller on
+growing chains and 2-D meshes (up to 10^4 agents by default) from seeded
+initial states bounded by ``alpha`` (q_i(0) - q_i^ref(0) ~ alpha U[-1, 1]^3 km,
+p_i(0) - p_i^ref(0) ~ alpha U[-0.5, 0.5]^3 km/h, MODEL.md's draws scaled), and
+writes ``DIR/scalability.csv`` and ``.json`` (one row per graph, N and mode)
+and ``DIR/scalability.png`` (c_N against N, one curve per mode).
+
+Every run, the ideal one included, uses the same fixed-step RK4 simulator
+(:mod:`formation_jax._discrete`; ideal communication keeps its exact loop), so
+c_N = sup_t max_i |(qt_i, pt_i)(t)| / max_i |(qt_i, pt_i)(0)| is the sup over
+the same step grid for every mode.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import sys
+import time
+
+import equinox as eqx
+import numpy as np
+
+from . import _cli, _discrete
+from .comm import Comm, Noise, Saturation
+from .control import Gains, load_gains
+from .scenarios import paper_sff, perturbed_states
+
+__all__ = ["sweep", "mesh_shape", "mode_comm", "DEFAULT_SIZES", "DEFAULT_MODES"]
+
+DEFAULT_SIZES = (16, 64, 256, 1024, 4096, 10000)
+DEFAULT_MODES = ("ideal", "delayed", "sampled", "estimated")
+FIELDS = ("graph", "N", "shape", "mode", "setting", "c_N", "peak", "peak0", "final", "seconds", "steps")
+
+
+def mesh_shape(graph: str, num_agents: int) -> tuple[int, ...]:
+    """``"chain"`` -> (N,); ``"mesh"`` -> the most square (r, c) with r * c = N, r <= c."""
+    N = int(num_agents)
+    if N < 2:
+        raise ValueError(f"sizes must be >= 2 agents, got {num_agents}")
+    if graph == "chain":
+        return (N,)
+    if graph == "mesh":
+        r = max(d for d in range(1, int(np.sqrt(N)) + 1) if N % d == 0)
+        if r == 1:
+            raise ValueError(f"N = {N} is prime: no 2-D mesh; pick a composite size")
+        return (r, N // r)
+    raise ValueError(f"graphs must be 'chain' or 'mesh', got {graph!r}")
+
+
+def mode_comm(mode: str, delay=0.05, sample_period=0.02, filter_tau=0.05, drop_prob=0.0, packet_period=0.01, seed=0):
+    """The :class:`Comm` of one sweep mode with the sweep's parameters."""
+    kw = {
+        "delayed": {"delay": delay},
+        "sampled": {"sample_period": sample_period},
+        "estimated": {"filter_tau": filter_tau},
+    }
+    return Comm(mode, drop_prob=drop_prob, packet_period=packet_period, seed=seed, **kw.get(mode, {}))
+
+
+@eqx.filter_jit
+def _run(net, gains, q0, p0, comm, plan, loop, saturation, noise):
+    return _discrete.rollout(net, gains, q0, p0, comm, plan, loop, saturation, noise, save=False)
+
+
+def sweep(
+    graphs=("chain", "mesh"),
+    sizes=DEFAULT_SIZES,
+    comms=None,
+    *,
+    alpha: float = 1.0,
+    seed: int = 0,
+    t_final: float | None = None,
+    gains: Gains | None = None,
+    saturation: Saturation | None = None,
+    noise: Noise | None = None,
+    dt: float | None = None,
+    plant: dict | None = None,
+    progress=None,
+) -> list[dict]:
+    """c_N for every graph kind, size and communication setting; one dict per run (FIELDS).
+
+    ``comms``: a list of :class:`Comm` (default: :data:`DEFAULT_MODES` via :func:`mode_comm`).
+    ``plant``: keywords of :func:`formation_jax.paper_sff` (model, truth, spreads).
+    """
+    if not (np.isfinite(alpha) and alpha > 0):
+        raise ValueError(f"`alpha` must be > 0 (the bound of the initial errors), got {alpha!r}")
+    comms = [mode_comm(m) for m in DEFAULT_MODES] if comms is None else list(comms)
+    rows = []
+    for graph in graphs:
+        for N in sizes:
+            shape = mesh_shape(graph, N)
+            sc = paper_sff(shape, **(plant or {}))
+            g = sc.gains if gains is None else gains
+            q_ref, p_ref = sc.reference_state(0.0)
+            q0, p0 = perturbed_states(q_ref, p_ref, seed)
+            q0 = q_ref + alpha * (q0 - q_ref)
+            p0 = p_ref + alpha * (p0 - p_ref)
+            T = sc.t_final if t_final is None else float(t_final)
+            loop = _discrete.make_loop(sc.network)
+            for comm in comms:
+                plan = _discrete.make_plan(comm, T, 2, dt)
+                start = time.perf_counter()
+                res = _run(sc.network, g, q0, p0, comm, plan, loop, saturation, noise)
+                peak, peak0, final = (float(res[k]) for k in ("peak", "peak0", "final"))
+                row = {
+                    "graph": graph,
+                    "N": int(np.prod(shape)),
+                    "shape": "x".join(map(str, shape)),
+                    "mode": comm.mode,
+                    "setting": comm.describe(),
+                    "c_N": peak / peak0 if np.isfinite(peak) else float("inf"),
+                    "peak": peak,
+                    "peak0": peak0,
+                    "final": final,
+                    "seconds": time.perf_counter() - start,
+                    "steps": plan.num_steps,
+                }
+                rows.append(row)
+                if progress is not None:
+                    progress(row)
+    return rows
+
+
+def plot_sweep(rows, path, title=None):
+    from .plotting import pyplot
+
+    plt = pyplot()
+    graphs = list(dict.fromkeys(r["graph"] for r in rows))
+    fig, axes = plt.subplots(1, len(graphs), figsize=(5.5 * len(graphs), 4.2), squeeze=False)
+    for ax, graph in zip(axes[0], graphs):
+        for setting in dict.fromkeys(r["setting"] for r in rows):
+            sel = [r for r in rows if r["graph"] == graph and r["setting"] == setting]
+            ax.plot([r["N"] for r in sel], [r["c_N"] for r in sel], "o-", label=setting)
+        ax.set_xscale("log")
+        ax.set_xlabel("N (agents)")
+        ax.set_ylabel("c_N")
+        ax.set_title(f"{graph}s")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def build_parser():
+    ap = argparse.ArgumentParser(
+        prog="python -m formation_jax.scalability",
+        description="c_N against N on chains and 2-D meshes for each communication mode (SAS sweep).",
+    )
+    ap.add_argument("--out", required=True, help="output directory (created)")
+    ap.add_argument("--graphs", default="chain,mesh", help="comma list of chain, mesh")
+    ap.add_argument("--sizes", default=",".join(map(str, DEFAULT_SIZES)), help="comma list of agent counts")
+    ap.add_argument("--modes", default=",".join(DEFAULT_MODES), help="comma list of communication modes")
+    ap.add_argument("--delay", type=float, default=0.05, help="hours (delayed mode)")
+    ap.add_argument("--sample-period", type=float, default=0.02, help="hours (sampled mode)")
+    ap.add_argument("--filter-tau", type=float, default=0.05, help="hours (estimated mode)")
+    ap.add_argument("--drop-prob", type=float, default=0.0, help="packet loss probability, every mode")
+    ap.add_argument("--packet-period", type=float, default=0.01, help="hours between packets")
+    ap.add_argument("--comm-seed", type=int, default=0)
+    ap.add_argument("--umax", type=float, default=None, help="actuator limit, km/h^2")
+    ap.add_argument("--saturation", default="axis", choices=("axis", "norm"))
+    ap.add_argument("--noise-q", type=float, default=0.0)
+    ap.add_argument("--noise-p", type=float, default=0.0)
+    ap.add_argument("--noise-seed", type=int, default=0)
+    ap.add_argument("--alpha", type=float, default=1.0, help="scale of MODEL.md's initial perturbation")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the initial states")
+    ap.add_argument("--t-final", type=float, default=None, help="hours (default one orbit)")
+    ap.add_argument("--dt", type=float, default=None, help="largest RK4 step, hours (default 0.005)")
+    ap.add_argument("--gains", default=None, help="gains.json (default the paper's)")
+    _cli.add_plant_args(ap)
+    return ap
+
+
+def _parse_list(text, cast, name):
+    try:
+        vals = [cast(v.strip()) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"--{name} must be a comma-separated list, got {text!r}") from None
+    if not vals:
+        raise ValueError(f"--{name} is empty")
+    return vals
+
+
+def run(argv=None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    try:
+        graphs = _parse_list(args.graphs, str, "graphs")
+        sizes = _parse_list(args.sizes, int, "sizes")
+        modes = _parse_list(args.modes, str, "modes")
+        for g in graphs:
+            if g not in ("chain", "mesh"):
+                raise ValueError(f"--graphs entries must be chain or mesh, got {g!r}")
+        for N in sizes:
+            for g in graphs:
+                mesh_shape(g, N)
+        ns = argparse.Namespace(
+            **{**vars(args), "comm": "ideal", "delay": None, "sample_period": None, "filter_tau": None}
+        )
+        _, saturation, noise = _cli.setting_from_args(ns)
+        comms = []
+        for m in modes:
+            try:
+                comms.append(
+                    mode_comm(
+                        m,
+                        args.delay,
+                        args.sample_period,
+                        args.filter_tau,
+                        args.drop_prob,
+                        args.packet_period,
+                        args.comm_seed,
+                    )
+                )
+            except ValueError as exc:
+                raise ValueError(_cli._flag(str(exc))) from None
+        gains = None if args.gains is None else load_gains(args.gains)
+        plant = _cli.plant_kwargs(args)
+        if not (np.isfinite(args.alpha) and args.alpha > 0):
+            raise ValueError(f"--alpha must be > 0, got {args.alpha}")
+        os.makedirs(args.out, exist_ok=True)
+    except (ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+    def progress(r):
+        print(
+            f"{r['graph']:5s} N={r['N']:6d} {r['setting']:28s} c_N={r['c_N']:.4f}  final={r['final']:.3g}  "
+            f"{r['seconds']:.1f} s",
+            flush=True,
+        )
+
+    rows = sweep(
+        graphs,
+        sizes,
+        comms,
+        alpha=args.alpha,
+        seed=args.seed,
+        t_final=args.t_final,
+        gains=gains,
+        saturation=saturation,
+        noise=noise,
+        dt=args.dt,
+        plant=plant,
+        progress=progress,
+    )
+    with open(os.path.join(args.out, "scalability.csv"), "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+    meta = {
+        "rows": rows,
+        "alpha": args.alpha,
+        "seed": args.seed,
+        "command": " ".join(sys.argv),
+        "setting": {"umax": args.umax, "noise_q": args.noise_q, "noise_p": args.noise_p, **plant},
+    }
+    with open(os.path.join(args.out, "scalability.json"), "w") as fh:
+        json.dump(meta, fh, indent=1)
+    plot_sweep(rows, os.path.join(args.out, "scalability.png"), title=f"SAS sweep, alpha = {args.alpha}")
+    print(f"wrote {args.out}/scalability.csv, scalability.json, scalability.png")
+    return 0
+
+
+def main():
+    sys.exit(run())
+
+
+if __name__ == "__main__":
+    main()
