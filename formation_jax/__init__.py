@@ -12,7 +12,10 @@ import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
-from . import graphs as graphs  # noqa: E402
+from . import cli as cli  # noqa: E402
+from . import graphs as graphs
+from . import pde as pde
+from ._discrete import FixedStep as FixedStep
 from ._simulate import SimulationError as SimulationError  # noqa: E402
 from ._simulate import Trajectory as Trajectory
 from ._simulate import needs_discrete as needs_discrete

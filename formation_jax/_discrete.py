@@ -37,7 +37,7 @@ from .comm import Comm, Noise, Saturation
 from .control import Gains, feedback
 from .network import Network
 
-__all__ = ["Plan", "make_plan", "rollout", "edge_levels"]
+__all__ = ["Plan", "make_plan", "rollout", "edge_levels", "FixedStep"]
 
 
 class Plan(eqx.Module):
@@ -468,8 +468,47 @@ def rollout(
             u=jnp.concatenate([us, out["u"][None]]),
         )
     else:
-        carry, _ = jax.lax.scan(step, carry, None, length=plan.num_steps)
+        # Reverse mode keeps only the carry per step and recomputes the stages (memory O(steps * N)).
+        carry, _ = jax.lax.scan(jax.checkpoint(step), carry, None, length=plan.num_steps)
     result["cost"] = carry[0]["c"]
     result["peak"] = carry[5]
     result["final"] = err_norm(plan.t_final, carry[0])
     return result
+
+
+class FixedStep(eqx.Module):
+    """A network under a (non-ideal) setting as a pure function of gains and initial state.
+
+    ``FixedStep(net, comm, t_final)(gains, q0, p0)`` returns :func:`rollout`'s summary
+    (``cost``, ``loss`` = cost / t_final, ``peak``, ``peak0``, ``c_N``, ``final``) of one run; jit,
+    grad and vmap it (the tuner's robust loss and the SAS sweep use it).  The schedule and
+    the loop structures are built once here, from the concrete network.
+    """
+
+    net: Network
+    comm: Comm
+    plan: Plan
+    loop: Loop
+    saturation: Saturation | None = None
+    noise: Noise | None = None
+    rho: float = eqx.field(static=True, default=1e-2)
+
+    def __init__(self, net, comm=None, t_final=None, *, saturation=None, noise=None, dt=None, rho=1e-2):
+        from .agents import orbit_period
+
+        self.net = net
+        self.comm = Comm() if comm is None else comm
+        t_final = orbit_period(getattr(net.ref, "n0", None) or 0.5307) if t_final is None else float(t_final)
+        self.plan = make_plan(self.comm, t_final, 2, dt)
+        self.loop = make_loop(net)
+        self.saturation = saturation
+        self.noise = noise if noise is not None and noise.active else None
+        self.rho = float(rho)
+
+    def __call__(self, gains, q0, p0):
+        r = rollout(
+            self.net, gains, q0, p0, self.comm, self.plan, self.loop, self.saturation, self.noise, self.rho, save=False
+        )
+        r["loss"] = r["cost"] / self.plan.t_final
+        r["c_N"] = r["peak"] / r["peak0"]
+        return r

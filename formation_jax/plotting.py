@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["paper_figure", "plot_errors", "plot_paths", "pyplot"]
+__all__ = ["paper_figure", "plot_errors", "plot_paths", "plot_heatmap", "pyplot"]
 
 
 def pyplot():
@@ -80,3 +80,27 @@ def paper_figure(traj, path=None, title=None):
         fig.savefig(path, dpi=110)
         plt.close(fig)
     return fig
+
+
+def plot_heatmap(ax, traj, axis: int = 0, component=None, log=False, cmap="viridis"):
+    """The z-t heat map of the error field (the paper's 2-D view): |qt|(z^k, t) along mesh
+    axis ``axis`` (on D >= 2 meshes the max over the other axes), or one ``component``.
+
+    z^k = i^k / (r^k - 1) ([definition3]).  Returns the image for a colorbar.
+    """
+    from .pde import field
+
+    f = field(traj)  # (T, r1, ..., rD, n)
+    val = np.linalg.norm(f, axis=-1) if component is None else np.abs(f[..., component])
+    other = tuple(k + 1 for k in range(f.ndim - 2) if k != axis)
+    if other:
+        val = val.max(axis=other)
+    r = traj.shape[axis]
+    t = np.asarray(traj.t)
+    data = np.log10(np.maximum(val, 1e-16)) if log else val
+    im = ax.imshow(
+        data.T, aspect="auto", origin="lower", extent=(t[0], t[-1], 0.0, 1.0), cmap=cmap, interpolation="nearest"
+    )
+    ax.set_xlabel("t [h]")
+    ax.set_ylabel(f"z^{axis + 1} (agent index / {r - 1})")
+    return im

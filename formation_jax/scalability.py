@@ -25,7 +25,8 @@ import time
 import equinox as eqx
 import numpy as np
 
-from . import _cli, _discrete
+from . import _discrete
+from . import cli as _cli
 from .comm import Comm, Noise, Saturation
 from .control import Gains, load_gains
 from .scenarios import paper_sff, perturbed_states
@@ -63,8 +64,8 @@ def mode_comm(mode: str, delay=0.05, sample_period=0.02, filter_tau=0.05, drop_p
 
 
 @eqx.filter_jit
-def _run(net, gains, q0, p0, comm, plan, loop, saturation, noise):
-    return _discrete.rollout(net, gains, q0, p0, comm, plan, loop, saturation, noise, save=False)
+def _run(model, gains, q0, p0):
+    return model(gains, q0, p0)
 
 
 def sweep(
@@ -101,11 +102,10 @@ def sweep(
             q0 = q_ref + alpha * (q0 - q_ref)
             p0 = p_ref + alpha * (p0 - p_ref)
             T = sc.t_final if t_final is None else float(t_final)
-            loop = _discrete.make_loop(sc.network)
             for comm in comms:
-                plan = _discrete.make_plan(comm, T, 2, dt)
+                model = _discrete.FixedStep(sc.network, comm, T, saturation=saturation, noise=noise, dt=dt)
                 start = time.perf_counter()
-                res = _run(sc.network, g, q0, p0, comm, plan, loop, saturation, noise)
+                res = _run(model, g, q0, p0)
                 peak, peak0, final = (float(res[k]) for k in ("peak", "peak0", "final"))
                 row = {
                     "graph": graph,
@@ -118,7 +118,7 @@ def sweep(
                     "peak0": peak0,
                     "final": final,
                     "seconds": time.perf_counter() - start,
-                    "steps": plan.num_steps,
+                    "steps": model.plan.num_steps,
                 }
                 rows.append(row)
                 if progress is not None:

@@ -16,7 +16,7 @@ import warnings
 import numpy as np
 
 import formation_jax as fj
-from formation_jax import _cli
+from formation_jax import cli as _cli
 
 
 def parse_offsets(text: str, dims: int) -> np.ndarray:

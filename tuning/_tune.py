@@ -16,7 +16,7 @@ import numpy as np
 import formation_jax as fj
 
 from . import params as params_mod
-from .objective import Objective
+from .objective import Objective, RobustObjective
 from .optimizer import Feasibility, TunerState, check_feasible, guarded, make_optimizer
 from .sharding import shard_batch
 from .surrogate import barrier
@@ -62,6 +62,21 @@ class TuneConfig:
     checkpoints: int | None = None  # reverse-mode checkpoints; None sizes them to 1 GiB
     max_shrink: int = 6
     barrier: float = 1e-3
+    # The setting the loss is measured in (robust tuning); defaults are the paper's ideal network.
+    truth: str | None = None
+    comm: str = "ideal"
+    delay: float | None = None
+    sample_period: float | None = None
+    filter_tau: float | None = None
+    drop_prob: float = 0.0
+    packet_period: float = 0.01
+    comm_seed: int = 0
+    umax: float | None = None
+    saturation: str = "axis"
+    noise_q: float = 0.0
+    noise_p: float = 0.0
+    noise_seed: int = 0
+    dt: float | None = None
     command: str = ""
 
     def __post_init__(self):
@@ -83,8 +98,20 @@ class TuneConfig:
             raise ValueError(f"`horizon` must be > 0 hours, got {self.horizon}")
         if self.gains_kind not in ("shared", "per_agent", "field"):
             raise ValueError(f"`gains_kind` must be shared, per_agent or field, got {self.gains_kind!r}")
-        if self.model not in ("nonlinear", "cw"):
-            raise ValueError(f"`model` must be 'nonlinear' or 'cw', got {self.model!r}")
+        for name in ("model", "truth"):
+            v = getattr(self, name)
+            if v not in ("nonlinear", "cw", "j2") and not (name == "truth" and v is None):
+                raise ValueError(f"`{name}` must be 'nonlinear', 'cw' or 'j2', got {v!r}")
+        self.setting()  # validates the communication / actuator / sensor fields
+
+    def setting(self):
+        """``(comm, saturation, noise)`` of the loss (ValueError naming the field if invalid)."""
+        return fj.cli.setting_from_args(self)
+
+    @property
+    def robust(self) -> bool:
+        """True when the loss is measured off the paper's ideal network (fixed-step simulator)."""
+        return fj.needs_discrete(*self.setting())
 
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
@@ -109,6 +136,8 @@ class TuneResult:
     history: list
     scenario: fj.Scenario
     config: TuneConfig
+    c_n_start: float | None = None  # robust runs: worst c_N over the validation states, start gains
+    c_n_final: float | None = None  # the same for the returned gains
 
 
 class Problem:
@@ -116,7 +145,7 @@ class Problem:
 
     def __init__(self, cfg: TuneConfig, start_gains: fj.Gains | None = None):
         self.cfg = cfg
-        self.scenario = fj.paper_sff(cfg.mesh, model=cfg.model)
+        self.scenario = fj.paper_sff(cfg.mesh, model=cfg.model, truth=cfg.truth)
         sc = self.scenario
         n = sc.network.n
         if cfg.gains_kind == "shared":
@@ -127,15 +156,21 @@ class Problem:
             self.param = params_mod.field(sc.graph, cfg.field_degree, n)
         self.start_gains = sc.gains if start_gains is None else start_gains
         t_final = sc.t_final if cfg.horizon is None else float(cfg.horizon)
-        self.objective = Objective(
-            sc.network,
-            t_final,
-            rho=cfg.rho,
-            rtol=cfg.rtol,
-            atol=cfg.atol,
-            max_steps=cfg.max_steps,
-            checkpoints=cfg.checkpoints,
-        )
+        if cfg.robust:
+            comm, saturation, noise = cfg.setting()
+            self.objective = RobustObjective(
+                fj.FixedStep(sc.network, comm, t_final, saturation=saturation, noise=noise, dt=cfg.dt, rho=cfg.rho)
+            )
+        else:
+            self.objective = Objective(
+                sc.network,
+                t_final,
+                rho=cfg.rho,
+                rtol=cfg.rtol,
+                atol=cfg.atol,
+                max_steps=cfg.max_steps,
+                checkpoints=cfg.checkpoints,
+            )
         q, p = sc.initial_states(cfg.seed, cfg.batch)
         self.train = (shard_batch(jnp.asarray(q)), shard_batch(jnp.asarray(p)))
         q, p = sc.initial_states(cfg.seed + VALIDATION_SEED_OFFSET, cfg.val_batch)
@@ -160,6 +195,12 @@ class Problem:
 
     def validation_loss(self, theta) -> float:
         return float(self._val(theta, *self.val))
+
+    def validation_amplification(self, gains: fj.Gains) -> float:
+        """Worst c_N over the validation states in the loss's (non-ideal) setting."""
+        model = self.objective.model
+        c = jax.vmap(lambda q, p: model(gains, q, p)["c_N"])(*self.val)
+        return float(jnp.max(c))
 
     def theta0(self):
         return jnp.asarray(self.param.theta(self.start_gains, self.scenario.graph.num_agents))
@@ -307,6 +348,12 @@ def tune(
             best = (val, int(state.step), state.theta)
     best_val, best_step, best_theta = best
     gains = prob.gains_of(best_theta)
+    c_n = {}
+    if cfg.robust:
+        c_n = dict(
+            c_n_start=prob.validation_amplification(prob.gains_of(prob.theta0())),
+            c_n_final=prob.validation_amplification(gains),
+        )
     return TuneResult(
         gains=gains,
         theta=np.asarray(best_theta),
@@ -317,4 +364,5 @@ def tune(
         history=history,
         scenario=prob.scenario,
         config=cfg,
+        **c_n,
     )

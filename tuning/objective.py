@@ -20,7 +20,7 @@ import jax.numpy as jnp
 
 import formation_jax as fj
 
-__all__ = ["Objective", "running_cost"]
+__all__ = ["Objective", "RobustObjective", "running_cost"]
 
 
 def running_cost(net: fj.Network, t, q, p, gains: fj.Gains, rho: float):
@@ -93,6 +93,25 @@ class Objective(eqx.Module):
     def per_sample(self, gains, q0, p0):
         ck = self.num_checkpoints(2 * q0.size + q0.shape[0])  # the whole batch's state
         return jax.vmap(lambda g, q, p: self._one(g, q, p, ck), in_axes=(None, 0, 0))(gains, q0, p0)
+
+    def __call__(self, gains, q0, p0):
+        return jnp.mean(self.per_sample(gains, q0, p0))
+
+
+class RobustObjective(eqx.Module):
+    """The same loss measured in a non-ideal setting (delays, sampling, estimation, drops,
+    saturation, noise): the fixed-step simulator :class:`formation_jax.FixedStep`, whose
+    running cost is an RK4 state on the step grid.  Same interface as :class:`Objective`;
+    reverse mode stores one state per step (``jax.checkpoint`` on the step)."""
+
+    model: fj.FixedStep
+
+    def per_sample(self, gains, q0, p0):
+        def one(q, p):
+            val = self.model(gains, q, p)["loss"]
+            return jnp.where(jnp.isfinite(val), val, jnp.inf)
+
+        return jax.vmap(one)(q0, p0)
 
     def __call__(self, gains, q0, p0):
         return jnp.mean(self.per_sample(gains, q0, p0))

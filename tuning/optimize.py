@@ -28,7 +28,8 @@ def build_parser():
     ap = argparse.ArgumentParser(prog="python -m tuning.optimize", description=__doc__.split("\n\n")[0])
     ap.add_argument("--agents", type=int, default=64, help="agents; the most square 2-D mesh is used (64 -> 8x8)")
     ap.add_argument("--mesh", default=None, help="mesh shape RxC (overrides --agents)")
-    ap.add_argument("--model", default=d.model, choices=("nonlinear", "cw"))
+    ap.add_argument("--model", default=d.model, choices=("nonlinear", "cw", "j2"), help="the controller's model")
+    ap.add_argument("--truth", default=None, choices=("nonlinear", "cw", "j2"), help="the plant, if not --model")
     ap.add_argument("--steps", type=int, default=d.steps, help="optimiser steps")
     ap.add_argument("--batch", type=int, default=d.batch, help="Monte Carlo initial states per step")
     ap.add_argument("--val-batch", type=int, default=d.val_batch, help="validation initial states")
@@ -50,6 +51,7 @@ def build_parser():
     ap.add_argument("--out", default=None, help="output directory (default runs/<timestamp>)")
     ap.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR")
     ap.add_argument("--no-plot", action="store_true", help="skip tuning.png")
+    fj.cli.add_setting_args(ap)
     return ap
 
 
@@ -74,6 +76,23 @@ class Progress:
         self.stream.flush()
 
 
+_SETTING_FIELDS = (
+    "comm",
+    "delay",
+    "sample_period",
+    "filter_tau",
+    "drop_prob",
+    "packet_period",
+    "comm_seed",
+    "umax",
+    "saturation",
+    "noise_q",
+    "noise_p",
+    "noise_seed",
+    "dt",
+)
+
+
 def _config_from_args(args, argv) -> TuneConfig:
     shape = fj.graphs.parse_mesh(args.mesh) if args.mesh else most_square_mesh(args.agents)
     if len(shape) != 2 and args.mesh is None:
@@ -96,6 +115,8 @@ def _config_from_args(args, argv) -> TuneConfig:
         rtol=args.rtol,
         atol=args.atol,
         barrier=args.barrier,
+        truth=args.truth,
+        **{k: getattr(args, k) for k in _SETTING_FIELDS},
         command=" ".join(["python -m tuning.optimize", *map(shlex.quote, argv)]),
     )
 
@@ -118,8 +139,13 @@ def write_outputs(out_dir, result, plot=True):
         batch=cfg.batch,
         val_batch=cfg.val_batch,
         margin_floor=cfg.margin_floor,
+        setting=fj.cli.setting_to_json(*cfg.setting()),
+        truth=cfg.truth or cfg.model,
         command=cfg.command,
     )
+    if cfg.robust:
+        meta["c_N_start"] = result.c_n_start
+        meta["c_N_final"] = result.c_n_final
     if g.per_agent:
         meta["per_agent"] = {k: np.asarray(getattr(g, k)).tolist() for k in ("K", "Jbar", "Rbar")}
         mean = fj.Gains(*(np.asarray(getattr(g, k)).mean(axis=0) for k in ("K", "Jbar", "Rbar")))
@@ -157,8 +183,11 @@ def run(argv=None) -> int:
             with open(os.path.join(out_dir, "config.json"), "w") as fh:
                 json.dump({"config": cfg.to_json(), "start": start}, fh, indent=2)
         start_gains = fj.load_gains(start) if start else None
+        comm, saturation, noise = cfg.setting()
+        where = comm.describe() + ("" if saturation is None else f", umax {saturation.umax}")
+        where += "" if noise is None else f", noise q {noise.q_std} p {noise.p_std}"
         print(
-            f"tuning mesh {'x'.join(map(str, cfg.mesh))} ({cfg.model}), {cfg.steps} steps, "
+            f"tuning mesh {'x'.join(map(str, cfg.mesh))} ({cfg.model}), comm {where}, {cfg.steps} steps, "
             f"batch {cfg.batch}, output {out_dir}",
             file=sys.stderr,
         )
@@ -178,6 +207,8 @@ def run(argv=None) -> int:
         f"best step {result.best_step}; contractivity margin {result.feasibility.margin:.4g}, "
         f"abscissa {result.feasibility.abscissa:.4g}; wrote {out_dir}/gains.json"
     )
+    if cfg.robust:
+        print(f"in this setting c_N (validation states, worst) {result.c_n_start:.4g} -> {result.c_n_final:.4g}")
     return 0
 
 
