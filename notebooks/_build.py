@@ -1,4 +1,5 @@
-"""Regenerate the notebooks' sources: ``python notebooks/_build.py`` (then execute them)."""
+"""Regenerate the notebooks' sources: ``python notebooks/_build.py`` (then ``ruff check --fix notebooks``
+and execute them, e.g. with nbclient; they are stored with their outputs)."""
 
 import nbformat as nbf
 
@@ -47,33 +48,86 @@ paper = nb(
 
 scal = nb(
     [
-        "md:# 02 — Scalability (ideal communication) and the z-t view\n\nc_N against N for chains and 2-D meshes, "
-        "with the acceleration loop solved exactly. (Delayed, sampled and estimated communication are not "
-        "implemented yet; see the project's issues.)",
-        HEADER,
-        "rows = []\nfor shape in [(10,), (100,), (1000,), (4, 4), (16, 16), (48, 48)]:\n"
-        "    sc = fj.paper_sff(shape, model='cw')\n"
-        "    tr = fj.simulate(sc.network, sc.initial_state(1), sc.gains, t_final=6.0, num_saves=121, rtol=1e-7, "
-        "atol=1e-7, save_controls=False)\n"
-        "    rows.append((shape, sc.graph.num_agents, fj.amplification(tr)))\n    print(shape, rows[-1][1:])",
-        "for D in (1, 2):\n    pts = [(n, c) for s, n, c in rows if len(s) == D]\n"
-        "    plt.semilogx(*zip(*pts), 'o-', label=f'{D}-D mesh')\nplt.xlabel('N'); plt.ylabel('c_N'); "
-        "plt.ylim(0, 2); plt.legend(); plt.grid(alpha=.3)",
-        "md:## The field qt(z, t) along a chain of 200 agents\n\nz = i / (N - 1) is the mesh coordinate of "
-        "[definition3]. With ideal communication every agent's error obeys the same LTI system, so the map is "
-        "flat in z at each t up to the initial draws: no wave of amplification travels down the chain.",
-        "sc = fj.paper_sff((200,), model='cw')\ntr = fj.simulate(sc.network, sc.initial_state(2), sc.gains, "
-        "t_final=6.0, num_saves=241, save_controls=False)\n"
-        "E = np.linalg.norm(np.asarray(tr.q_err), axis=-1)\n"
-        "plt.imshow(np.log10(E.T + 1e-12), aspect='auto', origin='lower', extent=[0, 6, 0, 1], cmap='viridis')\n"
-        "plt.colorbar(label='log10 |qt| [km]'); plt.xlabel('t [h]'); plt.ylabel('z')",
-        "md:## The separable time factor T(t) of [eq:second-order] and the matrix B of [eq:lyapanovEq]",
-        "g = fj.paper_gains()\nK, J, R = (np.asarray(getattr(g, k)) for k in ('K', 'Jbar', 'Rbar'))\n"
-        "F1, F2 = K, -(J - R)\nB = np.block([[np.zeros((3, 3)), np.eye(3)], [-F1, -F2]])\n"
-        "print('eig B:', np.round(np.linalg.eigvals(B), 4))\n"
-        "# Lyapunov check of the paper: V = y1'K y1/2 + y2'y2/2 gives dV/dt = y2'(J - R)y2 <= 0\n"
-        "P = np.block([[K, np.zeros((3, 3))], [np.zeros((3, 3)), np.eye(3)]])\n"
-        "print('max eig of sym(P B):', np.linalg.eigvalsh(0.5 * (P @ B + B.T @ P)).max())",
+        "md:# 02 — Scalability, real communication, and the PDE view\n\nc_N (MODEL.md) against N on chains and "
+        "2-D meshes for each communication mode, the z-t heat map, one link's frequency response, and the "
+        "paper's PDE model checked against the network. Sizes are small so the notebook runs in CI; "
+        "`python -m formation_jax.scalability --out DIR` runs the same sweep up to 10^4 agents.",
+        HEADER + "\nfrom formation_jax import scalability, pde\nfrom formation_jax.plotting import plot_heatmap",
+        "md:## The SAS sweep\n\nEvery run uses the same fixed-step RK4 simulator (ideal communication keeps its "
+        "exact acceleration loop), one orbit, MODEL.md's seeded initial states. Modes: ideal; every received "
+        "value 0.05 h old; zero-order hold of 0.02 h; no acceleration sent, the receiver filters "
+        "s/(0.05 s + 1) of the received momentum.",
+        "comms = [scalability.mode_comm(m) for m in scalability.DEFAULT_MODES]\n"
+        "rows = scalability.sweep(('chain', 'mesh'), (16, 64, 256), comms)\n"
+        "for r in rows:\n    print(f\"{r['graph']:5s} N={r['N']:4d} {r['setting']:20s} c_N = {r['c_N']:.4g}\")",
+        "fig, ax = plt.subplots(1, 2, figsize=(12, 4))\nfor a, graph in zip(ax, ('chain', 'mesh')):\n"
+        "    for c in comms:\n        sel = [r for r in rows if r['graph'] == graph and r['setting'] == c.describe()]\n"
+        "        a.loglog([r['N'] for r in sel], [r['c_N'] for r in sel], 'o-', label=c.describe())\n"
+        "    a.set_title(graph + 's'); a.set_xlabel('N'); a.set_ylabel('c_N'); a.grid(alpha=.3, which='both'); "
+        "a.legend(fontsize=8)",
+        "md:## Why: one link's frequency response\n\nWith exact cancellation a follower's trajectory is its "
+        "neighbour's passed through a link transfer T(s). Ideal: T = 1 (errors pass with gain exactly 1). "
+        "Delayed: T = exp(-sH), |T| = 1 at every frequency, so disturbances do not grow, but the formation lags the "
+        "leader by i H at depth i, a tracking error that grows with depth until it saturates at the size of the "
+        "orbit. Estimated: T(s) = (s^2 I - F s + K)^-1 (s^2/(tau s + 1) I - F s + K) = I - tau s^3 (...)^-1, so "
+        "|T(j w)|^2 = 1 + (tau w^3 / K)^2 + ... > 1 at low frequencies for *every* choice of gains: chains are "
+        "string unstable and c_N grows geometrically with depth.",
+        "g = fj.paper_gains(); K = np.asarray(g.K); F = np.asarray(g.Jbar - g.Rbar); tau = 0.05\n"
+        "w = np.logspace(-1, 3, 400)\n"
+        "def link(s):\n    return np.linalg.solve(s * s * np.eye(3) - F * s + K, s * s / (tau * s + 1) * np.eye(3) "
+        "- F * s + K)\n"
+        "gain = [np.linalg.svd(link(1j * x), compute_uv=False)[0] for x in w]\n"
+        "plt.semilogx(w, gain, label='estimated, tau = 0.05 h'); plt.axhline(1, color='k', lw=.8, label='ideal, delayed')\n"
+        "plt.xlabel('w [rad/h]'); plt.ylabel('max singular value of T(jw)'); plt.legend(); plt.grid(alpha=.3)\n"
+        "print('peak gain', max(gain), 'at w =', w[int(np.argmax(gain))], 'rad/h')",
+        "md:## The field qt(z, t) along a chain of 128 agents (z = i / (N - 1), [definition3])\n\nIdeal: every agent "
+        "decays on its own, nothing travels. Delayed: the lag builds up down the chain. Estimated: a wave grows "
+        "as it travels.",
+        "sc = fj.paper_sff((128,))\nx0 = sc.initial_state(2)\nfig, ax = plt.subplots(1, 3, figsize=(15, 3.8))\n"
+        "for a, c in zip(ax, comms[:1] + comms[1:2] + comms[3:]):\n"
+        "    tr = fj.simulate(sc.network, x0, sc.gains, t_final=6.0, num_saves=241, comm=c)\n"
+        "    im = plot_heatmap(a, tr, log=True); a.set_title(c.describe()); fig.colorbar(im, ax=a, "
+        "label='log10 |qt| [km]')",
+        "md:## Drops and saturation\n\nPackets lost with probability 0.3 (the receiver holds the last value), "
+        "and actuators limited to 20 km/h^2 per axis, on a 16x16 mesh.",
+        "from formation_jax import Comm, Saturation\nsc = fj.paper_sff((16, 16))\nx0 = sc.initial_state(3)\n"
+        "for name, kw in [('ideal', {}), ('ideal, 30 % drops', dict(comm=Comm(drop_prob=0.3))),\n"
+        "                 ('sampled 0.02 h, 30 % drops', dict(comm=Comm('sampled', sample_period=0.02, drop_prob=0.3))),\n"
+        "                 ('ideal, |u_k| <= 20', dict(saturation=Saturation(20.0)))]:\n"
+        "    tr = fj.simulate(sc.network, x0, sc.gains, num_saves=201, **kw)\n"
+        "    print(f'{name:28s} c_N = {fj.amplification(tr):.4f}, max |u| = {np.abs(np.asarray(tr.u)).max():.1f}')",
+        "md:## The PDE view\n\nThe separable time factor T(t) of [eq:second-order], the matrix B of "
+        "[eq:lyapanovEq], its eigenvalues and the paper's Lyapunov check (V = y1'K y1/2 + y2'M0 y2/2, "
+        "dV/dt = -y2'Rb y2).",
+        "B = pde.pde_matrix(g)\nchk = pde.lyapunov_check(g)\nprint('eig B:', np.round(chk.eigenvalues, 4))\n"
+        "print('abscissa', chk.abscissa, '| max eig sym(Jb - Rb) =', chk.vdot_max, '| LaSalle:', chk.lasalle, "
+        "'| stable:', chk.stable)\n"
+        "t = np.linspace(0, 8, 200)\nT = pde.time_factor(g, [1.0, 0.5, -0.5], [0, 0, 0], t)\n"
+        "plt.plot(t, T, label=['T_x', 'T_y', 'T_z']); plt.xlabel('t [h]'); plt.ylabel('T(t)'); plt.legend(); "
+        "plt.grid(alpha=.3)",
+        "md:### The network against its continuum model as r grows\n\nA smooth initial profile g(z) on chains of r "
+        "agents, compared with the continuum solution qt(z, t) = Phi(t) g(z) of the PDE, and the backward "
+        "difference of [finitediffrence] against d qt / dz; independent draws (MODEL.md) for contrast.",
+        "study = pde.continuum_study(sizes=(8, 32, 128, 512))\n"
+        "print(f\"{'r':>4s} {'delta':>8s} {'match':>9s} {'residual':>9s} {'dz err (z_i)':>13s} {'dz err (mid)':>13s} "
+        "{'|dz| random':>12s}\")\n"
+        "for r in study:\n    print(f\"{r['r']:4d} {r['delta']:8.4f} {r['match']:9.1e} {r['residual']:9.1e} "
+        "{r['grad_error_pointwise']:13.2e} {r['grad_error']:13.2e} {r['grad_random']:12.1f}\")",
+        "md:What this shows, and where the paper's PDE statement does not hold:\n\n"
+        "* The network does not approximate the PDE better as r grows: it satisfies the PDE's operator "
+        "(qt_tt + F2 qt_t + F1 qt = 0) *exactly* at every agent for every r (residual ~1e-12), so its errors are "
+        "the continuum solution sampled at the grid points to solver tolerance on every mesh, coarse or fine.\n"
+        "* Refinement only makes the backward difference converge to the derivative: first order at z_i as "
+        "[finitediffrence] reads, second order at midpoints, and only for smooth initial data.\n"
+        "* For independent initial draws there is no continuum field: differences grow like r, and the separable "
+        "form X(z) T(t) does not hold. The uniform bound holds agent by agent, |x_i(t)| <= sup_t ||expm(A t)|| "
+        "|x_i(0)|.\n"
+        "* [eq:BC]'s qt(0, t) = 0 needs the leader on its reference, and no agent enforces the Neumann condition.\n"
+        "* Off the ideal network the operator residual is O(1): the PDE model no longer describes the network.",
+        "sc = fj.paper_sff((8,))\nx0 = sc.initial_state(0)\nfor c in comms:\n"
+        "    tr = fj.simulate(sc.network, x0, sc.gains, t_final=2.0, num_saves=41, comm=c)\n"
+        "    print(f'{c.describe():20s} max |operator residual| = "
+        "{np.abs(pde.operator_residual(sc.network, sc.gains, tr)).max():.2e}')",
     ]
 )
 
@@ -101,6 +155,19 @@ tune = nb(
         "big = fj.paper_sff((64, 64))\nq0, p0 = big.initial_states(7, 4)\nfor gains, name in ((big.gains, 'paper'), "
         "(res.gains, 'tuned at 64')):\n    s = summarize(rollouts(big.network, gains, q0, p0, big.t_final))\n"
         "    print(f\"{name:12s} loss {s['loss_mean']:.5f} +- {s['loss_sem']:.5f}, c_N max {s['c_n_max']:.3f}\")",
+        "md:## Robust tuning: the loss measured with estimated accelerations\n\nNo acceleration is sent; "
+        "followers filter the received momentum (tau = 0.05 h). The tuner minimises the same loss in that setting "
+        "(fixed-step simulator, same guards); the tuned gains are then compared with the paper's under the same "
+        "setting: the worst c_N over the 4x4 validation states, and c_N on a chain of 128 agents, where the "
+        "estimated link's gain above 1 compounds. No gains can make that gain <= 1 (notebook 02), so at best tuning "
+        "lowers the growth; it cannot remove it.",
+        "from formation_jax import scalability\n\n"
+        "rob = tune(TuneConfig(mesh=(4, 4), steps=20, comm='estimated', filter_tau=0.05, val_every=5))\n"
+        "print('validation loss', rob.loss_initial, '->', rob.loss_final, '| c_N', rob.c_n_start, '->', "
+        "rob.c_n_final)\n"
+        "est = [scalability.mode_comm('estimated')]\nfor gains, name in ((fj.paper_gains(), 'paper'), (rob.gains, "
+        "'robust')):\n    r = scalability.sweep(('chain',), (128,), est, gains=gains)[0]\n"
+        "    print(f\"{name:7s} chain of 128, estimated: c_N = {r['c_N']:.4g}\")",
     ]
 )
 

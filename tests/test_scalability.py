@@ -1,0 +1,94 @@
+"""The SAS sweep CLI and robust tuning in a non-ideal setting."""
+
+import csv
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+
+import formation_jax as fj
+from formation_jax import scalability
+from tuning._tune import TuneConfig, _problem, tune
+from tuning.optimize import run as optimize_run
+
+
+def _one_agent_bound(gains, horizon):
+    A = fj.closed_loop_matrix(gains)
+    return max(np.linalg.norm(scipy.linalg.expm(A * t), 2) for t in np.linspace(0, horizon, 400))
+
+
+def test_sweep_cli_writes_table_and_plot(tmp_path, capsys):
+    out = str(tmp_path / "sas")
+    argv = ["--out", out, "--sizes", "16,64", "--modes", "ideal,delayed", "--t-final", "3.0", "--delay", "0.1"]
+    assert scalability.run(argv) == 0
+    for f in ("scalability.csv", "scalability.json", "scalability.png"):
+        assert os.path.getsize(os.path.join(out, f)) > 0
+    with open(os.path.join(out, "scalability.csv")) as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 2 * 2 * 2  # graphs x sizes x modes
+    assert {r["shape"] for r in rows} == {"16", "64", "4x4", "8x8"}
+    bound = _one_agent_bound(fj.paper_gains(), 3.0)
+    ideal = [float(r["c_N"]) for r in rows if r["mode"] == "ideal"]
+    late = {(r["graph"], int(r["N"])): float(r["c_N"]) for r in rows if r["mode"] == "delayed"}
+    assert max(ideal) <= bound * (1 + 1e-6)  # flat in N: never above the one-agent bound
+    assert late[("chain", 64)] > 1.5 * late[("chain", 16)] > 2 * bound  # the lag grows with depth
+    meta = json.load(open(os.path.join(out, "scalability.json")))
+    assert len(meta["rows"]) == 8 and meta["alpha"] == 1.0
+    assert "c_N=" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "argv,msg",
+    [
+        (["--sizes", "7", "--graphs", "mesh"], "N = 7 is prime"),
+        (["--modes", "radio"], "`mode` must be one of"),
+        (["--delay", "-1"], "--delay must be a positive number of hours"),
+        (["--sizes", "8,x"], "--sizes must be a comma-separated list"),
+        (["--alpha", "0"], "--alpha must be > 0"),
+        (["--graphs", "ring"], "--graphs entries must be chain or mesh"),
+    ],
+)
+def test_sweep_cli_rejects_bad_input(tmp_path, capsys, argv, msg):
+    out = str(tmp_path / "never")
+    assert scalability.run(["--out", out, *argv]) == 2
+    assert msg in capsys.readouterr().err
+    assert not os.path.exists(out)
+
+
+def test_alpha_scales_the_initial_errors():
+    comm = fj.Comm("delayed", delay=0.05)
+    a, b = (scalability.sweep(("chain",), (16,), [comm], alpha=s, t_final=0.5)[0] for s in (1.0, 0.5))
+    np.testing.assert_allclose(b["peak0"], 0.5 * a["peak0"], rtol=1e-12)
+
+
+ROBUST = dict(
+    mesh=(3, 2), steps=3, batch=2, val_batch=2, horizon=2.0, val_every=3, lr=0.05, comm="estimated", filter_tau=0.05
+)
+
+
+def test_robust_tuning_uses_the_setting():
+    cfg = TuneConfig(**ROBUST)
+    assert cfg.robust
+    prob = _problem(cfg)
+    # The robust validation loss is the fixed-step simulator's loss in that setting.
+    sc = prob.scenario
+    model = fj.FixedStep(sc.network, fj.Comm("estimated", filter_tau=0.05), 2.0)
+    q, p = prob.val
+    direct = float(jnp.mean(jax.vmap(lambda a, b: model(sc.gains, a, b)["loss"])(q, p)))
+    np.testing.assert_allclose(prob.validation_loss(prob.theta0()), direct, rtol=1e-12)
+    ideal = _problem(TuneConfig(**{**ROBUST, "comm": "ideal", "filter_tau": None}))
+    assert abs(ideal.validation_loss(ideal.theta0()) - direct) > 1e-4  # the setting changes the loss
+    res = tune(cfg)
+    assert res.feasibility.ok and res.loss_final <= res.loss_initial
+    assert res.c_n_start is not None and res.c_n_final is not None
+
+
+def test_robust_config_errors_name_the_flag(capsys):
+    with pytest.raises(ValueError, match="--delay must be a positive number of hours with --comm 'delayed'"):
+        TuneConfig(comm="delayed")
+    assert optimize_run(["--comm", "sampled", "--out", "/nonexistent/never"]) == 2
+    assert "--sample-period must be a positive" in capsys.readouterr().err
