@@ -57,9 +57,12 @@ class Plan(eqx.Module):
         return self.num_steps * self.dt
 
 
-def make_plan(comm: Comm, t_final: float, num_saves: int, dt_max: float | None = None) -> Plan:
-    """Choose ``dt``: the largest step <= ``dt_max`` (default 0.005 h), ``delay / 4`` and the
-    packet period that divides ``t_final / (num_saves - 1)``."""
+def make_plan(
+    comm: Comm, t_final: float, num_saves: int, dt_max: float | None = None, noise: Noise | None = None
+) -> Plan:
+    """Choose ``dt``: the largest step <= ``dt_max`` (default 0.005 h), ``delay / 4`` and (with
+    packets: drops, sampling or noise) the packet period that divides ``t_final / (num_saves - 1)``,
+    so at most one packet falls in a step."""
     dt_max = 0.005 if dt_max is None else dt_max
     if not (isinstance(dt_max, (int, float)) and math.isfinite(dt_max) and dt_max > 0):
         raise ValueError(f"`dt` must be a positive number of hours, got {dt_max!r}")
@@ -68,7 +71,7 @@ def make_plan(comm: Comm, t_final: float, num_saves: int, dt_max: float | None =
     cap = float(dt_max)
     if comm.mode == "delayed":
         cap = min(cap, comm.delay / 4.0)
-    if comm.mode == "sampled" or comm.drop_prob > 0:
+    if comm.mode == "sampled" or comm.drop_prob > 0 or (noise is not None and noise.active):
         cap = min(cap, comm.tick)
     interval = float(t_final) / (int(num_saves) - 1)
     stride = max(1, math.ceil(interval / cap - 1e-9))
@@ -226,9 +229,10 @@ def rollout(
 ):
     """One fixed-step run (pure; jit/grad/vmap it).
 
-    Returns a dict: ``final`` (max_i |(qt_i, pt_i)(t_final)|), ``cost`` (the integral of
-    (1/N) sum_i |qt_i|^2 + rho |u_i - u_i^ff|^2 over [0, t_final]), ``peak`` (sup over the step
-    grid of max_i |(qt_i, pt_i)|), ``peak0`` (max_i |(qt_i, pt_i)(0)|), and when ``save``: ``q``,
+    Returns a dict of scalars: ``final`` (max_i |(qt_i, pt_i)(t_final)|), ``final_q``
+    (max_i |qt_i(t_final)|), ``cost`` (the integral over [0, t_final] of
+    (1/N) sum_i |qt_i|^2 + rho |u_i - u_i^ff|^2), ``peak`` (sup over the step grid of
+    max_i |(qt_i, pt_i)|), ``peak0`` (max_i |(qt_i, pt_i)(0)|); and when ``save``: ``q``,
     ``p``, ``u`` on the save grid (T, N, n).
     """
     N, n = net.num_agents, net.n
@@ -473,6 +477,8 @@ def rollout(
     result["cost"] = carry[0]["c"]
     result["peak"] = carry[5]
     result["final"] = err_norm(plan.t_final, carry[0])
+    q_ref_T, _ = net.reference(plan.t_final)
+    result["final_q"] = jnp.sqrt(jnp.max(jnp.sum((carry[0]["q"] - q_ref_T) ** 2, axis=-1)))
     return result
 
 
@@ -499,7 +505,7 @@ class FixedStep(eqx.Module):
         self.net = net
         self.comm = Comm() if comm is None else comm
         t_final = orbit_period(getattr(net.ref, "n0", None) or 0.5307) if t_final is None else float(t_final)
-        self.plan = make_plan(self.comm, t_final, 2, dt)
+        self.plan = make_plan(self.comm, t_final, 2, dt, noise)
         self.loop = make_loop(net)
         self.saturation = saturation
         self.noise = noise if noise is not None and noise.active else None

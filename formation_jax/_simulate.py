@@ -278,7 +278,7 @@ def _simulate_discrete(net, gains, q0, p0, comm, saturation, noise, t_final, num
         t_final = orbit_period(getattr(net.ref, "n0", None) or 0.5307)
     if not np.isfinite(t_final) or t_final <= 0:
         raise ValueError(f"`t_final` must be a positive number of hours, got {t_final!r}")
-    plan = _discrete.make_plan(comm, t_final, num_saves, dt)
+    plan = _discrete.make_plan(comm, t_final, num_saves, dt, noise)
     loop = _discrete.make_loop(net)
     res = _run_discrete(net, gains, q0, p0, comm, plan, loop, saturation, noise)
     ts = jnp.linspace(0.0, float(t_final), int(num_saves))

@@ -30,6 +30,32 @@ def test_rollouts_agree_with_simulate_and_objective():
     assert s["failed"] == 0 and s["loss_sem"] > 0 and 1.0 <= s["c_n_percentiles"]["50"] <= s["c_n_max"]
 
 
+def test_fixed_step_rollouts_agree_with_adaptive():
+    """The fixed-step RK4 option (and every non-ideal setting) goes through FixedStep:
+    in the ideal setting it reproduces the adaptive loss and final errors."""
+    sc = scenario((3, 2), "nonlinear")
+    q0, p0 = sc.initial_states(4, 4)
+    ada = rollouts(sc.network, sc.gains, q0, p0, 3.0, num_saves=61, rtol=1e-9, atol=1e-9)
+    fix = rollouts(sc.network, sc.gains, q0, p0, 3.0, fixed_step=fj.FixedStep(sc.network, None, 3.0))
+    fine = rollouts(sc.network, sc.gains, q0, p0, 3.0, fixed_step=fj.FixedStep(sc.network, None, 3.0, dt=0.0025))
+    np.testing.assert_allclose(fix["loss"], ada["loss"], rtol=2e-5)
+    ratio = np.abs(fix["loss"] - ada["loss"]) / np.abs(fine["loss"] - ada["loss"])
+    assert np.all((ratio > 10) & (ratio < 22))  # RK4: halving dt divides the error by ~16
+    np.testing.assert_allclose(fix["final_error"], ada["final_error"], rtol=1e-5)
+    assert np.all(fix["c_n"] >= ada["c_n"] * (1 - 1e-7))  # the sup over the finer step grid
+    np.testing.assert_allclose(fix["c_n"], ada["c_n"], rtol=1e-2)
+
+
+def test_cli_in_a_non_ideal_setting(tmp_path):
+    out = tmp_path / "mc"
+    argv = ["--mesh", "3x2", "--samples", "4", "--t-final", "2", "--comm", "delayed", "--delay", "0.1"]
+    assert run([*argv, "--out", str(out)]) == 0
+    data = json.loads((out / "summary.json").read_text())
+    assert data["setting"]["comm"] == "delayed" and data["setting"]["delay"] == 0.1
+    assert data["integrator"].startswith("fixed-step RK4")
+    assert run(["--mesh", "3x2", "--samples", "4", "--dt", "0.01", "--out", str(tmp_path / "x")]) == 2
+
+
 def test_cli_writes_summary(tmp_path, capsys):
     out = tmp_path / "mc"
     assert run(["--mesh", "3x2", "--samples", "8", "--t-final", "3", "--out", str(out)]) == 0

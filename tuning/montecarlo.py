@@ -77,8 +77,13 @@ def rollouts(
     atol: float = 1e-6,
     max_steps: int = 8192,
     chunk: int | None = 256,
+    fixed_step: fj.FixedStep | None = None,
 ):
     """Per-sample loss, c_N, final max |q error| and solver steps for a batch (B, N, n).
+
+    ``fixed_step``: integrate with this :class:`formation_jax.FixedStep` instead (RK4 on a fixed
+    grid; any communication / saturation / noise setting; c_N's sup is then over the step grid
+    and ``num_saves``, ``rtol``, ``atol``, ``max_steps`` do not apply).
 
     ``chunk`` bounds how many samples are integrated at once (memory, and
     cache: 256 was faster than 1024 at 64 agents, 31 s against 35 s for the
@@ -88,7 +93,25 @@ def rollouts(
     B = int(np.shape(q0)[0])
     chunk = B if chunk is None else int(chunk)
     key = (id(net), net.num_agents, float(t_final), float(rho), int(num_saves), float(rtol), float(atol), max_steps)
+    key = key + (id(fixed_step),)
     fn = _cache.get(key)
+    if fn is None and fixed_step is not None:
+        steps = fixed_step.plan.num_steps
+
+        def one(g, q, p):
+            r = fixed_step(g, q, p)
+            ok = jnp.isfinite(r["loss"])
+            nan = jnp.nan
+            return dict(
+                loss=jnp.where(ok, r["loss"], nan),
+                c_n=jnp.where(ok, r["c_N"], nan),
+                final_error=jnp.where(ok, r["final_q"], nan),
+                steps=jnp.asarray(steps),
+            )
+
+        fn = jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
+        _cache.clear()
+        _cache[key] = fn
     if fn is None:
         fn = jax.jit(
             jax.vmap(
@@ -148,7 +171,9 @@ def run(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tuning.montecarlo", description=__doc__.split("\n\n")[0])
     ap.add_argument("--agents", type=int, default=64)
     ap.add_argument("--mesh", default=None, help="mesh shape, overrides --agents")
-    ap.add_argument("--model", default="nonlinear", choices=("nonlinear", "cw"))
+    ap.add_argument("--model", default="nonlinear", choices=("nonlinear", "cw", "j2"), help="the controller's model")
+    ap.add_argument("--truth", default=None, choices=("nonlinear", "cw", "j2"), help="the plant, if not --model")
+    ap.add_argument("--fixed-step", action="store_true", help="RK4 on a fixed grid (--dt) even when ideal")
     ap.add_argument("--samples", type=int, default=1024)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--gains", default=None, help="gains.json (default: the paper gains)")
@@ -159,6 +184,7 @@ def run(argv=None) -> int:
     ap.add_argument("--atol", type=float, default=1e-6)
     ap.add_argument("--chunk", type=int, default=256, help="samples integrated at once (256)")
     ap.add_argument("--out", default=None, help="output directory (default runs/mc-<timestamp>)")
+    fj.cli.add_setting_args(ap)
     try:
         args = ap.parse_args(argv)
     except SystemExit as exc:
@@ -168,8 +194,15 @@ def run(argv=None) -> int:
         if args.samples < 2:
             raise ValueError(f"--samples must be >= 2, got {args.samples}")
         shape = fj.graphs.parse_mesh(args.mesh) if args.mesh else most_square_mesh(args.agents)
-        sc = fj.paper_sff(shape, model=args.model)
+        comm, saturation, noise = fj.cli.setting_from_args(args)
+        sc = fj.paper_sff(shape, model=args.model, truth=args.truth)
         gains = sc.gains if args.gains is None else fj.load_gains(args.gains)
+        fixed = None
+        T = args.t_final or sc.t_final
+        if args.fixed_step or fj.needs_discrete(comm, saturation, noise):
+            fixed = fj.FixedStep(sc.network, comm, T, saturation=saturation, noise=noise, dt=args.dt, rho=args.rho)
+        elif args.dt is not None:
+            raise ValueError("--dt is the step of the fixed-step simulator: add --fixed-step or a non-ideal setting")
         out = args.out or os.path.join("runs", time.strftime("mc-%Y%m%d-%H%M%S"))
         os.makedirs(out, exist_ok=True)
         q0, p0 = sc.initial_states(args.seed, args.samples)
@@ -178,12 +211,13 @@ def run(argv=None) -> int:
             gains,
             q0,
             p0,
-            args.t_final or sc.t_final,
+            T,
             args.rho,
             args.num_saves,
             args.rtol,
             args.atol,
             chunk=args.chunk,
+            fixed_step=fixed,
         )
     except (ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -197,6 +231,9 @@ def run(argv=None) -> int:
         devices=len(jax.devices()),
         seconds=time.perf_counter() - t0,
         gains=args.gains or "paper",
+        truth=args.truth or args.model,
+        setting=fj.cli.setting_to_json(comm, saturation, noise),
+        integrator="fixed-step RK4, dt = %.4g h" % fixed.plan.dt if fixed is not None else "FusedTsit5 adaptive",
     )
     with open(os.path.join(out, "summary.json"), "w") as fh:
         json.dump(summary, fh, indent=2)
