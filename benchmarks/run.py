@@ -47,6 +47,15 @@ Measured with short timing scripts during development on this machine (not re-ru
   multi-level wavefront.
 * (N, 3) versus (3, N) layouts of the elementwise work: no measurable difference (the potential's
   gradient is transcendental-bound, about 0.25 ms for 16384 agents).
+* `lax.scan(unroll=2)` on the wavefront: 0.46-0.57 ms against 0.55-0.66 ms per evaluation at 128x128
+  over repeated runs, within the noise; 3 no better, 4, 8 and 16 slower (0.84, 0.94, 2.9 ms).
+* float32 (`simulate(..., dtype=jnp.float32)`): at 128x128 and rtol = atol = 1e-4 (float32 cannot resolve
+  1e-5 of positions ~1000 km from the leader) 182 steps at 17.7 ms against float64's 155 steps at 12.5 ms:
+  slower here, since the step is overhead-bound, not bandwidth-bound; at 1e-5 float32 needed 1137 steps.
+  It stays an option, never the default.
+* Fixed-step RK4 for Monte Carlo (`python -m tuning.montecarlo --fixed-step`, also used by every non-ideal
+  setting): loss within 7e-6 of the adaptive solve at dt = 0.005 h (fourth order, tested); 64 samples at 64
+  agents, whole process 8.2 s against 10.9 s adaptive.
 """
 
 

@@ -18,6 +18,7 @@ from . import pde as pde
 from ._discrete import FixedStep as FixedStep
 from ._simulate import SimulationError as SimulationError  # noqa: E402
 from ._simulate import Trajectory as Trajectory
+from ._simulate import astype as astype
 from ._simulate import needs_discrete as needs_discrete
 from ._simulate import save_trajectory as save_trajectory
 from ._simulate import simulate as simulate

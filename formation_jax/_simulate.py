@@ -18,7 +18,7 @@ from .comm import Comm, Noise, Saturation
 from .control import Gains
 from .network import Network
 
-__all__ = ["Trajectory", "SimulationError", "simulate", "solve", "save_trajectory"]
+__all__ = ["Trajectory", "SimulationError", "simulate", "solve", "save_trajectory", "astype"]
 
 
 class SimulationError(RuntimeError):
@@ -185,6 +185,7 @@ def simulate(
     saturation: Saturation | None = None,
     noise: Noise | None = None,
     dt: float | None = None,
+    dtype=None,
 ) -> Trajectory:
     """Simulate the closed-loop network from ``x0 = (q0, p0)`` (absolute values, (N, n) each).
 
@@ -202,6 +203,9 @@ def simulate(
         saturation: a :class:`formation_jax.Saturation` of the controls (default none).
         noise: a :class:`formation_jax.Noise` on the agents' own measurements (default none).
         dt: largest fixed step in hours of the non-ideal simulator (default 0.005).
+        dtype: ``jnp.float32`` runs the whole solve in single precision (network, gains,
+            state; about 7 significant digits: loosen rtol/atol to >= 1e-5).  Default: float64,
+            which every check of the project uses.
 
     Any non-ideal ``comm``, a ``saturation`` or active ``noise`` runs the fixed-step RK4
     simulator of :mod:`formation_jax._discrete` on the save grid from 0 to ``t_final``
@@ -223,6 +227,10 @@ def simulate(
         if g.ndim == 3 and g.shape[0] != net.num_agents:
             raise ValueError(f"`gains.{name}` has {g.shape[0]} per-agent entries, expected {net.num_agents}")
     q0, p0 = _as_state(net, x0)
+    if dtype is not None:
+        if jnp.dtype(dtype) not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.float64)):
+            raise ValueError(f"`dtype` must be float32 or float64, got {dtype!r}")
+        net, gains, q0, p0 = astype((net, gains, q0, p0), dtype)
     for name, val, cls in (("comm", comm, Comm), ("saturation", saturation, Saturation), ("noise", noise, Noise)):
         if val is not None and not isinstance(val, cls):
             raise ValueError(f"`{name}` must be a formation_jax {cls.__name__}, got {type(val).__name__}")
@@ -242,10 +250,10 @@ def simulate(
             raise ValueError(f"`t_final` must be a positive number of hours, got {t_final!r}")
         if int(num_saves) < 2:
             raise ValueError(f"`num_saves` must be >= 2, got {num_saves!r}")
-        ts = jnp.linspace(0.0, float(t_final), int(num_saves))
+        ts = jnp.linspace(0.0, float(t_final), int(num_saves), dtype=q0.dtype)
     else:
         grid = concrete(ts)
-        ts = jnp.asarray(ts, dtype=float)
+        ts = jnp.asarray(ts, dtype=q0.dtype)
         if ts.ndim != 1 or ts.size < 2 or (grid is not None and not np.all(np.diff(grid) > 0)):
             raise ValueError("`ts` must be a strictly increasing 1-D grid with at least 2 points")
     if stepsize_controller is None:
@@ -261,6 +269,17 @@ def simulate(
     return Trajectory(
         t=ts, q=q, p=p, u=u, q_ref=q_ref, p_ref=p_ref, leaders=net.leaders, num_steps=steps, shape=net.shape
     )
+
+
+def astype(tree, dtype):
+    """Cast every floating-point array of a pytree (a Network, Gains, states) to ``dtype``."""
+
+    def cast(x):
+        if isinstance(x, (jax.Array, np.ndarray)) and jnp.issubdtype(x.dtype, jnp.floating):
+            return jnp.asarray(x, dtype)
+        return x
+
+    return jax.tree_util.tree_map(cast, tree)
 
 
 def needs_discrete(comm, saturation, noise) -> bool:

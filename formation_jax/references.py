@@ -62,7 +62,9 @@ def pco(d: float = 5.0, n0: float = N0, phase: float = 0.0) -> PCO:
 
 def reference_state(ref: Callable, t):
     """(q_r(t), qdot_r(t), qddot_r(t)), each (n,), by nested jax.jvp."""
-    t = jnp.asarray(t, dtype=jnp.result_type(float))
+    t = jnp.asarray(t)
+    if not jnp.issubdtype(t.dtype, jnp.floating):  # keep float32 times float32 (dtype option)
+        t = t.astype(jnp.result_type(float))
 
     def vel(s):
         return jax.jvp(ref, (s,), (jnp.ones_like(s),))

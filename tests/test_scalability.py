@@ -92,3 +92,16 @@ def test_robust_config_errors_name_the_flag(capsys):
         TuneConfig(comm="delayed")
     assert optimize_run(["--comm", "sampled", "--out", "/nonexistent/never"]) == 2
     assert "--sample-period must be a positive" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # ~80 s: 20 robust steps, then a chain of 128 under the same setting
+def test_robust_tuning_lowers_amplification_in_its_setting():
+    """Tuned with estimated accelerations, the gains lower c_N on a longer chain under the same
+    setting than the paper gains do (they cannot bring the link gain below 1, see notebook 02)."""
+    res = tune(TuneConfig(mesh=(4, 4), steps=20, comm="estimated", filter_tau=0.05, val_every=5))
+    assert res.loss_final < res.loss_initial
+    est = [scalability.mode_comm("estimated")]
+    paper, tuned = (
+        scalability.sweep(("chain",), (128,), est, gains=g)[0]["c_N"] for g in (fj.paper_gains(), res.gains)
+    )
+    assert tuned < 0.8 * paper

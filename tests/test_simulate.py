@@ -197,3 +197,15 @@ def test_fused_tsit5_is_diffrax_tsit5():
     assert int(a.num_steps) == int(b.num_steps)
     np.testing.assert_allclose(np.asarray(b.q), np.asarray(a.q), rtol=0, atol=1e-12)
     np.testing.assert_allclose(np.asarray(b.u), np.asarray(a.u), rtol=0, atol=1e-10)
+
+
+def test_float32_option():
+    """dtype=float32 runs the solve in single precision (an option, never the default)."""
+    sc = scenario((3, 2), "nonlinear")
+    x0 = sc.initial_state(seed=1)
+    ref = fj.simulate(sc.network, x0, sc.gains, t_final=2.0, num_saves=11, rtol=1e-9, atol=1e-9)
+    single = fj.simulate(sc.network, x0, sc.gains, t_final=2.0, num_saves=11, rtol=1e-4, atol=1e-4, dtype=jnp.float32)
+    assert single.q.dtype == jnp.float32 and single.u.dtype == jnp.float32
+    assert np.abs(np.asarray(single.q_err) - np.asarray(ref.q_err)).max() < 5e-3
+    with pytest.raises(ValueError, match="`dtype` must be float32 or float64"):
+        fj.simulate(sc.network, x0, sc.gains, dtype=jnp.int32)

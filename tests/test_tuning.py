@@ -228,6 +228,7 @@ def test_cli_writes_gains_and_replays(tmp_path, capsys):
     assert "no config.json" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # ~100 s: two CLI processes; test_resume_equals_uninterrupted covers resume in process
 def test_cli_killed_then_resumed_equals_uninterrupted(tmp_path):
     """SIGKILL mid-run (no cleanup at all), then --resume: same gains.json numbers."""
     import signal
