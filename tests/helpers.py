@@ -41,8 +41,11 @@ def rebuild_from_local_errors(graph, gains, t, qe0, pe0):
     return x[..., :n], x[..., n:]
 
 
-def numpy_rhs(graph, gains, n0, mu, d=5.0):
+def numpy_rhs(graph, gains, n0, mu, d=5.0, controller="nonlinear"):
     """An independent NumPy model of the nonlinear Hill network (MODEL.md).
+
+    ``controller="cw"``: the control law uses the Clohessy-Wiltshire model while the
+    plant stays nonlinear (model mismatch).
 
     Returns ``rhs(t, y)`` for solve_ivp (y = [q.ravel(), p.ravel()]); the
     attribute ``rhs.parts(t, y)`` gives (pdot, u, u_ff, q_ref), each (N, 3).
@@ -58,6 +61,11 @@ def numpy_rhs(graph, gains, n0, mu, d=5.0):
     def grad_u(q):
         r = q + np.array([r0, 0, 0])
         return mu * r / np.linalg.norm(r) ** 3 - np.array([mu / r0**2, 0, 0]) - n0**2 * np.array([q[0], q[1], 0])
+
+    def grad_u_cw(q):
+        return n0**2 * np.array([-3 * q[0], 0.0, q[2]])
+
+    grad_model = grad_u if controller == "nonlinear" else grad_u_cw
 
     def parts(t, y):
         q = y[: 3 * N].reshape(N, 3)
@@ -77,7 +85,7 @@ def numpy_rhs(graph, gains, n0, mu, d=5.0):
                 qs = np.mean(q[preds[i]] + offs[i], axis=0)
                 ps = np.mean(p[preds[i]], axis=0)
                 pds = np.mean(pdot[preds[i]], axis=0)
-            u[i] = grad_u(q[i]) + G @ p[i] - K @ (q[i] - qs) + F @ (p[i] - ps) + pds
+            u[i] = grad_model(q[i]) + G @ p[i] - K @ (q[i] - qs) + F @ (p[i] - ps) + pds
             pdot[i] = -grad_u(q[i]) - G @ p[i] + u[i]
             uff[i] = ar + grad_u(qref[i]) + G @ vr
         return pdot, u, uff, qref
