@@ -29,20 +29,21 @@ def test_gco_phasor_matches_reference():
     np.testing.assert_allclose(np.real(_gco_phasor()[None] * np.exp(1j * fj.N0 * t[:, None])), _qr(sc, t), atol=1e-12)
 
 
+def _chain_over_two_orbits(comm):
+    """(scenario, t, position errors, mask of the second half of the second orbit) of CHAIN."""
+    sc = scenario(CHAIN, "nonlinear")
+    traj = fj.simulate(sc.network, sc.initial_state(0), sc.gains, t_final=2 * sc.t_final, num_saves=201, comm=comm)
+    t = np.asarray(traj.t)
+    return sc, t, np.asarray(traj.q_err), t > 1.5 * sc.t_final
+
+
 def test_delayed_chain_follows_the_delayed_link_response():
     """One delayed link passes its neighbour's trajectory as exp(-s H): gain 1, phase lag.
     In steady state agent i (depth i) therefore sits at q_r(t - i H) + i Delta, and its
     tracking error is q_r(t - i H) - q_r(t), growing with depth though no disturbance grows."""
-    sc = scenario(CHAIN, "nonlinear")
     H = 0.05
-    T = 2 * sc.t_final
-    traj = fj.simulate(
-        sc.network, sc.initial_state(0), sc.gains, t_final=T, num_saves=201, comm=fj.Comm("delayed", delay=H)
-    )
-    t = np.asarray(traj.t)
-    late = t > 1.5 * sc.t_final
+    sc, t, err, late = _chain_over_two_orbits(fj.Comm("delayed", delay=H))
     pred = np.stack([_qr(sc, t - i * H) - _qr(sc, t) for i in range(CHAIN[0])], axis=1)
-    err = np.asarray(traj.q_err)
     assert np.abs(pred).max() > 0.5  # the lag is a real error of the last agents
     assert np.abs(err - pred)[late].max() < 2e-4 * np.abs(pred).max()
     # The amplitude of agent i's steady error is |exp(-j n0 i H) - 1| |c| per axis.
@@ -55,14 +56,8 @@ def test_estimated_chain_follows_the_filter_link_response():
     """No acceleration sent; the receiver filters s / (tau s + 1) p_j.  Then one link maps
     its neighbour's trajectory through T(s) = (s^2 I - F s + K)^-1 (s^2/(tau s + 1) I - F s + K),
     so in steady state agent i's error is Re((T(j n0)^i - I) c exp(j n0 t))."""
-    sc = scenario(CHAIN, "nonlinear")
     tau = 0.05
-    T = 2 * sc.t_final
-    traj = fj.simulate(
-        sc.network, sc.initial_state(0), sc.gains, t_final=T, num_saves=201, comm=fj.Comm("estimated", filter_tau=tau)
-    )
-    t = np.asarray(traj.t)
-    late = t > 1.5 * sc.t_final
+    sc, t, err, late = _chain_over_two_orbits(fj.Comm("estimated", filter_tau=tau))
     K = np.asarray(sc.gains.K)
     F = np.asarray(sc.gains.Jbar - sc.gains.Rbar)
     s = 1j * fj.N0
@@ -75,7 +70,6 @@ def test_estimated_chain_follows_the_filter_link_response():
         ],
         axis=1,
     )
-    err = np.asarray(traj.q_err)
     assert np.abs(pred).max() > 5e-3
     assert np.abs(err - pred)[late].max() < 2e-2 * np.abs(pred).max()
 
