@@ -190,8 +190,15 @@ class Loop(eqx.Module):
         return self.levels(b, edge_w)
 
 
-def make_loop(net: Network) -> Loop:
-    return Loop(levels=edge_levels(net), chain_into=_chain_edges(net))
+def make_loop(net: Network, comm: Comm | None = None, saturation: Saturation | None = None) -> Loop:
+    """The loop structures a run needs: only ideal communication with drops or saturation uses
+    them (the other modes have no loop; plain ideal uses the network's own solver).  With
+    ``comm`` None both are built."""
+    if comm is not None and not (comm.mode == "ideal" and (comm.drop_prob > 0 or saturation is not None)):
+        return Loop(levels=None, chain_into=None)
+    chain = _chain_edges(net)
+    levels = None if chain is not None and saturation is None and comm is not None else edge_levels(net)
+    return Loop(levels=levels, chain_into=chain)
 
 
 def _mass_maps(net: Network):
@@ -506,7 +513,7 @@ class FixedStep(eqx.Module):
         self.comm = Comm() if comm is None else comm
         t_final = orbit_period(getattr(net.ref, "n0", None) or 0.5307) if t_final is None else float(t_final)
         self.plan = make_plan(self.comm, t_final, 2, dt, noise)
-        self.loop = make_loop(net)
+        self.loop = make_loop(net, self.comm, saturation)
         self.saturation = saturation
         self.noise = noise if noise is not None and noise.active else None
         self.rho = float(rho)

@@ -298,7 +298,7 @@ def _simulate_discrete(net, gains, q0, p0, comm, saturation, noise, t_final, num
     if not np.isfinite(t_final) or t_final <= 0:
         raise ValueError(f"`t_final` must be a positive number of hours, got {t_final!r}")
     plan = _discrete.make_plan(comm, t_final, num_saves, dt, noise)
-    loop = _discrete.make_loop(net)
+    loop = _discrete.make_loop(net, comm, saturation)
     res = _run_discrete(net, gains, q0, p0, comm, plan, loop, saturation, noise)
     ts = jnp.linspace(0.0, float(t_final), int(num_saves))
     q, p = res["q"], res["p"]

@@ -12,7 +12,14 @@ import argparse
 
 from .comm import MODES, Comm, Noise, Saturation
 
-__all__ = ["add_setting_args", "setting_from_args", "add_plant_args", "plant_kwargs", "setting_to_json"]
+__all__ = [
+    "add_setting_args",
+    "setting_from_args",
+    "actuator_sensor_from_args",
+    "add_plant_args",
+    "plant_kwargs",
+    "setting_to_json",
+]
 
 
 def add_setting_args(ap: argparse.ArgumentParser, comm_default: str = "ideal"):
@@ -62,13 +69,21 @@ def setting_from_args(args):
             packet_period=args.packet_period,
             seed=args.comm_seed,
         )
+    except ValueError as exc:
+        raise ValueError(_flag(str(exc))) from None
+    return (comm, *actuator_sensor_from_args(args))
+
+
+def actuator_sensor_from_args(args):
+    """``(saturation, noise)`` from ``--umax/--saturation`` and ``--noise-*`` (and check ``--dt``)."""
+    try:
         saturation = None if args.umax is None else Saturation(args.umax, args.saturation)
         noise = Noise(args.noise_q, args.noise_p, args.noise_seed)
     except ValueError as exc:
         raise ValueError(_flag(str(exc))) from None
     if args.dt is not None and not args.dt > 0:
         raise ValueError(f"--dt must be a positive number of hours, got {args.dt}")
-    return comm, saturation, (noise if noise.active else None)
+    return saturation, (noise if noise.active else None)
 
 
 def setting_to_json(comm, saturation, noise) -> dict:

@@ -201,10 +201,7 @@ def run(argv=None) -> int:
         for N in sizes:
             for g in graphs:
                 mesh_shape(g, N)
-        ns = argparse.Namespace(
-            **{**vars(args), "comm": "ideal", "delay": None, "sample_period": None, "filter_tau": None}
-        )
-        _, saturation, noise = _cli.setting_from_args(ns)
+        saturation, noise = _cli.actuator_sensor_from_args(args)
         comms = []
         for m in modes:
             try:
