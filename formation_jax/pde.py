@@ -155,16 +155,21 @@ def backward_gradient(traj, axis: int = 0) -> np.ndarray:
     return np.diff(f, axis=axis + 1) * (r - 1)
 
 
-def continuum_study(sizes=(8, 32, 128, 512), gains: Gains | None = None, t_eval: float = 1.0, model: str = "cw"):
-    """Chains of r agents against the continuum solution qt(z, t) = Phi(t) g(z).
+def continuum_study(
+    sizes=(8, 32, 128, 512), gains: Gains | None = None, t_eval: float = 1.0, model: str = "cw", dims: int = 1
+):
+    """Meshes of r agents per axis (chains, or r x r for ``dims=2``) against the continuum solution
+    qt(z, t) = Phi(t) g(z).
 
-    Initial errors: a smooth profile g(z) = (1 - cos(pi z)) / 2 * [1, 0.5, -0.5] km (zero at the
-    leader, so [eq:BC]'s qt(0, t) = 0 holds), zero momentum error; and, for contrast, MODEL.md's
-    independent draws.  Returns one dict per r: ``match`` (max |qt_i(t) - Phi(t) g(z_i)|, relative),
-    ``residual`` (max |w_i|, :func:`operator_residual`), ``grad_error_pointwise`` (max |backward
-    difference - d/dz (Phi(t) g)| at z_i and t_eval, as [finitediffrence] reads: O(delta)),
-    ``grad_error`` (the same against the midpoint z_i - delta / 2: O(delta^2)) and ``grad_random``
-    (max |backward difference| for independent draws: grows like r).
+    Initial errors: a smooth separable profile g(z) = X(z^1) ... X(z^D) [1, 0.5, -0.5] km with
+    X(s) = (1 - cos(pi s)) / 2 (zero at the leader, so [eq:BC]'s qt(0, t) = 0 holds), zero momentum
+    error; and, for contrast, MODEL.md's independent draws.  Returns one dict per r: ``match``
+    (max |qt_i(t) - Phi(t) g(z_i)|, relative; for this separable profile Phi(t) g(z) is exactly
+    the paper's X_1 ... X_D T(t)), ``residual`` (max |w_i|, :func:`operator_residual`),
+    ``grad_error_pointwise`` (max |backward difference along z^1 - d/dz^1 (Phi(t) g)| at z_i and
+    t_eval, as [finitediffrence] reads: O(delta)), ``grad_error`` (the same against the midpoint
+    z_i - delta / 2 e_1: O(delta^2)) and ``grad_random`` (max |backward difference| for independent
+    draws: grows like r).
     """
     from ._simulate import simulate
     from .agents import hill
@@ -174,39 +179,53 @@ def continuum_study(sizes=(8, 32, 128, 512), gains: Gains | None = None, t_eval:
     from .references import gco
     from .scenarios import perturbed_states
 
+    if dims not in (1, 2, 3):
+        raise ValueError(f"`dims` must be 1, 2 or 3, got {dims!r}")
     gains = paper_gains() if gains is None else gains
     v = np.array([1.0, 0.5, -0.5])
     B = pde_matrix(gains)
+
+    def X(s):
+        return (1 - np.cos(np.pi * s)) / 2
+
+    def dX(s):
+        return np.pi / 2 * np.sin(np.pi * s)
+
+    def profile(z, derivative=False):
+        first = dX(z[:, 0]) if derivative else X(z[:, 0])
+        return (first * np.prod(X(z[:, 1:]), axis=1))[:, None] * v[None, :]
+
     out = []
     for r in sizes:
-        net = network(mesh((int(r),)), hill(model), gco())
-        z = grid_coordinates((int(r),))[:, 0]
+        shape = (int(r),) * dims
+        net = network(mesh(shape), hill(model), gco())
+        z = grid_coordinates(shape)
         q_ref, p_ref = (np.asarray(x) for x in net.reference(0.0))
-        g = (1 - np.cos(np.pi * z))[:, None] / 2 * v[None, :]
+        g = profile(z)
         ts = np.linspace(0.0, t_eval, 11)
         traj = simulate(net, (q_ref + g, p_ref), gains, ts=ts, rtol=1e-10, atol=1e-10)
-        Phi = np.stack([scipy.linalg.expm(B * t) for t in ts])  # (T, 2n, 2n)
-        y0 = np.concatenate([g, np.zeros_like(g)], axis=1)  # (N, 2n)
-        cont = np.einsum("tij,nj->tni", Phi, y0)[..., :3]
-        qe = np.asarray(traj.q_err)
-        dg = (np.pi / 2 * np.sin(np.pi * z))[:, None] * v[None, :]
-        dcont = np.einsum("tij,nj->tni", Phi, np.concatenate([dg, np.zeros_like(dg)], axis=1))[..., :3]
-        zmid = slice(1, None)  # backward differences live at agents 1..r-1; compare with d/dz at z_i - delta/2
-        zm = z[1:] - 0.5 / (r - 1)
-        dgm = (np.pi / 2 * np.sin(np.pi * zm))[:, None] * v[None, :]
-        dcont_m = np.einsum("tij,nj->tni", Phi, np.concatenate([dgm, np.zeros_like(dgm)], axis=1))[..., :3]
-        bg = backward_gradient(traj)
+        Phi = scipy.linalg.expm(B * ts[-1])
+
+        def evolve(x, Phi=Phi, shape=shape):  # Phi(t_eval) [x; 0], positions, on the grid
+            return (np.concatenate([x, np.zeros_like(x)], axis=1) @ Phi.T)[:, :3].reshape(shape + (3,))
+
+        allt = np.stack([scipy.linalg.expm(B * t) for t in ts])
+        cont = np.einsum("tij,nj->tni", allt, np.concatenate([g, np.zeros_like(g)], axis=1))[..., :3]
+        zm = z.copy()
+        zm[:, 0] -= 0.5 / (r - 1)  # the midpoints between an agent and its predecessor along z^1
+        bg = backward_gradient(traj, axis=0)[-1]
         rnd_q, rnd_p = perturbed_states(q_ref, p_ref, 0)
         traj_r = simulate(net, (rnd_q, rnd_p), gains, ts=ts, rtol=1e-10, atol=1e-10)
         out.append(
             {
                 "r": int(r),
+                "N": int(np.prod(shape)),
                 "delta": 1.0 / (r - 1),
-                "match": float(np.abs(qe - cont).max() / np.abs(cont).max()),
+                "match": float(np.abs(np.asarray(traj.q_err) - cont).max() / np.abs(cont).max()),
                 "residual": float(np.abs(operator_residual(net, gains, traj)).max()),
-                "grad_error": float(np.abs(bg[-1] - dcont_m[-1]).max()),
-                "grad_error_pointwise": float(np.abs(bg[-1] - dcont[-1][zmid]).max()),
-                "grad_random": float(np.abs(backward_gradient(traj_r)[-1]).max()),
+                "grad_error": float(np.abs(bg - evolve(profile(zm, True))[1:]).max()),
+                "grad_error_pointwise": float(np.abs(bg - evolve(profile(z, True))[1:]).max()),
+                "grad_random": float(np.abs(backward_gradient(traj_r, axis=0)[-1]).max()),
             }
         )
     return out

@@ -113,6 +113,11 @@ scal = nb(
         "{'|dz| random':>12s}\")\n"
         "for r in study:\n    print(f\"{r['r']:4d} {r['delta']:8.4f} {r['match']:9.1e} {r['residual']:9.1e} "
         "{r['grad_error_pointwise']:13.2e} {r['grad_error']:13.2e} {r['grad_random']:12.1f}\")",
+        "md:The same on r x r meshes with the separable profile X(z^1) X(z^2) v of [eq:seperation-Var]: "
+        "the network's errors are X X T(t) at every agent (differences along z^1).",
+        "for r in pde.continuum_study(sizes=(4, 8, 16, 32), dims=2):\n"
+        "    print(f\"{r['r']:3d} x {r['r']:<3d} N = {r['N']:5d}  match {r['match']:.1e}  residual {r['residual']:.1e}  \"\n"
+        "          f\"dz1 err (z_i) {r['grad_error_pointwise']:.2e}  |dz1| random {r['grad_random']:.1f}\")",
         "md:What this shows, and where the paper's PDE statement does not hold:\n\n"
         "* The network does not approximate the PDE better as r grows: it satisfies the PDE's operator "
         "(qt_tt + F2 qt_t + F1 qt = 0) *exactly* at every agent for every r (residual ~1e-12), so its errors are "

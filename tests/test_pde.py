@@ -85,3 +85,15 @@ def test_field_and_heatmap_shapes():
     plt.close(fig)
     with pytest.raises(ValueError, match="needs identical"):
         pde.pde_matrix(fj.Gains(K=np.stack([np.eye(3)] * 2), Jbar=np.zeros((3, 3)), Rbar=np.eye(3)))
+
+
+def test_two_dimensional_mesh_equals_separable_continuum_solution():
+    """On r x r meshes the separable profile X(z^1) X(z^2) v evolves as X X T(t) at every agent,
+    and the backward differences along z^1 converge at first order."""
+    rows = pde.continuum_study(sizes=(4, 8), t_eval=1.0, dims=2)
+    for r in rows:
+        assert r["match"] < 1e-9 and r["residual"] < 1e-8
+    d_ratio = rows[1]["delta"] / rows[0]["delta"]
+    np.testing.assert_allclose(rows[1]["grad_error_pointwise"] / rows[0]["grad_error_pointwise"], d_ratio, rtol=0.2)
+    with pytest.raises(ValueError, match="`dims` must be 1, 2 or 3"):
+        pde.continuum_study(sizes=(4,), dims=4)
