@@ -234,6 +234,7 @@ def simulate(
     for name, val, cls in (("comm", comm, Comm), ("saturation", saturation, Saturation), ("noise", noise, Noise)):
         if val is not None and not isinstance(val, cls):
             raise ValueError(f"`{name}` must be a formation_jax {cls.__name__}, got {type(val).__name__}")
+    noise = noise if noise is not None and noise.active else None  # zero noise is no noise (one compile)
     if needs_discrete(comm, saturation, noise):
         if ts is not None:
             raise ValueError(
