@@ -5,7 +5,8 @@ growing chains and 2-D meshes (up to 10^4 agents by default) from seeded
 initial states bounded by ``alpha`` (q_i(0) - q_i^ref(0) ~ alpha U[-1, 1]^3 km,
 p_i(0) - p_i^ref(0) ~ alpha U[-0.5, 0.5]^3 km/h, MODEL.md's draws scaled), and
 writes ``DIR/scalability.csv`` and ``.json`` (one row per graph, N and mode)
-and ``DIR/scalability.png`` (c_N against N, one curve per mode).
+and ``DIR/scalability.png`` (c_N against N, one curve per mode, log-log); ``seconds`` in
+the table is the wall time of one run, its compilation included.
 
 Every run, the ideal one included, uses the same fixed-step RK4 simulator
 (:mod:`formation_jax._discrete`; ideal communication keeps its exact loop), so
@@ -137,9 +138,10 @@ def plot_sweep(rows, path, title=None):
             sel = [r for r in rows if r["graph"] == graph and r["setting"] == setting]
             ax.plot([r["N"] for r in sel], [r["c_N"] for r in sel], "o-", label=setting)
         ax.set_xscale("log")
+        ax.set_yscale("log")  # c_N spans decades once a mode breaks the exact cancellation
         ax.set_xlabel("N (agents)")
         ax.set_ylabel("c_N")
-        ax.set_title(f"{graph}s")
+        ax.set_title({"chain": "chains", "mesh": "2-D meshes"}.get(graph, graph))
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
     if title:
