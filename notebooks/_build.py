@@ -70,7 +70,8 @@ scal = nb(
         "Delayed: T = exp(-sH), |T| = 1 at every frequency, so disturbances do not grow, but the formation lags the "
         "leader by i H at depth i, a tracking error that grows with depth until it saturates at the size of the "
         "orbit. Estimated: T(s) = (s^2 I - F s + K)^-1 (s^2/(tau s + 1) I - F s + K) = I - tau s^3 (...)^-1, so "
-        "|T(j w)|^2 = 1 + (tau w^3 / K)^2 + ... > 1 at low frequencies for *every* choice of gains: chains are "
+        "per axis (Jbar's coupling aside) |T(j w)|^2 = 1 + 2 (tau / K) (Rb / K + tau) w^4 + O(w^6) > 1 at low "
+        "frequencies for *every* choice of gains: chains are "
         "string unstable and c_N grows geometrically with depth.",
         "g = fj.paper_gains(); K = np.asarray(g.K); F = np.asarray(g.Jbar - g.Rbar); tau = 0.05\n"
         "w = np.logspace(-1, 3, 400)\n"

@@ -4,6 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import formation_jax as fj
 from formation_jax import _discrete
@@ -283,3 +285,19 @@ def test_heterogeneous_masses_match_velocities():
         assert np.abs(got - want).max() < 1e-6 * np.abs(want).max()
     disc = fj.simulate(sc.network, x0, sc.gains, t_final=4.0, num_saves=41, comm=fj.Comm(drop_prob=1e-12))
     assert np.abs(np.asarray(disc.q) - np.asarray(traj.q)).max() < 1e-6
+
+
+@settings(max_examples=50, deadline=None)
+@given(k=st.floats(1.0, 100.0), r=st.floats(0.5, 100.0), tau=st.floats(1e-3, 0.5), w=st.floats(1e-3, 2e-2))
+def test_estimated_link_gain_exceeds_one_for_every_gain(k, r, tau, w):
+    """One estimated link on one axis: T(s) = (s^2/(tau s + 1) + r s + k) / (s^2 + r s + k) has
+    |T(jw)|^2 = 1 + 2 (tau / k) (r / k + tau) w^4 + O(w^6) > 1 at low frequency, whatever k, r > 0
+    (README, notebook 02): no tuning of K, Rbar removes the growth down a chain."""
+    w = w * min(1.0, np.sqrt(k) / (r + 1.0), 1.0 / (10 * tau))  # stay in the low-frequency regime
+    s = 1j * w
+    D = s * s + r * s + k
+    E = -tau * s**3 / (tau * s + 1)  # numerator - denominator, formed exactly
+    excess = (2 * (np.conj(D) * E).real + abs(E) ** 2) / abs(D) ** 2  # |T|^2 - 1 without cancellation
+    lead = 2 * (tau / k) * (r / k + tau) * w**4
+    assert excess > 0
+    np.testing.assert_allclose(excess, lead, rtol=0.1)
