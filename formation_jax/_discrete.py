@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .agents import _matvec
+from .agents import N0, _matvec, orbit_period
 from .comm import Comm, Noise, Saturation
 from .control import Gains, feedback
 from .network import Network
@@ -55,6 +55,19 @@ class Plan(eqx.Module):
     @property
     def t_final(self) -> float:
         return self.num_steps * self.dt
+
+
+def horizon(net: Network, t_final=None) -> float:
+    """``t_final`` checked (a positive number of hours), or one orbit of the reference by default."""
+    if t_final is None:
+        return orbit_period(getattr(net.ref, "n0", None) or N0)
+    try:
+        value = float(t_final)
+    except (TypeError, ValueError):
+        value = float("nan")
+    if not (np.isfinite(value) and value > 0):
+        raise ValueError(f"`t_final` must be a positive number of hours, got {t_final!r}")
+    return value
 
 
 def make_plan(
@@ -507,11 +520,9 @@ class FixedStep(eqx.Module):
     rho: float = eqx.field(static=True, default=1e-2)
 
     def __init__(self, net, comm=None, t_final=None, *, saturation=None, noise=None, dt=None, rho=1e-2):
-        from .agents import orbit_period
-
         self.net = net
         self.comm = Comm() if comm is None else comm
-        t_final = orbit_period(getattr(net.ref, "n0", None) or 0.5307) if t_final is None else float(t_final)
+        t_final = horizon(net, t_final)
         self.plan = make_plan(self.comm, t_final, 2, dt, noise)
         self.loop = make_loop(net, self.comm, saturation)
         self.saturation = saturation

@@ -13,7 +13,6 @@ import numpy as np
 from . import _discrete
 from ._checks import concrete
 from ._solvers import FusedTsit5
-from .agents import orbit_period
 from .comm import Comm, Noise, Saturation
 from .control import Gains
 from .network import Network
@@ -245,10 +244,7 @@ def simulate(
     if dt is not None:
         raise ValueError("`dt` is the step of the non-ideal simulator; with ideal communication use `dt0`")
     if ts is None:
-        if t_final is None:
-            t_final = orbit_period(getattr(net.ref, "n0", None) or 0.5307)
-        if not np.isfinite(t_final) or t_final <= 0:
-            raise ValueError(f"`t_final` must be a positive number of hours, got {t_final!r}")
+        t_final = _discrete.horizon(net, t_final)
         if int(num_saves) < 2:
             raise ValueError(f"`num_saves` must be >= 2, got {num_saves!r}")
         ts = jnp.linspace(0.0, float(t_final), int(num_saves), dtype=q0.dtype)
@@ -294,10 +290,7 @@ def _run_discrete(net, gains, q0, p0, comm, plan, loop, saturation, noise):
 
 
 def _simulate_discrete(net, gains, q0, p0, comm, saturation, noise, t_final, num_saves, dt):
-    if t_final is None:
-        t_final = orbit_period(getattr(net.ref, "n0", None) or 0.5307)
-    if not np.isfinite(t_final) or t_final <= 0:
-        raise ValueError(f"`t_final` must be a positive number of hours, got {t_final!r}")
+    t_final = _discrete.horizon(net, t_final)
     plan = _discrete.make_plan(comm, t_final, num_saves, dt, noise)
     loop = _discrete.make_loop(net, comm, saturation)
     res = _run_discrete(net, gains, q0, p0, comm, plan, loop, saturation, noise)
