@@ -16,6 +16,13 @@ pdot_r = M0 qddot_r.  Each agent's momentum rate is
     pdot_i = drift_i(q_i, p_i) + u_i,    u_i = feedback_i + pdot*_i,
 
 so ``pdot = b + W pdot`` with ``b = drift + feedback (+ pdot_r on leaders)``.
+
+When the controller's model is the plant and the mass matrix and gains are
+shared (the paper's setting), ``(I - W)^-1 b`` has a closed form (see
+:meth:`Network._accelerations_reduced`): the exact loop solution costs O(N)
+elementwise work per evaluation, with two constants solved once by the loop
+solver.  ``network(..., reduce=False)`` runs the explicit forward substitution
+at every evaluation instead; both are tested equal.
 """
 
 from __future__ import annotations
@@ -59,6 +66,8 @@ class Network(eqx.Module):
     num_agents: int = eqx.field(static=True)
     shape: tuple[int, ...] | None = eqx.field(static=True)
     exact_model: bool = eqx.field(static=True, default=False)
+    loop_target: jax.Array | None = None  # (N, n) (I - W)^-1 (mean offsets + leader offsets), see `reduced`
+    reach: jax.Array | None = None  # (N,) (I - W)^-1 1_leaders (1 where a leader is reachable)
 
     @property
     def n(self) -> int:
@@ -136,6 +145,8 @@ class Network(eqx.Module):
         leaders), the same closed loop without evaluating grad U and (G + R) p
         twice only to subtract them.  With a separate model both are evaluated.
         """
+        if self.reduced and not gains.per_agent:
+            return self._accelerations_reduced(t, q, p, gains, controls)
         qr, vr, ar = self.leader_state(t)
         N, n = self.num_agents, self.n
         lead = self.leaders[:, None]
@@ -158,9 +169,62 @@ class Network(eqx.Module):
             pdot = self.solver(b)
         return pdot, (pdot - drift if controls else None)
 
+    @property
+    def reduced(self) -> bool:
+        """True when the loop is solved in closed form (see :meth:`_accelerations_reduced`)."""
+        return self.loop_target is not None
+
+    def _accelerations_reduced(self, t, q, p, gains: Gains, controls: bool):
+        """The exact loop solution in closed form, for an exact model, one shared mass and gains.
+
+        With ``e_q = (I - W) q - c_q(t)``, ``c_q = mean offsets + 1_leaders (q_r(t) + f)``, and
+        ``e_p = (I - W) p - 1_leaders p_r(t)`` (that is q - q* and p - p* for every agent), the
+        loop's right-hand side is ``b = -K e_q + F M0^-1 e_p + 1_leaders pdot_r`` (F = Jb - Rb).
+        K, F and M0^-1 act on each agent's n coordinates and W on the agent index, so they
+        commute, and ``(I - W)^-1 (I - W) = I`` leaves
+
+            pdot = (I - W)^-1 b = -K (q - Z - r q_r) + F M0^-1 (p - r p_r) + r pdot_r,
+
+        with the constants ``Z = (I - W)^-1 (mean offsets + 1_leaders f)`` (``loop_target``;
+        the formation f itself when the offsets are consistent, as on a mesh) and
+        ``r = (I - W)^-1 1_leaders`` (``reach``), both solved once by the exact loop solver
+        when the network is built.  This is the same exact solution of the loop at every
+        evaluation, with the algebra done once instead of a forward substitution per call:
+        O(N) and parallel on any graph.  Tested equal (to round-off) to the explicit solve;
+        ``network(..., reduce=False)`` keeps the explicit solve.
+        """
+        pdot, _ = self._reduced_rates(t, q, p, gains)
+        return pdot, (pdot - self.plant.drift(q, p) if controls else None)
+
+    def _reduced_rates(self, t, q, p, gains: Gains):
+        """(pdot, qdot) of :meth:`_accelerations_reduced` from one (N, 2n) x (2n, 2n) product.
+
+        ``[pdot - r pdot_r, qdot - r qdot_r] = [e_q, e_p] @ [[-K^T, 0], [(F M0^-1)^T, M0^-T]]``.
+        One matrix product per evaluation: on CPU XLA materialises a dot's output, while an
+        elementwise form of these small products gets fused into, and recomputed by, every
+        Runge-Kutta stage that reads it (measured at 128 x 128: 3.8 ms per Tsit5 step with
+        dots, 9.8 ms elementwise).
+        """
+        qr, vr, ar = self.leader_state(t)
+        model = self.model
+        r = self.reach[:, None]
+        n = self.n
+        Minv = model.M_inv
+        F = gains.Jbar - gains.Rbar
+        eq = q - (self.loop_target + r * qr[None, :])
+        ep = p - r * (model.M @ vr)[None, :]
+        B = jnp.block([[-gains.K.T, jnp.zeros((n, n), q.dtype)], [(F @ Minv).T, Minv.T]])
+        out = jnp.concatenate([eq, ep], axis=1) @ B
+        pdot = out[:, :n] + r * (model.M @ ar)[None, :]
+        qdot = out[:, n:] + r * vr[None, :]
+        return pdot, qdot
+
     def vector_field(self, t, y, gains: Gains):
         """d/dt (q, p) = (M0^-1 p, pdot) of the whole network; y = (q, p) each (N, n)."""
         q, p = y
+        if self.reduced and not gains.per_agent:
+            pdot, qdot = self._reduced_rates(t, q, p, gains)
+            return qdot, pdot
         pdot, _ = self.accelerations(t, q, p, gains, controls=False)
         return self.plant.velocity(p), pdot
 
@@ -170,7 +234,12 @@ class Network(eqx.Module):
 
 
 def network(
-    graph: Graph, agents: Agents, reference: Callable, model: Agents | None = None, loop: str = "auto"
+    graph: Graph,
+    agents: Agents,
+    reference: Callable,
+    model: Agents | None = None,
+    loop: str = "auto",
+    reduce: bool = True,
 ) -> Network:
     """Assemble a controlled formation.
 
@@ -180,6 +249,10 @@ def network(
         reference: leader position ``t -> q_r(t)`` (n,), e.g. :func:`formation_jax.gco`.
         model: the controller's model of the agents (default: the plant).
         loop: acceleration-loop solver, see :func:`formation_jax._loop.make_solver`.
+        reduce: when the controller's model is the plant and the mass matrix is shared, solve
+            the loop in closed form (:meth:`Network._accelerations_reduced`, exact, O(N) per
+            evaluation); ``False`` runs the explicit forward substitution at every evaluation.
+            Per-agent gains always use the explicit solve.
     """
     if not isinstance(graph, Graph):
         raise ValueError(f"`graph` must be a formation_jax Graph, got {type(graph).__name__}")
@@ -198,22 +271,39 @@ def network(
     q0 = np.asarray(jax.eval_shape(reference, jnp.zeros(())).shape)
     if tuple(q0) != (n,):
         raise ValueError(f"`reference` must return shape ({n},), got {tuple(q0)}")
+    if not isinstance(reduce, (bool, np.bool_)):
+        raise ValueError(f"`reduce` must be True or False, got {reduce!r}")
     inv = np.where(graph.in_degree > 0, 1.0 / np.maximum(graph.in_degree, 1), 0.0)
+    mean_offsets = inv[:, None] * _segment_sum_np(graph.edge_offsets, graph.dst, N)
+    solver = _loop.make_solver(graph, loop)
+    target = reach = None
+    if reduce and model is agents and agents.M.ndim == 2:
+        lead = graph.leaders.astype(float)
+        rhs = np.concatenate([mean_offsets + lead[:, None] * graph.formation, lead[:, None]], axis=1)
+        sol = np.asarray(_solve_once(solver, jnp.asarray(rhs)))
+        target, reach = jnp.asarray(sol[:, :n]), jnp.asarray(sol[:, n])
     return Network(
         leaders=jnp.asarray(graph.leaders),
         dst=jnp.asarray(graph.dst),
         src=jnp.asarray(graph.src),
         inv_degree=jnp.asarray(inv),
-        mean_offsets=jnp.asarray(inv[:, None] * _segment_sum_np(graph.edge_offsets, graph.dst, N)),
+        mean_offsets=jnp.asarray(mean_offsets),
         formation=jnp.asarray(graph.formation),
-        solver=_loop.make_solver(graph, loop),
+        solver=solver,
         plant=agents,
         model=model,
         ref=reference,
         num_agents=N,
         shape=graph.shape,
         exact_model=model is agents,
+        loop_target=target,
+        reach=reach,
     )
+
+
+@eqx.filter_jit
+def _solve_once(solver, b):
+    return solver(b)
 
 
 def _segment_sum_np(vals, idx, N):

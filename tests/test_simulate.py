@@ -53,12 +53,17 @@ def test_nonlinear_against_scipy():
     np.testing.assert_allclose(np.asarray(traj.u), u_np, atol=1e-8)
 
 
-def test_long_chain_has_no_amplification():
+@pytest.mark.parametrize("reduce", [True, False])
+def test_long_chain_has_no_amplification(reduce):
     """c_N on a chain of 400 agents: the exact loop passes errors with gain 1, so every
-    agent follows its own LTI error dynamics and c_N stays at the one-agent bound."""
+    agent follows its own LTI error dynamics and c_N stays at the one-agent bound.  Both
+    ways of solving the loop: in closed form (the default) and by the explicit forward
+    substitution at every evaluation (``reduce=False``)."""
     sc = scenario((400,), "cw")
+    net = sc.network if reduce else fj.network(sc.graph, sc.network.plant, sc.network.ref, reduce=False)
+    assert net.reduced == reduce
     x0 = sc.initial_state(seed=11)
-    traj = fj.simulate(sc.network, x0, sc.gains, t_final=6.0, num_saves=301)
+    traj = fj.simulate(net, x0, sc.gains, t_final=6.0, num_saves=301)
     qe, pe = np.asarray(traj.q_err), np.asarray(traj.p_err)
     x0e = np.concatenate([qe[0], pe[0]], axis=1)
     exact = error_oracle(sc.gains, traj.t, x0e)
