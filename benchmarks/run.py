@@ -28,7 +28,31 @@ TOL = 1e-6
 LEVERS = """
 ## What was tried, and what it gave
 
-Measured with short timing scripts during development on this machine (not re-run by this command):
+Measured with short timing scripts during development on this machine (not re-run by this command).
+The same job's time varies by up to 2x between processes here, so every comparison below was made
+inside one process, alternating the variants.
+
+* Closed-form loop solution (third session): with the controller's model equal to the plant and a
+  shared mass and gains, `(I - W)^-1 b = -K (q - Z - r q_r) + F M0^-1 (p - r p_r) + r pdot_r` with two
+  constants solved once (`Network._accelerations_reduced`, tested equal to the explicit solve). At
+  128x128 one Tsit5 step went from 11.0 ms (explicit wavefront) to 4.1 ms with three 3 x 3 dots per
+  evaluation and 3.4 ms with one (N, 6) x (6, 6) product. The explicit solve stays available
+  (`reduce=False`) and is what the "explicit loop" table measures.
+* Elementwise 3 x 3 products instead of dots: 0.05 against 0.095 ms per product alone at N = 16384,
+  but 9.8 against 3.8 ms per Tsit5 step: XLA on CPU fuses a cheap elementwise vector field into every
+  stage combination, error estimate and dense-output stack that reads it (recomputing it up to 7
+  times), while a dot's output is materialised once. Dots kept.
+* A gather-free 2-D wavefront (grid skewed by pad + reshape, rows updated in place by a `fori_loop`
+  in a flat (C, L * P) buffer, transpose by `custom_linear_solve`): 0.21 against 0.69 ms per solve
+  alone at 128x128, but slower inside a solve (15-24 against 11-12 ms per step): XLA fused the
+  computation of b into the skew's pad / reshape / transpose (3 ms per evaluation;
+  `optimization_barrier` is removed on CPU before fusion). Forming b in the skewed layout, or inside
+  the loop body, removed that fusion but not the cost (the body then took ~5 us per wavefront). Not kept.
+* FFT convolution with the binomial Green's function of the interior recurrence (an exact parallel
+  2-D solve): 2.4 ms per solve at 128x128 (XLA CPU rfft2 of 3 x 256 x 256) against 0.7 ms for the
+  wavefront. Not kept.
+* XLA single-threaded (`--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1`): the same
+  step time within the noise.
 
 * Per-step profile at N = 16384 with diffrax's `Tsit5`: about 15 ms per step, of which the 6 vector-field
   evaluations were about 6 ms. diffrax runs RK stages in an inner loop that writes each stage into a
@@ -68,7 +92,9 @@ def _shape(mesh):
 
 
 # -- workers (run in a subprocess, print one JSON line) -------------------------------
-def worker_forward_jax(mesh, repeats):
+def worker_forward_jax(mesh, repeats, explicit=0):
+    """One forward solve; ``explicit=1`` solves the loop by forward substitution at every
+    evaluation (``network(..., reduce=False)``) instead of the default closed form."""
     import diffrax
     import jax
     import jax.numpy as jnp
@@ -76,11 +102,14 @@ def worker_forward_jax(mesh, repeats):
     import formation_jax as fj
 
     sc = fj.paper_sff(_shape(mesh))
+    net = sc.network
+    if int(explicit):
+        net = fj.network(sc.graph, net.plant, net.ref, reduce=False)
     q0, p0 = (jnp.asarray(a) for a in sc.initial_state(0))
     ts = jnp.asarray([0.0, sc.t_final])
 
     def run(q0, p0):
-        q, p, result, steps = fj.solve(sc.network, sc.gains, q0, p0, ts, rtol=TOL, atol=TOL, max_steps=20_000)
+        q, p, result, steps = fj.solve(net, sc.gains, q0, p0, ts, rtol=TOL, atol=TOL, max_steps=20_000)
         return q[-1], result, steps
 
     t = time.perf_counter()
@@ -300,7 +329,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.worker:
         kind, *rest = args.worker
-        print(json.dumps(WORKERS[kind](rest[0], int(rest[1]))))
+        print(json.dumps(WORKERS[kind](rest[0], *map(int, rest[1:]))))
         return 0
 
     meshes = ["8x8", "32x32"] if args.quick else ["8x8", "32x32", "128x128", "512x512"]
@@ -329,6 +358,28 @@ def main(argv=None):
             f"| {ours['N']} | {mesh} | {ours['compile_s']:.2f} | {ours['run_s']:.3f} | {ours['steps']} | {rate:.3g} | "
             f"{ours['peak_mb']:.0f} | {peer['run_s']:.3f} | {peer['steps']} | {peer['peak_mb']:.0f} | "
             f"{peer['run_s'] / ours['run_s']:.2f}x |"
+        )
+    lines += [
+        "\nThe rows above solve the acceleration loop in closed form (the default when the controller's "
+        "model is the plant and the mass and gains are shared: `Network._accelerations_reduced`, exact, "
+        "O(N) per evaluation). The peer solves it by a sparse triangular solve at every evaluation; the "
+        "same explicit forward substitution in formation_jax (`network(..., reduce=False)`) gives:\n",
+        "| N | mesh | run s | steps | agent-steps/s | speed-up vs peer | closed form / explicit |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    explicit = {}
+    for mesh in meshes:
+        rep = 3 if _shape(mesh)[0] <= 32 else 1
+        ex = _spawn("forward-jax", mesh, rep, 1)
+        explicit[mesh] = ex
+        print(mesh, "explicit", ex, flush=True)
+        ours, peer = fwd[mesh]
+        if "error" in ex or "run_s" not in peer or "run_s" not in ours:
+            lines.append(f"| {mesh} | error: {ex.get('error', '')} |")
+            continue
+        lines.append(
+            f"| {ex['N']} | {mesh} | {ex['run_s']:.3f} | {ex['steps']} | {ex['N'] * ex['steps'] / ex['run_s']:.3g} | "
+            f"{peer['run_s'] / ex['run_s']:.2f}x | {ex['run_s'] / ours['run_s']:.2f}x faster |"
         )
     big = [m for m in meshes if _shape(m)[0] >= 32]
     if len(big) >= 2:
