@@ -28,6 +28,11 @@ long chains.  Three exact solvers, chosen from the graph:
 
 All are linear in ``b`` and written with ``lax`` primitives, so ``jax.grad``
 and ``jax.vmap`` pass through them.
+
+In the paper's setting (controller model = plant, shared mass and gains) the
+network does not call them per evaluation: ``(I - W)^-1 b`` has a closed form
+there (:meth:`formation_jax.Network._accelerations_reduced`), whose two
+constants are solved once with these solvers when the network is built.
 """
 
 from __future__ import annotations
