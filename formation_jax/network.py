@@ -202,8 +202,8 @@ class Network(eqx.Module):
         ``[pdot - r pdot_r, qdot - r qdot_r] = [e_q, e_p] @ [[-K^T, 0], [(F M0^-1)^T, M0^-T]]``.
         One matrix product per evaluation: on CPU XLA materialises a dot's output, while an
         elementwise form of these small products gets fused into, and recomputed by, every
-        Runge-Kutta stage that reads it (measured at 128 x 128: 3.8 ms per Tsit5 step with
-        dots, 9.8 ms elementwise).
+        Runge-Kutta stage that reads it (measured at 128 x 128: 9.8 ms per Tsit5 step with
+        elementwise 3 x 3 products, 3.8 ms with three dots, 3.4 ms with this one).
         """
         qr, vr, ar = self.leader_state(t)
         model = self.model
