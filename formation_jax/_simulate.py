@@ -110,6 +110,10 @@ def solve(
     kwargs = {}
     if adjoint is not None:
         kwargs["adjoint"] = adjoint
+    # Only the endpoints: SaveAt(t0, t1) needs no dense output, so XLA drops the (stages, N, n)
+    # interpolation coefficients every step builds for SaveAt(ts) (measured 14 % of a Tsit5 step
+    # at 128x128).  The saved values are the same states (t1's is y1 itself, not interpolated).
+    saveat = diffrax.SaveAt(t0=True, t1=True) if np.shape(ts)[0] == 2 else diffrax.SaveAt(ts=ts)
     sol = diffrax.diffeqsolve(
         _term(net),
         solver,
@@ -118,7 +122,7 @@ def solve(
         dt0=dt0,
         y0=(q0, p0),
         args=gains,
-        saveat=diffrax.SaveAt(ts=ts),
+        saveat=saveat,
         stepsize_controller=stepsize_controller,
         max_steps=max_steps,
         throw=throw,

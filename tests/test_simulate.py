@@ -214,3 +214,16 @@ def test_float32_option():
     assert np.abs(np.asarray(single.q_err) - np.asarray(ref.q_err)).max() < 5e-3
     with pytest.raises(ValueError, match="`dtype` must be float32 or float64"):
         fj.simulate(sc.network, x0, sc.gains, dtype=jnp.int32)
+
+
+def test_two_point_save_grid_is_the_endpoints():
+    """ts = [t0, t1] saves the endpoints without dense output (SaveAt(t0, t1)): the same
+    steps and states as a finer grid's first and last points."""
+    sc = scenario((3, 2), "nonlinear")
+    q0, p0 = (jnp.asarray(a) for a in sc.initial_state(seed=4))
+    two = fj.solve(sc.network, sc.gains, q0, p0, jnp.asarray([0.0, 2.0]))
+    five = fj.solve(sc.network, sc.gains, q0, p0, jnp.linspace(0.0, 2.0, 5))
+    assert two[0].shape == (2, 6, 3) and int(two[3]) == int(five[3])
+    for k in (0, 1):
+        np.testing.assert_allclose(two[k][0], five[k][0], rtol=0, atol=0)
+        np.testing.assert_allclose(two[k][-1], five[k][-1], rtol=1e-12, atol=1e-12)
