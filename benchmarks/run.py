@@ -53,6 +53,13 @@ inside one process, alternating the variants.
   wavefront. Not kept.
 * XLA single-threaded (`--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1`): the same
   step time within the noise.
+* A two-point save grid (`ts = [t0, t1]`, what the forward rows use) now saves with `SaveAt(t0, t1)`:
+  no dense-output coefficients per step, 2.51 against 2.91 ms per step at 128x128.
+* Error norm as `sqrt(vdot / n)` instead of diffrax's RMS norm: no gain (2.73 against 2.51 ms).
+* Compiling without XLA's YNNPACK fusions (`compiler_options={"xla_cpu_experimental_ynn_fusion_type": ""}`):
+  1.84 against 2.17 ms per step at 128x128 (the error norm's reduction and the small dots run as
+  YNNPACK fusions). Not adopted: an experimental XLA option whose effect on the other workloads
+  (explicit loop, gradients, batches) is not measured yet.
 
 * Per-step profile at N = 16384 with diffrax's `Tsit5`: about 15 ms per step, of which the 6 vector-field
   evaluations were about 6 ms. diffrax runs RK stages in an inner loop that writes each stage into a
