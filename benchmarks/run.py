@@ -58,8 +58,10 @@ inside one process, alternating the variants.
 * Error norm as `sqrt(vdot / n)` instead of diffrax's RMS norm: no gain (2.73 against 2.51 ms).
 * Compiling without XLA's YNNPACK fusions (`compiler_options={"xla_cpu_experimental_ynn_fusion_type": ""}`):
   1.84 against 2.17 ms per step at 128x128 (the error norm's reduction and the small dots run as
-  YNNPACK fusions). Not adopted: an experimental XLA option whose effect on the other workloads
-  (explicit loop, gradients, batches) is not measured yet.
+  YNNPACK fusions). Measured later in one process on the other workloads, default against without:
+  explicit loop 128x128 3.17 / 3.03 s, loss forward 32x32 0.199 / 0.165 s, value+grad 0.604 / 0.576 s,
+  256-sample batch loss at 8x8 2.71 / 2.67 s; nothing slower. Not adopted yet: an experimental XLA
+  option that every jitted entry point would need to pass, guarded for jax versions without it.
 
 * Per-step profile at N = 16384 with diffrax's `Tsit5`: about 15 ms per step, of which the 6 vector-field
   evaluations were about 6 ms. diffrax runs RK stages in an inner loop that writes each stage into a
