@@ -376,11 +376,9 @@ def main(argv=None):
         "| N | mesh | run s | steps | agent-steps/s | speed-up vs peer | closed form / explicit |",
         "|---|---|---|---|---|---|---|",
     ]
-    explicit = {}
     for mesh in meshes:
         rep = 3 if _shape(mesh)[0] <= 32 else 1
         ex = _spawn("forward-jax", mesh, rep, 1)
-        explicit[mesh] = ex
         print(mesh, "explicit", ex, flush=True)
         ours, peer = fwd[mesh]
         if "error" in ex or "run_s" not in peer or "run_s" not in ours:

@@ -145,7 +145,7 @@ class Network(eqx.Module):
         leaders), the same closed loop without evaluating grad U and (G + R) p
         twice only to subtract them.  With a separate model both are evaluated.
         """
-        if self.reduced and not gains.per_agent:
+        if self._closed_form(gains):
             return self._accelerations_reduced(t, q, p, gains, controls)
         qr, vr, ar = self.leader_state(t)
         N, n = self.num_agents, self.n
@@ -173,6 +173,10 @@ class Network(eqx.Module):
     def reduced(self) -> bool:
         """True when the loop is solved in closed form (see :meth:`_accelerations_reduced`)."""
         return self.loop_target is not None
+
+    def _closed_form(self, gains: Gains) -> bool:
+        """The closed form applies: built reduced, and shared gains (per-agent K_i do not commute with W)."""
+        return self.reduced and not gains.per_agent
 
     def _accelerations_reduced(self, t, q, p, gains: Gains, controls: bool):
         """The exact loop solution in closed form, for an exact model, one shared mass and gains.
@@ -222,7 +226,7 @@ class Network(eqx.Module):
     def vector_field(self, t, y, gains: Gains):
         """d/dt (q, p) = (M0^-1 p, pdot) of the whole network; y = (q, p) each (N, n)."""
         q, p = y
-        if self.reduced and not gains.per_agent:
+        if self._closed_form(gains):
             pdot, qdot = self._reduced_rates(t, q, p, gains)
             return qdot, pdot
         pdot, _ = self.accelerations(t, q, p, gains, controls=False)
