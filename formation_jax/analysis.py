@@ -104,8 +104,6 @@ def contractivity_margin(gains: Gains, M=None, eps=None) -> tuple[float, float]:
     eigenvalue whose real part is below ``ZERO_TOL * (1 + |eig N|_max)``
     (round-off of eigvals) is on the axis: that eps scores 0.
     """
-    from scipy.optimize import minimize_scalar
-
     grid = np.logspace(-12, 2, 113) if eps is None else np.asarray(eps, dtype=float).ravel()
     if np.any(grid <= 0):
         raise ValueError("`eps` values must be > 0")
@@ -115,12 +113,31 @@ def contractivity_margin(gains: Gains, M=None, eps=None) -> tuple[float, float]:
     if eps is None and grid.size > 2:
         lo = np.log10(grid[max(k - 1, 0)])
         hi = np.log10(grid[min(k + 1, grid.size - 1)])
-        res = minimize_scalar(
-            lambda s: -_margin_at(gains, 10.0**s, M), bounds=(lo, hi), method="bounded", options={"xatol": 1e-3}
-        )
-        if -res.fun > best:
-            best, best_eps = float(-res.fun), float(10.0**res.x)
+        s, val = _golden_max(lambda s: _margin_at(gains, 10.0**s, M), lo, hi, xatol=1e-3)
+        if val > best:
+            best, best_eps = val, float(10.0**s)
     return best, best_eps
+
+
+def _golden_max(f, lo: float, hi: float, xatol: float) -> tuple[float, float]:
+    """Golden-section search for a maximum of f on [lo, hi], to ``xatol`` in x: (x, f(x)).
+
+    (Here rather than scipy.optimize.minimize_scalar: importing scipy.optimize costs 0.2-0.4 s,
+    more than the whole check, in every command-line run.)"""
+    invphi = (np.sqrt(5.0) - 1.0) / 2.0
+    a, b = float(lo), float(hi)
+    c, d = b - invphi * (b - a), a + invphi * (b - a)
+    fc, fd = f(c), f(d)
+    while b - a > xatol:
+        if fc >= fd:
+            b, d, fd = d, c, fc
+            c = b - invphi * (b - a)
+            fc = f(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + invphi * (b - a)
+            fd = f(d)
+    return (c, fc) if fc >= fd else (d, fd)
 
 
 def amplification(traj) -> float:

@@ -43,7 +43,6 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-import scipy.linalg
 
 from .control import Gains
 
@@ -85,7 +84,9 @@ def time_factor(gains: Gains, T0, Tdot0, t, M=None) -> np.ndarray:
     B = pde_matrix(gains, M)
     y0 = np.concatenate([np.asarray(T0, float), np.asarray(Tdot0, float)])
     n = y0.size // 2
-    return np.stack([(scipy.linalg.expm(B * tk) @ y0)[:n] for tk in np.asarray(t, float)])
+    from scipy.linalg import expm  # imported here: scipy.linalg costs 0.2 s at package import
+
+    return np.stack([(expm(B * tk) @ y0)[:n] for tk in np.asarray(t, float)])
 
 
 class LyapunovCheck(NamedTuple):
@@ -195,6 +196,8 @@ def continuum_study(
         first = dX(z[:, 0]) if derivative else X(z[:, 0])
         return (first * np.prod(X(z[:, 1:]), axis=1))[:, None] * v[None, :]
 
+    from scipy.linalg import expm
+
     out = []
     for r in sizes:
         shape = (int(r),) * dims
@@ -204,12 +207,12 @@ def continuum_study(
         g = profile(z)
         ts = np.linspace(0.0, t_eval, 11)
         traj = simulate(net, (q_ref + g, p_ref), gains, ts=ts, rtol=1e-10, atol=1e-10)
-        Phi = scipy.linalg.expm(B * ts[-1])
+        Phi = expm(B * ts[-1])
 
         def evolve(x, Phi=Phi, shape=shape):  # Phi(t_eval) [x; 0], positions, on the grid
             return (np.concatenate([x, np.zeros_like(x)], axis=1) @ Phi.T)[:, :3].reshape(shape + (3,))
 
-        allt = np.stack([scipy.linalg.expm(B * t) for t in ts])
+        allt = np.stack([expm(B * t) for t in ts])
         cont = np.einsum("tij,nj->tni", allt, np.concatenate([g, np.zeros_like(g)], axis=1))[..., :3]
         zm = z.copy()
         zm[:, 0] -= 0.5 / (r - 1)  # the midpoints between an agent and its predecessor along z^1

@@ -44,6 +44,23 @@ def test_paper_gains_checks():
     assert fj.contractivity_margin(weak)[0] == 0.0
 
 
+def test_contractivity_margin_refinement_finds_the_maximum():
+    from formation_jax.analysis import _golden_max
+
+    x, fx = _golden_max(lambda s: -((s - 0.3217) ** 2) + 2.0, -1.0, 2.0, xatol=1e-6)
+    assert abs(x - 0.3217) < 1e-6 and fx == pytest.approx(2.0)
+    x, _ = _golden_max(lambda s: s, 0.0, 1.0, xatol=1e-4)  # maximum on the boundary
+    assert x > 1 - 1e-4
+    # The refined margin is the maximum over eps: no point of a dense grid beats it.
+    g = fj.paper_gains()
+    s = g.K * 1.7
+    gains = fj.Gains(s, g.Jbar * 0.6, g.Rbar * 1.3)
+    margin, eps = fj.contractivity_margin(gains)
+    dense = max(fj.contractivity_margin(gains, eps=[e])[0] for e in np.logspace(-12, 2, 1401))
+    assert margin > 0 and margin >= dense * (1 - 1e-4)
+    assert fj.contractivity_margin(gains, eps=[eps])[0] == pytest.approx(margin, rel=1e-12)
+
+
 def test_hill_models_agree_near_origin_and_textbook_cw():
     n0 = fj.N0
     nl, cw = fj.hill("nonlinear"), fj.hill("cw")
