@@ -24,6 +24,7 @@ import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TOL = 1e-6
+CACHE_ENV = "FORMATION_JAX_CACHE_DIR"  # formation_jax.cli.CACHE_ENV (the driver does not import jax)
 
 LEVERS = """
 ## What was tried, and what it gave
@@ -89,6 +90,22 @@ inside one process, alternating the variants.
 * Fixed-step RK4 for Monte Carlo (`python -m tuning.montecarlo --fixed-step`, also used by every non-ideal
   setting): loss within 7e-6 of the adaptive solve at dt = 0.005 h (fourth order, tested); 64 samples at 64
   agents, whole process 8.2 s against 10.9 s adaptive.
+
+Start-up (fourth session; whole-process and first-step targets):
+* Import: `ml_dtypes` 0.7.0's extension takes 0.8 s to register its NumPy ufunc loops (0.005-0.08 s for
+  0.6.0, with NumPy 2.2 and 2.4 alike; `python -X importtime`, perf shows `PyUFunc_AddLoop`): pinned
+  `< 0.7`. `scipy.linalg` (0.2 s) is imported only where `expm` is used, and the contractivity margin's
+  refinement is a golden-section search instead of `scipy.optimize` (0.2-0.4 s to import). Importing
+  formation_jax went from 2.2 s to 1.0-1.3 s.
+* A 128x128 `formation_jax.simulate` run, by phase (jax monitoring events): trace 0.46 s, lowering
+  0.13-0.30 s, XLA compile 1.6-2.0 s, solve 0.8 s, plus about 0.5 s of small compiles (reference, initial
+  state, loop constants). JAX's persistent compilation cache, on for the command-line tools, replaces the
+  compiles by 0.15 s of loading on later runs: 7.0 -> 4.2 s here.
+* The vector field as its own jitted call (`_simulate._term`, `objective.cost_term`): later traces of the
+  solve's step reuse its jaxpr and its batched / differentiated forms. Tracing the tuner's batched
+  value_and_grad at 8x8: 15.7 -> 5.4 s; trace + compile of the gradient worker at 32x32: 25.3 -> 15.8 s.
+  Same losses to the last bit, same run times (XLA inlines the call): forward 128x128 0.84 / 0.89 s
+  against 0.93 / 0.82 s, value+grad 32x32 0.83 against 0.79 s.
 """
 
 
@@ -224,16 +241,24 @@ WORKERS = {
 
 def _spawn(kind, *args, timeout=3600):
     cmd = [sys.executable, "-m", "benchmarks.run", "--worker", kind, *map(str, args)]
-    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, timeout=timeout)
+    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=_env(), timeout=timeout)
     if out.returncode != 0:
         return dict(error=out.stderr.strip().splitlines()[-1] if out.stderr.strip() else "failed")
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def _wall(cmd, until=None, timeout=3600):
+def _env(**extra):
+    """The subprocesses' environment: this checkout first on the path, and no compilation cache
+    unless one is given (a cache set by the user would turn compile times into load times)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", CACHE_ENV)}
+    env.update(PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""), **{CACHE_ENV: "off"})
+    env.update(extra)
+    return env
+
+
+def _wall(cmd, until=None, timeout=3600, env=None):
     """Wall time of a whole command (or until a line containing `until` appears on stderr)."""
-    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = _env(**(env or {}))
     t = time.perf_counter()
     if until is None:
         out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, timeout=timeout)
@@ -252,6 +277,52 @@ def _wall(cmd, until=None, timeout=3600):
             return dt, 0, ""
     proc.wait()
     return time.perf_counter() - t, proc.returncode, buf[-300:]
+
+
+def _whole_processes(lines):
+    """Whole command-line runs, import and compile included.  Our commands keep their compiled
+    programs in a persistent cache (``FORMATION_JAX_CACHE_DIR``): "cold" is a run with an empty
+    cache (a fresh machine, or new shapes), "warm" a later run of the same command.  The peer has
+    nothing to cache; it runs twice and the faster run counts, as for our warm runs."""
+    lines += [
+        "## Whole processes (import and compile included)\n",
+        "Our commands run with a fresh, empty compilation cache (cold) and then again with it (warm).\n",
+        "| job | wall s | note |",
+        "|---|---|---|",
+    ]
+    sim = [sys.executable, "-m", "formation_jax.simulate", "--mesh", "128x128", "--num-saves", "2"]
+    sim += ["--rtol", str(TOL), "--atol", str(TOL)]
+    peer = [sys.executable, "-m", "benchmarks.peer", "--mesh", "128x128"]
+    with tempfile.TemporaryDirectory() as tmp:
+        cache = {CACHE_ENV: os.path.join(tmp, "xla")}
+        cold, rc, _ = _wall(sim, env=cache)
+        lines.append(
+            f"| `python -m formation_jax.simulate --mesh 128x128` (rtol 1e-6), cold cache | {cold:.1f} | exit {rc} |"
+        )
+        runs = []
+        for _ in range(2):  # interleaved: the machine's speed drifts between processes
+            runs.append(_wall(sim, env=cache)[0])
+            runs.append(_wall(peer)[0])
+        warm, peer_s = min(runs[0::2]), min(runs[1::2])
+        lines.append(f"| the same, warm cache (best of 2: {runs[0]:.2f}, {runs[2]:.2f}) | {warm:.1f} | |")
+        lines.append(
+            f"| `python -m benchmarks.peer --mesh 128x128` (best of 2: {runs[1]:.2f}, {runs[3]:.2f}) | {peer_s:.1f} | |"
+        )
+        lines.append(f"| ratio peer / ours | cold {peer_s / cold:.2f}x, warm {peer_s / warm:.2f}x | |")
+        mc = [sys.executable, "-m", "tuning.montecarlo", "--agents", "64", "--samples", "1024", "--out", tmp]
+        mc_cold, rc, _ = _wall(mc, env=cache)
+        mc_warm, _, _ = _wall(mc, env=cache)
+        lines.append(
+            f"| `python -m tuning.montecarlo --agents 64 --samples 1024` | {mc_cold:.1f} | exit {rc}; cold cache "
+            f"(warm: {mc_warm:.1f} s) |"
+        )
+        opt = [sys.executable, "-m", "tuning.optimize", "--agents", "64", "--out", os.path.join(tmp, "opt")]
+        first, _, _ = _wall(opt, until="step    1/", env=cache)
+        lines.append(
+            f"| `python -m tuning.optimize --agents 64`, until its first step is shown | {first:.1f} | cold cache |"
+        )
+    print("whole", cold, warm, peer_s, mc_cold, mc_warm, first, flush=True)
+    return dict(cold=cold, warm=warm, peer=peer_s, mc=mc_cold, first_step=first)
 
 
 def _machine():
@@ -299,14 +370,15 @@ def _targets(fwd, slope, g, fd, whole, big1, g64):
                 fd_total / g["grad_s"] >= 10,
             )
     if whole:
+        for kind in ("cold", "warm"):
+            add(
+                f"whole process 128x128 >= 3x faster than the peer's ({kind} compilation cache)",
+                f"{whole['peer'] / whole[kind]:.2f}x",
+                whole["peer"] / whole[kind] >= 3,
+            )
+        add("montecarlo --agents 64 --samples 1024 within 30 s (cold cache)", f"{whole['mc']:.1f} s", whole["mc"] <= 30)
         add(
-            "whole process 128x128 >= 3x faster than the peer's",
-            f"{whole['peer'] / whole['ours']:.2f}x",
-            whole["peer"] / whole["ours"] >= 3,
-        )
-        add("montecarlo --agents 64 --samples 1024 within 30 s", f"{whole['mc']:.1f} s", whole["mc"] <= 30)
-        add(
-            "optimize --agents 64 shows its first step within 30 s",
+            "optimize --agents 64 shows its first step within 30 s (cold cache)",
             f"{whole['first_step']:.1f} s",
             whole["first_step"] <= 30,
         )
@@ -416,38 +488,7 @@ def main(argv=None):
         lines.append(f"error: {g.get('error', '')} {fd.get('error', '')}\n")
 
     if not args.quick:
-        lines += ["## Whole processes (import and compile included)\n", "| job | wall s | note |", "|---|---|---|"]
-        a, rc_a, _ = _wall(
-            [
-                sys.executable,
-                "-m",
-                "formation_jax.simulate",
-                "--mesh",
-                "128x128",
-                "--num-saves",
-                "2",
-                "--rtol",
-                str(TOL),
-                "--atol",
-                str(TOL),
-            ]
-        )
-        b, rc_b, _ = _wall([sys.executable, "-m", "benchmarks.peer", "--mesh", "128x128"])
-        lines.append(f"| `python -m formation_jax.simulate --mesh 128x128` (rtol 1e-6) | {a:.1f} | exit {rc_a} |")
-        lines.append(
-            f"| `python -m benchmarks.peer --mesh 128x128` | {b:.1f} | exit {rc_b}; ratio peer/ours {b / a:.2f}x |"
-        )
-        with tempfile.TemporaryDirectory() as tmp:
-            c, rc_c, out = _wall(
-                [sys.executable, "-m", "tuning.montecarlo", "--agents", "64", "--samples", "1024", "--out", tmp]
-            )
-            lines.append(f"| `python -m tuning.montecarlo --agents 64 --samples 1024` | {c:.1f} | exit {rc_c} |")
-            d, _, _ = _wall(
-                [sys.executable, "-m", "tuning.optimize", "--agents", "64", "--out", tmp + "/opt"], until="step    1/"
-            )
-            lines.append(f"| `python -m tuning.optimize --agents 64`, until its first step is shown | {d:.1f} | |")
-        print("whole", a, b, c, d, flush=True)
-        whole = dict(ours=a, peer=b, mc=c, first_step=d)
+        whole = _whole_processes(lines)
         big1 = _spawn("forward-jax", "1000x1000", 1)
         print("1e6", big1, flush=True)
         lines += ["\n## N = 10^6 (1000x1000), one orbit\n"]

@@ -73,11 +73,18 @@ def save_trajectory(path, traj: Trajectory):
         )
 
 
-def _term(net: Network):
-    def f(t, y, gains):
-        return net.vector_field(t, y, gains)
+@eqx.filter_jit
+def _vector_field(net, t, y, gains):
+    return net.vector_field(t, y, gains)
 
-    return diffrax.ODETerm(f)
+
+def _term(net: Network):
+    # The vector field is its own jitted function: a solve traces it at every stage of every
+    # trace of the step (7 stages, and diffrax traces the step several times, more under vmap and
+    # grad); as one jitted call, later traces reuse its jaxpr and its batched and differentiated
+    # forms.  XLA inlines the call, so the compiled program is the same.  Measured: tracing the
+    # tuner's value_and_grad on 8x8 15.7 s -> 5.4 s.
+    return diffrax.ODETerm(lambda t, y, gains: _vector_field(net, t, y, gains))
 
 
 def solve(

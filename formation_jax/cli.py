@@ -9,8 +9,13 @@ for model mismatch and heterogeneity (``paper_sff`` keywords).
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 
 from .comm import MODES, Comm, Noise, Saturation
+
+#: Environment variable naming the compilation cache of the command-line tools ("off" disables it).
+CACHE_ENV = "FORMATION_JAX_CACHE_DIR"
 
 __all__ = [
     "add_setting_args",
@@ -19,7 +24,48 @@ __all__ = [
     "add_plant_args",
     "plant_kwargs",
     "setting_to_json",
+    "enable_compilation_cache",
 ]
+
+
+def default_cache_dir() -> str:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "formation_jax", "xla")
+
+
+def enable_compilation_cache() -> str | None:
+    """Turn on JAX's persistent compilation cache for a command-line run; returns its directory.
+
+    A command's compiled programs are then read from disk on the next run with the same shapes
+    and options instead of being compiled again (the compile of a 128x128 simulation is 1.5-2 s
+    of its 5 s).  The cache key is XLA's own (the program, the compile options, the jax/jaxlib
+    version and the devices), so a changed program or setting compiles afresh.  Only the
+    command-line entry points call this; library users opt in with JAX's own
+    ``JAX_COMPILATION_CACHE_DIR``.
+
+    The directory is ``$FORMATION_JAX_CACHE_DIR``, else ``$XDG_CACHE_HOME/formation_jax/xla``
+    (``~/.cache/formation_jax/xla``).  ``FORMATION_JAX_CACHE_DIR=off`` turns it off, and a
+    directory already set through JAX (``JAX_COMPILATION_CACHE_DIR``) is left as it is.  Must
+    run before the first compilation.
+    """
+    import jax
+
+    if jax.config.values.get("jax_compilation_cache_dir"):
+        return jax.config.values["jax_compilation_cache_dir"]
+    path = os.environ.get(CACHE_ENV)
+    if path is not None and path.strip().lower() in ("", "off", "0", "none"):
+        return None
+    path = os.path.abspath(os.path.expanduser(path)) if path else default_cache_dir()
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as exc:  # a cache only saves time: run without it, and say so
+        print(f"note: compilation cache off ({CACHE_ENV}={path!r} cannot be created: {exc})", file=sys.stderr)
+        return None
+    jax.config.update("jax_compilation_cache_dir", path)
+    # Every program, however quick to compile: the small ones (reference, initial state) add up
+    # to 0.3-0.5 s per run, and each entry is a few kB.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    return path
 
 
 def add_setting_args(ap: argparse.ArgumentParser, comm_default: str = "ideal"):

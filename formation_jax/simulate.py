@@ -183,6 +183,7 @@ def run(argv=None) -> int:
 
 
 def main():
+    _cli.enable_compilation_cache()
     sys.exit(run())
 
 

@@ -11,8 +11,8 @@ from formation_jax.simulate import run
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def _cli(*args):
-    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+def _cli(*args, **environ):
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""), **environ)
     return subprocess.run(
         [sys.executable, "-m", "formation_jax.simulate", *args],
         capture_output=True,
@@ -37,6 +37,31 @@ def test_cli_paper_example_writes_outputs(tmp_path):
     assert bad.returncode != 0 and "Traceback" not in bad.stderr
     assert bad.stderr.strip().count("\n") == 0 and "mesh" in bad.stderr
     assert not (tmp_path / "no.npz").exists()
+
+
+def test_cli_compilation_cache(tmp_path):
+    """The CLI's persistent compilation cache: the first run writes its programs, a second run
+    compiles nothing new and prints the same numbers, and "off" writes nothing anywhere."""
+    args = ("--mesh", "4x2", "--t-final", "2", "--num-saves", "3")
+    cache = tmp_path / "xla"
+    first = _cli(*args, FORMATION_JAX_CACHE_DIR=str(cache))
+    assert first.returncode == 0, first.stderr
+    entries = sorted(os.listdir(cache))
+    assert any(e.endswith("-cache") for e in entries), entries
+    second = _cli(*args, FORMATION_JAX_CACHE_DIR=str(cache))
+    assert second.returncode == 0, second.stderr
+    assert second.stdout == first.stdout and "c_N=" in first.stdout
+    assert sorted(os.listdir(cache)) == entries  # every program was found in the cache
+    off = _cli(*args, FORMATION_JAX_CACHE_DIR="off", XDG_CACHE_HOME=str(tmp_path / "xdg"))
+    assert off.returncode == 0 and off.stdout == first.stdout
+    assert not (tmp_path / "xdg").exists()
+    default = _cli(*args, XDG_CACHE_HOME=str(tmp_path / "xdg"), FORMATION_JAX_CACHE_DIR="")
+    assert default.returncode == 0 and not (tmp_path / "xdg").exists()  # empty also means off
+    blocked = tmp_path / "file"
+    blocked.write_text("not a directory")
+    res = _cli(*args, FORMATION_JAX_CACHE_DIR=str(blocked / "xla"))
+    assert res.returncode == 0 and res.stdout == first.stdout
+    assert "compilation cache off" in res.stderr and str(blocked) in res.stderr
 
 
 def _bad(capsys, tmp_path, args, message):

@@ -247,6 +247,7 @@ def run(argv=None) -> int:
 
 
 def main():
+    fj.cli.enable_compilation_cache()
     sys.exit(run())
 
 

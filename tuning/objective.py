@@ -35,12 +35,16 @@ def running_cost(net: fj.Network, t, q, p, gains: fj.Gains, rho: float):
 def cost_term(net: fj.Network, gains: fj.Gains, rho: float) -> diffrax.ODETerm:
     """The network augmented with its running cost: y = (q, p, c), dc/dt = :func:`running_cost`."""
 
-    def f(t, y, args):
-        q, p, _ = y
-        c, pdot = running_cost(net, t, q, p, gains, rho)
-        return net.plant.velocity(p), pdot, c
+    # One jitted call per evaluation: the solve's many traces of it then reuse one jaxpr (see
+    # formation_jax._simulate._term; tracing value_and_grad on 8x8 went from 15.7 s to 5.4 s).
+    return diffrax.ODETerm(lambda t, y, args: _cost_rates(net, gains, rho, t, y))
 
-    return diffrax.ODETerm(f)
+
+@eqx.filter_jit
+def _cost_rates(net, gains, rho, t, y):
+    q, p, _ = y
+    c, pdot = running_cost(net, t, q, p, gains, rho)
+    return net.plant.velocity(p), pdot, c
 
 
 class Objective(eqx.Module):

@@ -218,6 +218,7 @@ def _terminate(signum, frame):
 
 def main():
     signal.signal(signal.SIGTERM, _terminate)
+    fj.cli.enable_compilation_cache()
     sys.exit(run())
 
 
