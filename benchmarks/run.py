@@ -174,7 +174,7 @@ def worker_forward_peer(mesh, repeats):
     return dict(run_s=min(times), steps=steps, nfev=nfev, N=net.N, final_err=err, peak_mb=_peak_mb())
 
 
-def worker_grad_jax(mesh, batch):
+def worker_grad_jax(mesh, batch, repeats=3):
     import jax
     import jax.numpy as jnp
 
@@ -192,12 +192,14 @@ def worker_grad_jax(mesh, batch):
     fwd = jax.jit(f).lower(th, q0, p0).compile()
     vg = jax.jit(jax.value_and_grad(f)).lower(th, q0, p0).compile()
     compile_s = time.perf_counter() - t
-    t = time.perf_counter()
-    loss = float(jax.block_until_ready(fwd(th, q0, p0)))
-    fwd_s = time.perf_counter() - t
-    t = time.perf_counter()
-    _, g = jax.block_until_ready(vg(th, q0, p0))
-    grad_s = time.perf_counter() - t
+    fwd_s = grad_s = float("inf")
+    for _ in range(int(repeats)):  # alternated, best of each: single timings here vary by 10-20 %
+        t = time.perf_counter()
+        loss = float(jax.block_until_ready(fwd(th, q0, p0)))
+        fwd_s = min(fwd_s, time.perf_counter() - t)
+        t = time.perf_counter()
+        _, g = jax.block_until_ready(vg(th, q0, p0))
+        grad_s = min(grad_s, time.perf_counter() - t)
     return dict(
         compile_s=compile_s,
         forward_s=fwd_s,
@@ -500,7 +502,7 @@ def main(argv=None):
             )
         else:
             lines.append(f"error: {big1['error']}\n")
-        g64 = _spawn("grad-jax", "256x256", 1)
+        g64 = _spawn("grad-jax", "256x256", 1, 1)  # one timing: a gradient here takes ~50 s
         print("grad 65536", g64, flush=True)
         if "error" not in g64:
             lines.append(
