@@ -106,6 +106,13 @@ Start-up (fourth session; whole-process and first-step targets):
   value_and_grad at 8x8: 15.7 -> 5.4 s; trace + compile of the gradient worker at 32x32: 25.3 -> 15.8 s.
   Same losses to the last bit, same run times (XLA inlines the call): forward 128x128 0.84 / 0.89 s
   against 0.93 / 0.82 s, value+grad 32x32 0.83 against 0.79 s.
+* Gradient timing: the worker now alternates forward and value+grad calls and keeps the best of 3 of
+  each. The first forward call ran up to 60 % slower than later ones, so the single-call ratios of the
+  earlier runs (2.88x, 2.95x) understated the gradient's cost. Interleaved, best of 6 in one process at
+  32x32: forward 0.152 s, value+grad 0.537 s (3.5x); of that, the forward half of `jax.vjp` (with the
+  checkpoint writes) 0.207 s and the backward 0.393 s, which re-runs each step forward before
+  transposing it (equinox's checkpointed while loop keeps states, not residuals). 310 to 1024
+  checkpoints made no consistent difference (0.50-0.62 s, within the noise).
 """
 
 
