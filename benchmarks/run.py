@@ -113,6 +113,15 @@ Start-up (fourth session; whole-process and first-step targets):
   checkpoint writes) 0.207 s and the backward 0.393 s, which re-runs each step forward before
   transposing it (equinox's checkpointed while loop keeps states, not residuals). 310 to 1024
   checkpoints made no consistent difference (0.50-0.62 s, within the noise).
+* The tuning loss's forward solve costs 4-5x the plain forward (32x32: 0.18 against 0.04 s; 128x128:
+  3.0 against 0.8 s), measured by building its running cost up term by term in one process: the
+  position error adds nothing measurable, u = pdot - drift(q, p) doubles the time, u_ff (the drift at
+  the reference) adds as much again. The drift's grad U was autodiff of the per-agent potential (a
+  reduction over the length-3 axis and a scatter per agent, which XLA on CPU does not vectorise);
+  `HillPotential.gradient` computes it in closed form by columns: 0.126 against 0.317 ms at N = 16384
+  alone, and the 128x128 loss forward 2.16 against 3.02 s. At 32x32 and below the loss is bound by
+  the number of kernels per evaluation (28 fusions against 18 for the position term alone), so
+  the tuner's 8x8 steps and the Monte Carlo batch (19.0 against 19.9 s) barely change.
 """
 
 

@@ -76,6 +76,21 @@ def test_hill_models_agree_near_origin_and_textbook_cw():
     np.testing.assert_allclose(fj.N0**2 * fj.orbit_radius() ** 3, fj.MU, rtol=1e-12)
 
 
+def test_hill_potential_gradient_is_autodiff_of_the_potential():
+    """HillPotential.gradient (closed form, used by grad_potential) against autodiff of U."""
+    pot = fj.HillPotential()
+    q = jax.random.uniform(jax.random.PRNGKey(3), (500, 3), minval=-2000.0, maxval=2000.0)
+    auto = jax.vmap(jax.grad(pot))(q)
+    closed = pot.gradient(q)
+    # The x entry is a difference of terms of size mu / r0^2 ~ 7400 km/h^2: compare on that scale.
+    np.testing.assert_allclose(closed, auto, rtol=0, atol=1e-14 * fj.MU / fj.orbit_radius() ** 2)
+    np.testing.assert_array_equal(fj.hill("nonlinear").grad_potential(q), closed)  # the path taken
+    # Per-agent potential parameters (a scaled mu) keep autodiff.
+    theta = jnp.linspace(0.9, 1.1, 500)
+    scaled = fj.Agents(jnp.eye(3), jnp.zeros((3, 3)), jnp.zeros((3, 3)), pot, potential_params=theta)
+    np.testing.assert_allclose(scaled.grad_potential(q), jax.vmap(jax.grad(pot))(q, theta), rtol=1e-15)
+
+
 def test_reference_derivatives_by_autodiff():
     ref = fj.gco()
     t = 1.3
