@@ -82,17 +82,29 @@ class Network(eqx.Module):
         qr, vr, _ = self.leader_state(t)
         N = self.num_agents
         q_ref = qr[None, :] + self.formation
-        p_ref = _matvec(self.plant.M, jnp.broadcast_to(vr[None, :], (N, self.n)))
+        if self.plant.M.ndim == 2:  # one M0 p_r for all agents, broadcast (not N products)
+            p_ref = jnp.broadcast_to((self.plant.M @ vr)[None, :], (N, self.n))
+        else:
+            p_ref = _matvec(self.plant.M, jnp.broadcast_to(vr[None, :], (N, self.n)))
         return q_ref, p_ref
 
     def feedforward(self, t):
         """u_i^ff(t) = pdot_i^ref - drift_i(q_i^ref, p_i^ref), (N, n): the gain-independent
         control that keeps every agent exactly on its reference (MODEL.md's tuning loss;
         for the spacecraft pdot_r + grad U_i(q_i^ref) + G p_r)."""
+        plant = self.plant
+        if plant.M.ndim == 2 and plant.G.ndim == 2 and plant.R.ndim == 2:
+            # Shared matrices: M0 pdot_r + (G + R) M0^-1 M0 qdot_r is one n-vector for every
+            # agent, so only grad U is per agent (the per-agent form costs four (N, n) x (n, n)
+            # products per evaluation of the tuning loss).
+            qr, vr, ar = self.leader_state(t)
+            q_ref = qr[None, :] + self.formation
+            shared = plant.M @ ar + (plant.G + plant.R) @ (plant.M_inv @ (plant.M @ vr))
+            return shared[None, :] + plant.grad_potential(q_ref)
         q_ref, p_ref = self.reference(t)
         _, _, ar = self.leader_state(t)
-        pdot_ref = _matvec(self.plant.M, jnp.broadcast_to(ar[None, :], q_ref.shape))
-        return pdot_ref - self.plant.drift(q_ref, p_ref)
+        pdot_ref = _matvec(plant.M, jnp.broadcast_to(ar[None, :], q_ref.shape))
+        return pdot_ref - plant.drift(q_ref, p_ref)
 
     def neighbour_mean(self, x):
         """mean_j x_j over in-neighbours, (N, n); 0 for leaders.

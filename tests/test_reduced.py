@@ -126,3 +126,31 @@ def test_reduced_trajectories_and_gradients_equal_explicit():
     np.testing.assert_allclose(v1, v0, rtol=1e-9)
     for k in ("K", "Jbar", "Rbar"):
         np.testing.assert_allclose(getattr(g1, k), getattr(g0, k), rtol=1e-7, atol=1e-12)
+
+
+def test_feedforward_and_reference_shared_matrices_equal_per_agent_definition():
+    """u_ff = M0 pdot_r - drift(q_ref, p_ref) (MODEL.md): the shared-matrix shortcut of
+    Network.feedforward / reference against the per-agent form, with non-identity M0, damping,
+    a gyroscopic term and per-agent potentials (n = 2), and against stacked per-agent matrices."""
+    e = [(1, 0), (2, 1), (1, 2), (3, 2), (3, 0)]
+    g = fj.from_edges(4, e, _consistent_offsets(e, 2, 5))
+    M, R, G = np.array([[2.0, 0.3], [0.3, 1.0]]), np.diag([0.2, 0.1]), np.array([[0.0, 0.4], [-0.4, 0.0]])
+
+    def U(q, k):
+        return 0.5 * k[0] * jnp.sum(q**2) + 0.1 * q[0] ** 4
+
+    k = np.array([[1.0], [2.0], [0.5], [3.0]])
+    shared = fj.mechanical(2, M=M, R=R, G=G, potential=U, potential_params=k)
+    stack = lambda a: np.broadcast_to(a, (4, 2, 2)).copy()  # noqa: E731
+    per_agent = fj.mechanical(2, M=stack(M), R=stack(R), G=stack(G), potential=U, potential_params=k)
+    ref = lambda t: jnp.stack([jnp.sin(t), 0.5 * jnp.cos(2 * t)])  # noqa: E731
+    net_s, net_p = fj.network(g, shared, ref), fj.network(g, per_agent, ref)
+    for t in (0.3, 1.9):
+        qr, vr, ar = fj.reference_state(ref, t)
+        q_ref = np.asarray(qr)[None, :] + np.asarray(g.formation)
+        p_ref = np.broadcast_to(M @ np.asarray(vr), (4, 2))
+        want = M @ np.asarray(ar) - np.asarray(shared.drift(jnp.asarray(q_ref), jnp.asarray(p_ref)))
+        for net in (net_s, net_p):
+            np.testing.assert_allclose(net.reference(t)[0], q_ref, rtol=1e-15)
+            np.testing.assert_allclose(net.reference(t)[1], p_ref, rtol=1e-15)
+            np.testing.assert_allclose(net.feedforward(t), want, rtol=0, atol=1e-13 * np.abs(want).max())
