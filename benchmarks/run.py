@@ -122,6 +122,12 @@ Start-up (fourth session; whole-process and first-step targets):
   alone, and the 128x128 loss forward 2.16 against 3.02 s. At 32x32 and below the loss is bound by
   the number of kernels per evaluation (28 fusions against 18 for the position term alone), so
   the tuner's 8x8 steps and the Monte Carlo batch (19.0 against 19.9 s) barely change.
+* Of those kernels, four were (N, n) x (n, n) products of the broadcast leader state (M0 qdot_r,
+  M0 pdot_r, and (G + R) M0^-1 of p_ref). With shared matrices `Network.reference` / `feedforward`
+  now form the one n-vector and broadcast it: loss forward 32x32 0.116 -> 0.079 s, value+grad
+  0.396 -> 0.355 s, 128x128 loss forward 2.2 -> 1.2 s, and the Monte Carlo run of 1024 samples at
+  8x8 19.0 -> 9.7 s. The gradient / forward ratio grows (3.4x -> 4.5x at 32x32) because the forward
+  lost more than the gradient did: the backward pass is untouched by the u_ff terms.
 """
 
 
