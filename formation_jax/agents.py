@@ -81,7 +81,9 @@ class Agents(eqx.Module):
         M: mass matrix, (n, n) or (N, n, n), symmetric positive definite.
         R: damping, (n, n) or (N, n, n), symmetric positive semi-definite.
         G: gyroscopic matrix, (n, n) or (N, n, n), skew-symmetric.
-        potential: ``U(q)`` or ``U(q, theta)`` -> scalar, for one agent.
+        potential: ``U(q)`` or ``U(q, theta)`` -> scalar, for one agent; grad U is taken by
+            autodiff, unless the potential also has a method ``gradient(q)`` for stacked
+            positions (N, n) -> (N, n) (as :class:`HillPotential`), which is used instead.
         potential_params: None, or a pytree of per-agent parameters theta with
             leading axis N (passed row by row to ``potential``).
     """

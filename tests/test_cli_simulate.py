@@ -12,7 +12,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _cli(*args, **environ):
+    """Run the CLI; keyword arguments set environment variables (None removes one)."""
     env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""), **environ)
+    env = {k: v for k, v in env.items() if v is not None}
     return subprocess.run(
         [sys.executable, "-m", "formation_jax.simulate", *args],
         capture_output=True,
@@ -55,8 +57,14 @@ def test_cli_compilation_cache(tmp_path):
     off = _cli(*args, FORMATION_JAX_CACHE_DIR="off", XDG_CACHE_HOME=str(tmp_path / "xdg"))
     assert off.returncode == 0 and off.stdout == first.stdout
     assert not (tmp_path / "xdg").exists()
-    default = _cli(*args, XDG_CACHE_HOME=str(tmp_path / "xdg"), FORMATION_JAX_CACHE_DIR="")
-    assert default.returncode == 0 and not (tmp_path / "xdg").exists()  # empty also means off
+    empty = _cli(*args, XDG_CACHE_HOME=str(tmp_path / "xdg"), FORMATION_JAX_CACHE_DIR="")
+    assert empty.returncode == 0 and not (tmp_path / "xdg").exists()  # empty also means off
+    default = _cli(*args, XDG_CACHE_HOME=str(tmp_path / "xdg"), FORMATION_JAX_CACHE_DIR=None)
+    assert default.returncode == 0 and default.stdout == first.stdout
+    # The default place holds the same programs (JAX's keys differ from one cache directory to
+    # another, so compare the programs' names, not the keys).
+    names = lambda es: sorted(e.rsplit("-", 2)[0] for e in es)  # noqa: E731
+    assert names(os.listdir(tmp_path / "xdg" / "formation_jax" / "xla")) == names(entries)
     blocked = tmp_path / "file"
     blocked.write_text("not a directory")
     res = _cli(*args, FORMATION_JAX_CACHE_DIR=str(blocked / "xla"))
