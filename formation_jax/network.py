@@ -93,16 +93,13 @@ class Network(eqx.Module):
         control that keeps every agent exactly on its reference (MODEL.md's tuning loss;
         for the spacecraft pdot_r + grad U_i(q_i^ref) + G p_r)."""
         plant = self.plant
-        if plant.M.ndim == 2 and plant.G.ndim == 2 and plant.R.ndim == 2:
-            # Shared matrices: M0 pdot_r + (G + R) M0^-1 M0 qdot_r is one n-vector for every
-            # agent, so only grad U is per agent (the per-agent form costs four (N, n) x (n, n)
-            # products per evaluation of the tuning loss).
-            qr, vr, ar = self.leader_state(t)
-            q_ref = qr[None, :] + self.formation
-            shared = plant.M @ ar + (plant.G + plant.R) @ (plant.M_inv @ (plant.M @ vr))
-            return shared[None, :] + plant.grad_potential(q_ref)
         q_ref, p_ref = self.reference(t)
-        _, _, ar = self.leader_state(t)
+        _, vr, ar = self.leader_state(t)
+        if plant.M.ndim == 2 and plant.G.ndim == 2 and plant.R.ndim == 2:
+            # Shared matrices: M0 pdot_r + (G + R) M0^-1 p_r = M0 pdot_r + (G + R) qdot_r is one
+            # n-vector for every agent, so only grad U is per agent (the per-agent form costs four
+            # (N, n) x (n, n) products per evaluation of the tuning loss).
+            return (plant.M @ ar + (plant.G + plant.R) @ vr)[None, :] + plant.grad_potential(q_ref)
         pdot_ref = _matvec(plant.M, jnp.broadcast_to(ar[None, :], q_ref.shape))
         return pdot_ref - plant.drift(q_ref, p_ref)
 
