@@ -318,14 +318,18 @@ def _whole_processes(lines):
     sim += ["--rtol", str(TOL), "--atol", str(TOL)]
     peer = [sys.executable, "-m", "benchmarks.peer", "--mesh", "128x128"]
     with tempfile.TemporaryDirectory() as tmp:
-        cache = {CACHE_ENV: os.path.join(tmp, "xla")}
-        cold, rc, _ = _wall(sim, env=cache)
+        # One cache directory per command, so that each "cold" run is cold: the later commands
+        # would otherwise load the small programs (network, initial state) an earlier one compiled.
+        def cache(name):
+            return {CACHE_ENV: os.path.join(tmp, "xla-" + name)}
+
+        cold, rc, _ = _wall(sim, env=cache("simulate"))
         lines.append(
             f"| `python -m formation_jax.simulate --mesh 128x128` (rtol 1e-6), cold cache | {cold:.1f} | exit {rc} |"
         )
         runs = []
         for _ in range(2):  # interleaved: the machine's speed drifts between processes
-            runs.append(_wall(sim, env=cache)[0])
+            runs.append(_wall(sim, env=cache("simulate"))[0])
             runs.append(_wall(peer)[0])
         warm, peer_s = min(runs[0::2]), min(runs[1::2])
         lines.append(f"| the same, warm cache (best of 2: {runs[0]:.2f}, {runs[2]:.2f}) | {warm:.1f} | |")
@@ -334,14 +338,14 @@ def _whole_processes(lines):
         )
         lines.append(f"| ratio peer / ours | cold {peer_s / cold:.2f}x, warm {peer_s / warm:.2f}x | |")
         mc = [sys.executable, "-m", "tuning.montecarlo", "--agents", "64", "--samples", "1024", "--out", tmp]
-        mc_cold, rc, _ = _wall(mc, env=cache)
-        mc_warm, _, _ = _wall(mc, env=cache)
+        mc_cold, rc, _ = _wall(mc, env=cache("montecarlo"))
+        mc_warm, _, _ = _wall(mc, env=cache("montecarlo"))
         lines.append(
             f"| `python -m tuning.montecarlo --agents 64 --samples 1024` | {mc_cold:.1f} | exit {rc}; cold cache "
             f"(warm: {mc_warm:.1f} s) |"
         )
         opt = [sys.executable, "-m", "tuning.optimize", "--agents", "64", "--out", os.path.join(tmp, "opt")]
-        first, _, _ = _wall(opt, until="step    1/", env=cache)
+        first, _, _ = _wall(opt, until="step    1/", env=cache("optimize"))
         lines.append(
             f"| `python -m tuning.optimize --agents 64`, until its first step is shown | {first:.1f} | cold cache |"
         )
