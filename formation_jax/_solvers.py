@@ -57,13 +57,15 @@ class FusedTsit5(diffrax.AbstractAdaptiveSolver):
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         tab = _tsit5_tableau
-        dt = t1 - t0
+        # The signed step: diffrax integrates t1 < t0 in negated time (a WrapTerm whose contr is
+        # -(t1 - t0)), so the stage times run from t0 by (t1 - t0) while y moves by dt * f.
+        dt = terms.contr(t0, t1)
         f0 = jax.lax.cond(made_jump, lambda: terms.vf(t0, y0, args), lambda: solver_state)
         fs = [f0]
         yi = y0
         for a_row, c in zip(tab.a_lower, tab.c):
             yi = _combine(y0, dt, a_row, fs)
-            fs.append(terms.vf(t0 + float(c) * dt, yi, args))
+            fs.append(terms.vf(t0 + float(c) * (t1 - t0), yi, args))
         y1 = yi  # Tsit5 is FSAL: the last stage row is b_sol, evaluated at t1
         zero = jax.tree_util.tree_map(jnp.zeros_like, y0)
         y_error = _combine(zero, dt, tab.b_error, fs)

@@ -204,6 +204,29 @@ def test_fused_tsit5_is_diffrax_tsit5():
     np.testing.assert_allclose(np.asarray(b.u), np.asarray(a.u), rtol=0, atol=1e-10)
 
 
+def test_fused_tsit5_integrates_backwards_like_tsit5():
+    """t1 < t0: diffrax passes negated times and a signed control; the fused stages move y by
+    that signed step (they used t1 - t0 of the negated times, integrating the wrong way)."""
+    import diffrax
+
+    term = diffrax.ODETerm(lambda t, y, args: (y[1], -y[0] * (1.0 + 0.1 * jnp.sin(t))))
+    out = []
+    for solver in (diffrax.Tsit5(), fj.FusedTsit5()):
+        sol = diffrax.diffeqsolve(
+            term,
+            solver,
+            t0=3.0,
+            t1=0.0,
+            dt0=None,
+            y0=(jnp.asarray(1.0), jnp.asarray(0.5)),
+            stepsize_controller=diffrax.PIDController(rtol=1e-9, atol=1e-9),
+            saveat=diffrax.SaveAt(ts=jnp.linspace(3.0, 0.0, 7)),
+        )
+        out.append((np.asarray(sol.ys[0]), int(sol.stats["num_accepted_steps"])))
+    assert out[0][1] == out[1][1]
+    np.testing.assert_allclose(out[1][0], out[0][0], rtol=0, atol=1e-12)
+
+
 def test_float32_option():
     """dtype=float32 runs the solve in single precision (an option, never the default)."""
     sc = scenario((3, 2), "nonlinear")
