@@ -12,7 +12,7 @@ import numpy as np
 
 from . import _discrete
 from ._checks import concrete
-from ._solvers import FusedTsit5
+from ._solvers import FusedTsit5, pid_controller
 from .comm import Comm, Noise, Saturation
 from .control import Gains
 from .network import Network
@@ -108,12 +108,12 @@ def solve(
     Usable under ``jit``, ``grad`` and ``vmap``.  ``ts`` (T,) is the save grid,
     from ``ts[0]`` to ``ts[-1]``; ``solver`` defaults to :class:`FusedTsit5` (diffrax's Tsit5
     tableau with fused stages), ``stepsize_controller`` to
-    ``diffrax.PIDController(rtol, atol)``; for a fixed-step run pass
+    ``diffrax.PIDController(rtol, atol, norm=formation_jax.rms_norm)``; for a fixed-step run pass
     ``diffrax.ConstantStepSize()`` and ``dt0``.
     """
     solver = FusedTsit5() if solver is None else solver
     if stepsize_controller is None:
-        stepsize_controller = diffrax.PIDController(rtol=rtol, atol=atol)
+        stepsize_controller = pid_controller(rtol, atol)
     kwargs = {}
     if adjoint is not None:
         kwargs["adjoint"] = adjoint
@@ -265,7 +265,7 @@ def simulate(
         if ts.ndim != 1 or ts.size < 2 or (grid is not None and not np.all(np.diff(grid) > 0)):
             raise ValueError("`ts` must be a strictly increasing 1-D grid with at least 2 points")
     if stepsize_controller is None:
-        stepsize_controller = diffrax.PIDController(rtol=rtol, atol=atol)
+        stepsize_controller = pid_controller(rtol, atol)
     solver = FusedTsit5() if solver is None else solver
     q, p, u, q_ref, p_ref, result, steps = _run(
         net, gains, q0, p0, ts, solver, stepsize_controller, dt0, int(max_steps), bool(save_controls)

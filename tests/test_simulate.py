@@ -227,6 +227,33 @@ def test_fused_tsit5_integrates_backwards_like_tsit5():
     np.testing.assert_allclose(out[1][0], out[0][0], rtol=0, atol=1e-12)
 
 
+def test_rms_norm_is_diffraxs_norm_of_the_whole_state():
+    """fj.rms_norm, the default controllers' norm: sqrt of the mean square over every element of
+    the pytree (a scalar leaf too), with optimistix's zero derivative at 0; a solve with it takes
+    the same steps as with diffrax's default norm."""
+    import diffrax
+
+    rng = np.random.default_rng(3)
+    y = (rng.standard_normal((5, 3)), rng.standard_normal((5, 3)), np.float64(0.7))
+    want = np.sqrt(np.mean(np.concatenate([np.ravel(a) for a in y]) ** 2))
+    np.testing.assert_allclose(float(fj.rms_norm(jax.tree_util.tree_map(jnp.asarray, y))), want, rtol=1e-15)
+    g = jax.grad(lambda a: fj.rms_norm((a, 2.0 * a)))(jnp.asarray(y[0]))
+    np.testing.assert_allclose(g, y[0] * 5.0 / (30 * np.sqrt(np.mean(5.0 * y[0] ** 2 / 2))), rtol=1e-12)
+    g0 = jax.grad(lambda a: fj.rms_norm((a,)))(jnp.zeros(4))
+    assert np.all(np.asarray(g0) == 0.0)
+    assert float(fj.rms_norm(())) == 0.0
+
+    sc = scenario((3, 2), "nonlinear")
+    q0, p0 = (jnp.asarray(a) for a in sc.initial_state(seed=4))
+    ts = jnp.asarray([0.0, 2.0])
+    ours = fj.solve(sc.network, sc.gains, q0, p0, ts, solver=fj.FusedTsit5())
+    theirs = fj.solve(
+        sc.network, sc.gains, q0, p0, ts, solver=fj.FusedTsit5(), stepsize_controller=diffrax.PIDController(rtol=1e-8, atol=1e-8)
+    )
+    assert int(ours[3]) == int(theirs[3])
+    np.testing.assert_allclose(ours[0][-1], theirs[0][-1], rtol=0, atol=1e-11)
+
+
 def test_float32_option():
     """dtype=float32 runs the solve in single precision (an option, never the default)."""
     sc = scenario((3, 2), "nonlinear")

@@ -48,7 +48,7 @@ def _rollout(net, gains, q0, p0, t_final, rho, num_saves, rtol, atol, max_steps)
         dt0=None,
         y0=(q0, p0, jnp.zeros((), q0.dtype)),
         saveat=diffrax.SaveAt(ts=ts, fn=save),
-        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
+        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol, norm=fj.rms_norm),
         max_steps=max_steps,
         throw=False,
     )

@@ -85,7 +85,7 @@ class Objective(eqx.Module):
             dt0=None,
             y0=(q0, p0, jnp.zeros((), q0.dtype)),
             saveat=diffrax.SaveAt(t1=True),
-            stepsize_controller=diffrax.PIDController(rtol=self.rtol, atol=self.atol),
+            stepsize_controller=diffrax.PIDController(rtol=self.rtol, atol=self.atol, norm=fj.rms_norm),
             max_steps=self.max_steps,
             adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints=checkpoints),
             throw=False,
