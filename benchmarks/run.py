@@ -140,9 +140,11 @@ def _shape(mesh):
 
 
 # -- workers (run in a subprocess, print one JSON line) -------------------------------
-def worker_forward_jax(mesh, repeats, explicit=0):
-    """One forward solve; ``explicit=1`` solves the loop by forward substitution at every
-    evaluation (``network(..., reduce=False)``) instead of the default closed form."""
+def worker_forward_jax(mesh, repeats, variant=0):
+    """One forward solve with the defaults (closed-form loop, ``AffineTsit5``); ``variant=1``
+    solves the loop by forward substitution at every evaluation (``network(..., reduce=False)``,
+    stepped by ``FusedTsit5``), ``variant=2`` keeps the closed form but steps it stage by stage
+    with ``FusedTsit5`` (the vector field evaluated for all agents at every stage)."""
     import diffrax
     import jax
     import jax.numpy as jnp
@@ -151,13 +153,14 @@ def worker_forward_jax(mesh, repeats, explicit=0):
 
     sc = fj.paper_sff(_shape(mesh))
     net = sc.network
-    if int(explicit):
+    if int(variant) == 1:
         net = fj.network(sc.graph, net.plant, net.ref, reduce=False)
+    solver = fj.FusedTsit5() if int(variant) == 2 else None
     q0, p0 = (jnp.asarray(a) for a in sc.initial_state(0))
     ts = jnp.asarray([0.0, sc.t_final])
 
     def run(q0, p0):
-        q, p, result, steps = fj.solve(net, sc.gains, q0, p0, ts, rtol=TOL, atol=TOL, max_steps=20_000)
+        q, p, result, steps = fj.solve(net, sc.gains, q0, p0, ts, solver=solver, rtol=TOL, atol=TOL, max_steps=20_000)
         return q[-1], result, steps
 
     t = time.perf_counter()
@@ -469,24 +472,32 @@ def main(argv=None):
             f"{peer['run_s'] / ours['run_s']:.2f}x |"
         )
     lines += [
-        "\nThe rows above solve the acceleration loop in closed form (the default when the controller's "
-        "model is the plant and the mass and gains are shared: `Network._accelerations_reduced`, exact, "
-        "O(N) per evaluation). The peer solves it by a sparse triangular solve at every evaluation; the "
-        "same explicit forward substitution in formation_jax (`network(..., reduce=False)`) gives:\n",
-        "| N | mesh | run s | steps | agent-steps/s | speed-up vs peer | closed form / explicit |",
-        "|---|---|---|---|---|---|---|",
+        "\nThe rows above are the defaults: the acceleration loop in closed form (exact, O(N) per "
+        "evaluation; `Network._accelerations_reduced`, used when the controller's model is the plant and "
+        "the mass and gains are shared), and Tsit5 stepped by `AffineTsit5`: in closed form every agent "
+        "follows one shared affine map, so a step's stages run on 2n + 1 basis rows and one "
+        "(N, 2n + 1) x (2n + 1, 4n) product applies them to all agents (the same steps and states as "
+        "stage-by-stage Tsit5, to round-off). The same problem stepped stage by stage (`FusedTsit5`, the "
+        "vector field of all agents at each of the 7 stages), and the loop solved by explicit forward "
+        "substitution at every evaluation like the peer's sparse triangular solve "
+        "(`network(..., reduce=False)`, also `FusedTsit5`):\n",
+        "| N | mesh | stage by stage: run s | steps | vs peer | explicit loop: run s | steps | vs peer | "
+        "default / explicit |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for mesh in meshes:
         rep = 3 if _shape(mesh)[0] <= 32 else 1
+        st = _spawn("forward-jax", mesh, rep, 2)
         ex = _spawn("forward-jax", mesh, rep, 1)
-        print(mesh, "explicit", ex, flush=True)
+        print(mesh, "stages", st, "explicit", ex, flush=True)
         ours, peer = fwd[mesh]
-        if "error" in ex or "run_s" not in peer or "run_s" not in ours:
-            lines.append(f"| {mesh} | error: {ex.get('error', '')} |")
+        if "error" in ex or "error" in st or "run_s" not in peer or "run_s" not in ours:
+            lines.append(f"| {mesh} | error: {st.get('error', '')} {ex.get('error', '')} |")
             continue
         lines.append(
-            f"| {ex['N']} | {mesh} | {ex['run_s']:.3f} | {ex['steps']} | {ex['N'] * ex['steps'] / ex['run_s']:.3g} | "
-            f"{peer['run_s'] / ex['run_s']:.2f}x | {ex['run_s'] / ours['run_s']:.2f}x faster |"
+            f"| {ex['N']} | {mesh} | {st['run_s']:.3f} | {st['steps']} | {peer['run_s'] / st['run_s']:.2f}x | "
+            f"{ex['run_s']:.3f} | {ex['steps']} | {peer['run_s'] / ex['run_s']:.2f}x | "
+            f"{ex['run_s'] / ours['run_s']:.1f}x faster |"
         )
     big = [m for m in meshes if _shape(m)[0] >= 32]
     if len(big) >= 2:

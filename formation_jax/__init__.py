@@ -23,7 +23,9 @@ from ._simulate import needs_discrete as needs_discrete
 from ._simulate import save_trajectory as save_trajectory
 from ._simulate import simulate as simulate
 from ._simulate import solve as solve
+from ._solvers import AffineTsit5 as AffineTsit5
 from ._solvers import FusedTsit5 as FusedTsit5
+from ._solvers import RowAffineTerm as RowAffineTerm
 from ._solvers import rms_norm as rms_norm
 from .agents import MU as MU  # noqa: E402
 from .agents import N0 as N0

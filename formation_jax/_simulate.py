@@ -12,7 +12,7 @@ import numpy as np
 
 from . import _discrete
 from ._checks import concrete
-from ._solvers import FusedTsit5, pid_controller
+from ._solvers import AffineTsit5, FusedTsit5, RowAffineTerm, pid_controller
 from .comm import Comm, Noise, Saturation
 from .control import Gains
 from .network import Network
@@ -78,13 +78,31 @@ def _vector_field(net, t, y, gains):
     return net.vector_field(t, y, gains)
 
 
-def _term(net: Network):
+@eqx.filter_jit
+def _row_rates(net, t, e, w, gains):
+    q, p = e
+    pdot, qdot = net._reduced_rates(t, q, p, gains, target=0.0, reach=w)
+    return qdot, pdot
+
+
+def _term(net: Network, gains: Gains):
+    """The network's ODE term; a :class:`RowAffineTerm` when the loop has its closed form.
+
+    In closed form every agent's rates are one shared affine map of (q_i - Z_i, p_i, r_i)
+    (:meth:`Network._reduced_rates` with target 0 and the row's reach r_i), the structure
+    :class:`AffineTsit5` exploits.
+    """
     # The vector field is its own jitted function: a solve traces it at every stage of every
     # trace of the step (7 stages, and diffrax traces the step several times, more under vmap and
     # grad); as one jitted call, later traces reuse its jaxpr and its batched and differentiated
     # forms.  XLA inlines the call, so the compiled program is the same.  Measured: tracing the
     # tuner's value_and_grad on 8x8 15.7 s -> 5.4 s.
-    return diffrax.ODETerm(lambda t, y, gains: _vector_field(net, t, y, gains))
+    vf = lambda t, y, g: _vector_field(net, t, y, g)  # noqa: E731
+    if net._closed_form(gains):
+        return RowAffineTerm(
+            vf, rates=lambda t, e, w, g: _row_rates(net, t, e, w, g), offset=(net.loop_target, None), weight=net.reach
+        )
+    return diffrax.ODETerm(vf)
 
 
 def solve(
@@ -106,12 +124,16 @@ def solve(
     """The pure diffrax solve: returns ``(q, p, result, num_steps)`` on the grid ``ts``.
 
     Usable under ``jit``, ``grad`` and ``vmap``.  ``ts`` (T,) is the save grid,
-    from ``ts[0]`` to ``ts[-1]``; ``solver`` defaults to :class:`FusedTsit5` (diffrax's Tsit5
-    tableau with fused stages), ``stepsize_controller`` to
+    from ``ts[0]`` to ``ts[-1]``; ``solver`` defaults to Tsit5: :class:`AffineTsit5` when the
+    loop has its closed form (the paper's setting: exact model, shared mass and gains), where
+    every agent follows one shared affine map and a step is one product over the agents,
+    else :class:`FusedTsit5` (diffrax's Tsit5 tableau with fused stages); ``stepsize_controller`` to
     ``diffrax.PIDController(rtol, atol, norm=formation_jax.rms_norm)``; for a fixed-step run pass
     ``diffrax.ConstantStepSize()`` and ``dt0``.
     """
-    solver = FusedTsit5() if solver is None else solver
+    term = _term(net, gains)
+    if solver is None:
+        solver = AffineTsit5() if isinstance(term, RowAffineTerm) else FusedTsit5()
     if stepsize_controller is None:
         stepsize_controller = pid_controller(rtol, atol)
     kwargs = {}
@@ -122,7 +144,7 @@ def solve(
     # at 128x128).  The saved values are the same states (t1's is y1 itself, not interpolated).
     saveat = diffrax.SaveAt(t0=True, t1=True) if np.shape(ts)[0] == 2 else diffrax.SaveAt(ts=ts)
     sol = diffrax.diffeqsolve(
-        _term(net),
+        term,
         solver,
         t0=ts[0],
         t1=ts[-1],
@@ -203,8 +225,9 @@ def simulate(
         t_final: horizon in hours (default one orbit, 2 pi / n0).
         num_saves: points of the save grid from 0 to ``t_final`` inclusive.
         ts: an explicit increasing save grid instead (first point is t0).
-        solver: a diffrax solver (default :class:`formation_jax.FusedTsit5`, Tsit5 with
-            fused stages; ``diffrax.Tsit5()`` gives the same steps, slower on CPU).
+        solver: a diffrax solver (default Tsit5: :class:`formation_jax.AffineTsit5` when the
+            loop has its closed form, else :class:`formation_jax.FusedTsit5`, see :func:`solve`;
+            ``diffrax.Tsit5()`` gives the same steps, slower on CPU).
         rtol, atol: tolerances of the default ``PIDController``.
         stepsize_controller: any diffrax step controller (overrides rtol/atol).
         max_steps: solver step budget.
@@ -266,7 +289,6 @@ def simulate(
             raise ValueError("`ts` must be a strictly increasing 1-D grid with at least 2 points")
     if stepsize_controller is None:
         stepsize_controller = pid_controller(rtol, atol)
-    solver = FusedTsit5() if solver is None else solver
     q, p, u, q_ref, p_ref, result, steps = _run(
         net, gains, q0, p0, ts, solver, stepsize_controller, dt0, int(max_steps), bool(save_controls)
     )

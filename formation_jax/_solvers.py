@@ -1,4 +1,4 @@
-"""A fused explicit Runge-Kutta solver for diffrax (Tsit5's tableau by default).
+"""Fused Tsit5 solvers for diffrax, and the package's error norm.
 
 diffrax's Runge-Kutta solvers run their stages in an inner while loop that
 writes every stage increment into a (stages, *y) buffer and reads it back.
@@ -9,18 +9,27 @@ are unrolled in Python, so each stage value ``y0 + dt * sum_j a_ij k_j`` is a
 single fused elementwise expression.  Same tableau, same error estimate, same
 FSAL, the same Tsit5 dense output; it plugs into ``diffrax.diffeqsolve`` like
 any solver (step controllers, SaveAt, adjoints).
+
+``AffineTsit5`` is the same method again for a vector field that acts on every
+row (agent) of the state by one shared affine map, as the paper's closed-loop
+network does when the loop is solved in closed form: one step is then a linear
+function of each row's (offset-removed state, weight), so the stages run on a
+basis of 2n + 1 rows and one (N, 2n + 1) x (2n + 1, 4n) product applies them to
+all N agents (:class:`RowAffineTerm` states the contract).
 """
 
 from __future__ import annotations
 
-from typing import ClassVar
+from typing import Any, Callable, ClassVar
 
 import diffrax
 import jax
 import jax.numpy as jnp
+import numpy as np
 from diffrax._solver.tsit5 import _tsit5_tableau, _Tsit5Interpolation
+from diffrax._term import WrapTerm  # what diffeqsolve wraps every term in (not exported)
 
-__all__ = ["FusedTsit5", "rms_norm"]
+__all__ = ["FusedTsit5", "AffineTsit5", "RowAffineTerm", "rms_norm"]
 
 
 @jax.custom_jvp
@@ -96,19 +105,107 @@ class FusedTsit5(diffrax.AbstractAdaptiveSolver):
         return terms.vf(t0, y0, args)
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
-        tab = _tsit5_tableau
-        # The signed step: diffrax integrates t1 < t0 in negated time (a WrapTerm whose contr is
-        # -(t1 - t0)), so the stage times run from t0 by (t1 - t0) while y moves by dt * f.
-        dt = terms.contr(t0, t1)
         f0 = jax.lax.cond(made_jump, lambda: terms.vf(t0, y0, args), lambda: solver_state)
-        fs = [f0]
-        yi = y0
-        for a_row, c in zip(tab.a_lower, tab.c):
-            yi = _combine(y0, dt, a_row, fs)
-            fs.append(terms.vf(t0 + float(c) * (t1 - t0), yi, args))
-        y1 = yi  # Tsit5 is FSAL: the last stage row is b_sol, evaluated at t1
+        dt, fs, y1 = _stages(terms, t0, t1, y0, args, f0)  # FSAL: y1 is the last stage value
         zero = jax.tree_util.tree_map(jnp.zeros_like, y0)
-        y_error = _combine(zero, dt, tab.b_error, fs)
+        y_error = _combine(zero, dt, _tsit5_tableau.b_error, fs)
         k = jax.tree_util.tree_map(lambda *f: dt * jnp.stack(f), *fs)
         dense_info = dict(y0=y0, y1=y1, k=k)
         return y1, y_error, dense_info, fs[-1], diffrax.RESULTS.successful
+
+
+def _stages(terms, t0, t1, y0, args, f0):
+    """The signed step dt, Tsit5's seven stage rates [f0, ..., f(t1, y1)] and the last stage value y1."""
+    tab = _tsit5_tableau
+    # The signed step: diffrax integrates t1 < t0 in negated time (a WrapTerm whose contr is
+    # -(t1 - t0)), so the stage times run from t0 by (t1 - t0) while y moves by dt * f.
+    dt = terms.contr(t0, t1)
+    fs = [f0]
+    yi = y0
+    for a_row, c in zip(tab.a_lower, tab.c):
+        yi = _combine(y0, dt, a_row, fs)
+        fs.append(terms.vf(t0 + float(c) * (t1 - t0), yi, args))
+    return dt, fs, yi
+
+
+class RowAffineTerm(diffrax.ODETerm):
+    """An ODE term whose vector field is one affine map applied to every row of the state.
+
+    ``y`` is a pytree of (R, d) arrays (row i is agent i).  Besides the full
+    ``vector_field(t, y, args)`` the term gives its row form: ``rates(t, e, w, args)``
+    for a pytree ``e`` of (m, d) rows and weights ``w`` (m,), returning the rows' rates,
+    with
+
+        vector_field(t, y, args)[i] = rates(t, y[i] - offset[i], weight[i], args)
+
+    and ``rates`` *linear* in (e, w) jointly (no constant term), the same map for every
+    row.  ``offset`` is a pytree like ``y`` (a ``None`` leaf means zero) and ``weight``
+    is (R,).  :class:`AffineTsit5` relies on this; any other solver uses
+    ``vector_field`` alone.
+    """
+
+    rates: Callable[..., Any]
+    offset: Any
+    weight: jax.Array
+
+
+def _unwrap(terms):
+    return terms.term if isinstance(terms, WrapTerm) else terms
+
+
+class AffineTsit5(FusedTsit5):
+    """Tsit5 for a :class:`RowAffineTerm`: the stages of one step on a basis, one product for all rows.
+
+    A Runge-Kutta step of a row-affine field is linear in each row's ``x_i = (y0_i -
+    offset_i, weight_i)``: every stage value and rate is ``x_i`` times a matrix that
+    depends only on t0, the step and the shared map.  So the seven stages run on the
+    m = D + 1 basis rows (the unit vectors of the D state columns with weight 0, and zero
+    state with weight 1), and the step's increment and error estimate reach all R rows
+    by one (R, m) x (m, 2D) product.  The same method, tableau, error estimate and
+    dense output as :class:`FusedTsit5` (equal to round-off, tested); at N = 16384 agents
+    a step costs about 0.6 ms against 1.9 ms.
+    """
+
+    term_structure: ClassVar = RowAffineTerm
+
+    def init(self, terms, t0, t1, y0, args):
+        return None  # the basis stages are recomputed every step (cheaper than carrying rates)
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        inner = _unwrap(terms)
+        leaves, treedef = jax.tree_util.tree_flatten(y0)
+        for x in leaves:
+            if x.ndim != 2 or x.shape[0] != leaves[0].shape[0]:
+                raise ValueError(
+                    "AffineTsit5: every state leaf must be (rows, columns) with the same rows, got "
+                    f"shapes {[tuple(x.shape) for x in leaves]}"
+                )
+        widths = [int(x.shape[1]) for x in leaves]
+        D = sum(widths)
+        dtype = jnp.result_type(*leaves)
+        eye = jnp.eye(D + 1, dtype=dtype)
+        cuts = np.cumsum([0] + widths)
+        e_basis = jax.tree_util.tree_unflatten(treedef, [eye[:, a:b] for a, b in zip(cuts[:-1], cuts[1:])])
+        w_basis = eye[:, D]
+        basis = diffrax.ODETerm(lambda t, e, a: inner.rates(t, e, w_basis, a))
+        if isinstance(terms, WrapTerm):
+            basis = WrapTerm(basis, terms.direction)
+        dt, fs, _ = _stages(basis, t0, t1, e_basis, args, basis.vf(t0, e_basis, args))
+        zero = jax.tree_util.tree_map(jnp.zeros_like, e_basis)
+        inc = jax.tree_util.tree_leaves(_combine(zero, dt, _tsit5_tableau.a_lower[-1], fs[:-1]))
+        err = jax.tree_util.tree_leaves(_combine(zero, dt, _tsit5_tableau.b_error, fs))
+        offsets = jax.tree_util.tree_leaves(inner.offset, is_leaf=lambda o: o is None)
+        if len(offsets) != len(leaves):
+            raise ValueError(
+                f"AffineTsit5: `offset` must be a pytree like the state ({len(leaves)} leaves), got {len(offsets)}"
+            )
+        x = jnp.concatenate(
+            [y if o is None else y - o for y, o in zip(leaves, offsets)] + [inner.weight[:, None].astype(dtype)], axis=1
+        )
+        out = x @ jnp.concatenate(inc + err, axis=1)
+        y1 = jax.tree_util.tree_unflatten(treedef, [y + out[:, a:b] for y, a, b in zip(leaves, cuts[:-1], cuts[1:])])
+        y_error = jax.tree_util.tree_unflatten(treedef, [out[:, D + a : D + b] for a, b in zip(cuts[:-1], cuts[1:])])
+        # Dense output (only computed when a SaveAt needs it): every stage's dt * rate, per row.
+        k = jax.tree_util.tree_map(lambda *f: jnp.einsum("rm,smd->srd", x, dt * jnp.stack(f)), *fs)
+        dense_info = dict(y0=y0, y1=y1, k=k)
+        return y1, y_error, dense_info, None, diffrax.RESULTS.successful

@@ -209,7 +209,7 @@ class Network(eqx.Module):
         pdot, _ = self._reduced_rates(t, q, p, gains)
         return pdot, (pdot - self.plant.drift(q, p) if controls else None)
 
-    def _reduced_rates(self, t, q, p, gains: Gains):
+    def _reduced_rates(self, t, q, p, gains: Gains, target=None, reach=None):
         """(pdot, qdot) of :meth:`_accelerations_reduced` from one (N, 2n) x (2n, 2n) product.
 
         ``[pdot - r pdot_r, qdot - r qdot_r] = [e_q, e_p] @ [[-K^T, 0], [(F M0^-1)^T, M0^-T]]``.
@@ -217,14 +217,18 @@ class Network(eqx.Module):
         elementwise form of these small products gets fused into, and recomputed by, every
         Runge-Kutta stage that reads it (measured at 128 x 128: 9.8 ms per Tsit5 step with
         elementwise 3 x 3 products, 3.8 ms with three dots, 3.4 ms with this one).
+
+        ``target`` and ``reach`` replace ``loop_target`` and ``reach`` (rows of any number):
+        with ``target=0`` this is the row-affine form of the closed loop, linear in (q, p, r)
+        jointly, that :class:`formation_jax.AffineTsit5` steps (see :meth:`row_term`).
         """
         qr, vr, ar = self.leader_state(t)
         model = self.model
-        r = self.reach[:, None]
+        r = (self.reach if reach is None else reach)[:, None]
         n = self.n
         Minv = model.M_inv
         F = gains.Jbar - gains.Rbar
-        eq = q - (self.loop_target + r * qr[None, :])
+        eq = q - ((self.loop_target if target is None else target) + r * qr[None, :])
         ep = p - r * (model.M @ vr)[None, :]
         B = jnp.block([[-gains.K.T, jnp.zeros((n, n), q.dtype)], [(F @ Minv).T, Minv.T]])
         out = jnp.concatenate([eq, ep], axis=1) @ B

@@ -198,7 +198,7 @@ def test_fused_tsit5_is_diffrax_tsit5():
     sc = scenario((3, 2), "nonlinear")
     x0 = sc.initial_state(8)
     a = fj.simulate(sc.network, x0, sc.gains, num_saves=51, solver=diffrax.Tsit5())
-    b = fj.simulate(sc.network, x0, sc.gains, num_saves=51)  # default: FusedTsit5
+    b = fj.simulate(sc.network, x0, sc.gains, num_saves=51, solver=fj.FusedTsit5())
     assert int(a.num_steps) == int(b.num_steps)
     np.testing.assert_allclose(np.asarray(b.q), np.asarray(a.q), rtol=0, atol=1e-12)
     np.testing.assert_allclose(np.asarray(b.u), np.asarray(a.u), rtol=0, atol=1e-10)
@@ -247,9 +247,8 @@ def test_rms_norm_is_diffraxs_norm_of_the_whole_state():
     q0, p0 = (jnp.asarray(a) for a in sc.initial_state(seed=4))
     ts = jnp.asarray([0.0, 2.0])
     ours = fj.solve(sc.network, sc.gains, q0, p0, ts, solver=fj.FusedTsit5())
-    theirs = fj.solve(
-        sc.network, sc.gains, q0, p0, ts, solver=fj.FusedTsit5(), stepsize_controller=diffrax.PIDController(rtol=1e-8, atol=1e-8)
-    )
+    default_norm = diffrax.PIDController(rtol=1e-8, atol=1e-8)
+    theirs = fj.solve(sc.network, sc.gains, q0, p0, ts, solver=fj.FusedTsit5(), stepsize_controller=default_norm)
     assert int(ours[3]) == int(theirs[3])
     np.testing.assert_allclose(ours[0][-1], theirs[0][-1], rtol=0, atol=1e-11)
 
