@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -76,3 +77,13 @@ def validate_fields(obj, spec):
         else:
             positive_definite(val, name, semi=(kind == "psd"))
         setattr(obj, name, jnp.asarray(getattr(obj, name)))
+
+
+def device_array(x) -> jax.Array:
+    """``x`` (NumPy or nested lists) as a JAX array, by ``jax.device_put``.
+
+    Same value and dtype as ``jnp.asarray(x)``, which in jax 0.10 compiles a one-operation
+    program per new shape and dtype for a NumPy input (about 0.01 s each, a tenth of a second
+    when a network is built).
+    """
+    return jax.device_put(np.asarray(x))

@@ -42,6 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._checks import device_array
 from .graphs import Graph
 
 
@@ -115,6 +116,32 @@ class DenseSolver(eqx.Module):
         return (self.inverse @ flat).reshape(b.shape)
 
 
+def solve_numpy(graph: Graph, b) -> np.ndarray:
+    """``(I - W)^-1 b`` in NumPy, for the constants a network solves once when it is built.
+
+    Forward substitution by topological levels on acyclic graphs (each level's agents add
+    their in-neighbours' solved values, O(edges)), a dense solve when followers form a
+    cycle.  The same exact solve as :func:`make_solver`'s (tested equal), without compiling
+    an XLA program for a single call (0.15-0.2 s at start-up).
+    """
+    b = np.asarray(b, dtype=float)
+    if not graph.is_acyclic:
+        return np.linalg.solve(np.eye(graph.num_agents) - weight_matrix(graph), b)
+    a = b.copy()
+    dst, src = np.asarray(graph.dst), np.asarray(graph.src)
+    if dst.size == 0:
+        return a
+    w = 1.0 / np.asarray(graph.in_degree, dtype=float)[dst]
+    lev = np.asarray(graph.levels)[dst]
+    order = np.argsort(lev, kind="stable")
+    dst, src, w, lev = dst[order], src[order], w[order], lev[order]
+    cuts = np.flatnonzero(np.diff(lev)) + 1
+    expand = (slice(None),) + (None,) * (b.ndim - 1)
+    for d, s_, ww in zip(np.split(dst, cuts), np.split(src, cuts), np.split(w, cuts)):
+        np.add.at(a, d, ww[expand] * a[s_])  # sources sit on lower levels: already solved
+    return a
+
+
 def weight_matrix(graph: Graph) -> np.ndarray:
     """Dense row-normalised in-neighbour matrix W (for tests and small graphs)."""
     N = graph.num_agents
@@ -152,7 +179,7 @@ def make_solver(graph: Graph, method: str = "auto"):
             raise ValueError("`method='levels'` needs an acyclic graph")
         return _levels(graph)
     W = weight_matrix(graph)
-    return DenseSolver(jnp.asarray(np.linalg.inv(np.eye(graph.num_agents) - W)))
+    return DenseSolver(device_array(np.linalg.inv(np.eye(graph.num_agents) - W)))
 
 
 def _wavefront(shape: tuple[int, ...]) -> WavefrontSolver:
@@ -186,10 +213,10 @@ def _wavefront(shape: tuple[int, ...]) -> WavefrontSolver:
     inv_q = np.where(Q > 0, 1.0 / np.maximum(Q, 1.0), 0.0)
     strides = tuple(int(np.prod(sizes[c + 1 :])) for c in range(len(others)))
     return WavefrontSolver(
-        skew_index=jnp.asarray(skew_index),
-        unskew_index=jnp.asarray(unskew),
-        w_fold=jnp.asarray(inv_q * has_fold),
-        w_axes=jnp.asarray(inv_q[..., None] * has_axis),
+        skew_index=device_array(skew_index),
+        unskew_index=device_array(unskew),
+        w_fold=device_array(inv_q * has_fold),
+        w_axes=device_array(inv_q[..., None] * has_axis),
         strides=strides,
         num_levels=L,
         width=P,
@@ -216,4 +243,4 @@ def _levels(graph: Graph) -> LevelSolver:
         if ps.size:
             weights[lv, c, : ps.size] = 1.0 / ps.size
         fill[lv] += 1
-    return LevelSolver(jnp.asarray(nodes), jnp.asarray(preds), jnp.asarray(weights))
+    return LevelSolver(device_array(nodes), device_array(preds), device_array(weights))

@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _loop
+from ._checks import device_array
 from .agents import Agents, _matvec
 from .control import Gains, feedback
 from .graphs import Graph
@@ -297,15 +298,15 @@ def network(
     if reduce and model is agents and agents.M.ndim == 2:
         lead = graph.leaders.astype(float)
         rhs = np.concatenate([mean_offsets + lead[:, None] * graph.formation, lead[:, None]], axis=1)
-        sol = np.asarray(_solve_once(solver, jnp.asarray(rhs)))
-        target, reach = jnp.asarray(sol[:, :n]), jnp.asarray(sol[:, n])
+        sol = _loop.solve_numpy(graph, rhs)
+        target, reach = device_array(sol[:, :n]), device_array(sol[:, n])
     return Network(
-        leaders=jnp.asarray(graph.leaders),
-        dst=jnp.asarray(graph.dst),
-        src=jnp.asarray(graph.src),
-        inv_degree=jnp.asarray(inv),
-        mean_offsets=jnp.asarray(mean_offsets),
-        formation=jnp.asarray(graph.formation),
+        leaders=device_array(graph.leaders),
+        dst=device_array(graph.dst),
+        src=device_array(graph.src),
+        inv_degree=device_array(inv),
+        mean_offsets=device_array(mean_offsets),
+        formation=device_array(graph.formation),
         solver=solver,
         plant=agents,
         model=model,
@@ -316,11 +317,6 @@ def network(
         loop_target=target,
         reach=reach,
     )
-
-
-@eqx.filter_jit
-def _solve_once(solver, b):
-    return solver(b)
 
 
 def _segment_sum_np(vals, idx, N):

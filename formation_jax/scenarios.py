@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
@@ -34,6 +35,13 @@ def perturbed_states(q_ref0, p_ref0, seed: int, batch: int | None = None):
     return np.asarray(q_ref0) + dq, np.asarray(p_ref0) + dp
 
 
+@eqx.filter_jit
+def _reference(net, t):
+    # One compiled call: evaluated eagerly, the reference's nested jvps dispatch (and compile)
+    # about ten one-operation programs, 0.25 s at start-up.
+    return net.reference(t)
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Scenario:
     """A ready-to-run formation: graph, network, default gains and horizon."""
@@ -46,7 +54,7 @@ class Scenario:
 
     def reference_state(self, t: float = 0.0):
         """(q_ref, p_ref) of every agent at time t, each (N, n)."""
-        q, p = self.network.reference(jnp.asarray(t, dtype=float))
+        q, p = _reference(self.network, jnp.asarray(t, dtype=float))
         return np.asarray(q), np.asarray(p)
 
     def initial_state(self, seed: int = 0):

@@ -157,6 +157,7 @@ def run(argv=None) -> int:
             saturation=saturation,
             noise=noise,
             dt=args.dt,
+            save_controls=bool(args.out or args.plot),  # u is only written (out.npz, the figure)
         )
         c_n = fj.amplification(traj)
         if args.out:

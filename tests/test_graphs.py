@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 import formation_jax as fj
-from formation_jax._loop import make_solver, weight_matrix
+from formation_jax._loop import make_solver, solve_numpy, weight_matrix
 
 
 def test_mesh_numbering_and_predecessors():
@@ -84,6 +84,8 @@ def test_loop_solvers_exact(shape):
     for method in ("auto", "levels", "dense"):
         a = np.asarray(make_solver(g, method)(b))
         np.testing.assert_allclose(a, exact, rtol=0, atol=1e-12 * np.abs(exact).max())
+    np.testing.assert_allclose(solve_numpy(g, b), exact, rtol=0, atol=1e-12 * np.abs(exact).max())
+    np.testing.assert_allclose(solve_numpy(g, b[:, 0]), exact[:, 0], rtol=0, atol=1e-12 * np.abs(exact).max())
 
 
 def test_loop_solver_general_digraphs():
@@ -95,5 +97,6 @@ def test_loop_solver_general_digraphs():
         b = np.random.default_rng(2).normal(size=(g.num_agents, 3))
         exact = np.linalg.solve(np.eye(g.num_agents) - weight_matrix(g), b)
         np.testing.assert_allclose(np.asarray(s(b)), exact, atol=1e-12)
+        np.testing.assert_allclose(solve_numpy(g, b), exact, atol=1e-12)
     with pytest.raises(ValueError, match="acyclic"):
         make_solver(cyc, "levels")
