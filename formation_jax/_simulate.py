@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _discrete
-from ._checks import concrete
+from ._checks import concrete, device_array
 from ._solvers import AffineTsit5, FusedTsit5, RowAffineTerm, pid_controller
 from .comm import Comm, Noise, Saturation
 from .control import Gains
@@ -79,17 +79,20 @@ def _vector_field(net, t, y, gains):
 
 
 @eqx.filter_jit
-def _row_rates(net, t, e, w, gains):
-    q, p = e
-    pdot, qdot = net._reduced_rates(t, q, p, gains, target=0.0, reach=w)
-    return qdot, pdot
+def _row_linear(net, e, gains):
+    return net._row_linear(e, gains)
+
+
+@eqx.filter_jit
+def _row_forcing(net, t, gains):
+    return net._row_forcing(t, gains)
 
 
 def _term(net: Network, gains: Gains):
     """The network's ODE term; a :class:`RowAffineTerm` when the loop has its closed form.
 
-    In closed form every agent's rates are one shared affine map of (q_i - Z_i, p_i, r_i)
-    (:meth:`Network._reduced_rates` with target 0 and the row's reach r_i), the structure
+    In closed form every agent's rates are ``linear(q_i - Z_i, p_i) + r_i forcing(t)`` with one
+    shared linear map (:meth:`Network._row_linear`, :meth:`Network._row_forcing`), the structure
     :class:`AffineTsit5` exploits.
     """
     # The vector field is its own jitted function: a solve traces it at every stage of every
@@ -100,7 +103,11 @@ def _term(net: Network, gains: Gains):
     vf = lambda t, y, g: _vector_field(net, t, y, g)  # noqa: E731
     if net._closed_form(gains):
         return RowAffineTerm(
-            vf, rates=lambda t, e, w, g: _row_rates(net, t, e, w, g), offset=(net.loop_target, None), weight=net.reach
+            vf,
+            linear=lambda t, e, g: _row_linear(net, e, g),
+            forcing=lambda t, g: _row_forcing(net, t, g),
+            offset=(net.loop_target, None),
+            weight=net.reach,
         )
     return diffrax.ODETerm(vf)
 
@@ -131,6 +138,7 @@ def solve(
     ``diffrax.PIDController(rtol, atol, norm=formation_jax.rms_norm)``; for a fixed-step run pass
     ``diffrax.ConstantStepSize()`` and ``dt0``.
     """
+    net = net.with_mass_inverse()  # once per solve, not at every evaluation
     term = _term(net, gains)
     if solver is None:
         solver = AffineTsit5() if isinstance(term, RowAffineTerm) else FusedTsit5()
@@ -175,7 +183,7 @@ def _run(net, gains, q0, p0, ts, solver, controller, dt0, max_steps, save_contro
     )
     q_ref, p_ref = jax.vmap(net.reference)(ts)
     u = jax.vmap(lambda t, qq, pp: net.control(t, qq, pp, gains))(ts, q, p) if save_controls else None
-    return q, p, u, q_ref, p_ref, result, steps
+    return q, p, u, q_ref, p_ref, result, steps, result == diffrax.RESULTS.successful
 
 
 def _as_state(net: Network, x0):
@@ -186,8 +194,11 @@ def _as_state(net: Network, x0):
             q0, p0 = x0
         except (TypeError, ValueError):
             raise ValueError("`x0` must be a pair (q0, p0) or a mapping with 'q' and 'p'") from None
-    q0 = jnp.asarray(q0, dtype=float)
-    p0 = jnp.asarray(p0, dtype=float)
+    # NumPy input goes by device_put: jnp.asarray would compile a conversion program per shape.
+    q0, p0 = (
+        jnp.asarray(a, dtype=float) if isinstance(a, jax.Array) else device_array(np.asarray(a, float))
+        for a in (q0, p0)
+    )
     want = (net.num_agents, net.n)
     for name, a in (("q0", q0), ("p0", p0)):
         if a.shape != want:
@@ -281,7 +292,7 @@ def simulate(
         t_final = _discrete.horizon(net, t_final)
         if int(num_saves) < 2:
             raise ValueError(f"`num_saves` must be >= 2, got {num_saves!r}")
-        ts = jnp.linspace(0.0, float(t_final), int(num_saves), dtype=q0.dtype)
+        ts = device_array(np.linspace(0.0, float(t_final), int(num_saves)).astype(q0.dtype))
     else:
         grid = concrete(ts)
         ts = jnp.asarray(ts, dtype=q0.dtype)
@@ -289,13 +300,13 @@ def simulate(
             raise ValueError("`ts` must be a strictly increasing 1-D grid with at least 2 points")
     if stepsize_controller is None:
         stepsize_controller = pid_controller(rtol, atol)
-    q, p, u, q_ref, p_ref, result, steps = _run(
+    q, p, u, q_ref, p_ref, result, steps, ok = _run(
         net, gains, q0, p0, ts, solver, stepsize_controller, dt0, int(max_steps), bool(save_controls)
     )
     if isinstance(q, jax.core.Tracer):
-        q = eqx.error_if(q, result != diffrax.RESULTS.successful, "formation_jax.simulate: solve failed")
+        q = eqx.error_if(q, ~ok, "formation_jax.simulate: solve failed")
     else:
-        _raise_on_failure(result, q, p, ts, steps, max_steps)
+        _raise_on_failure(result, q, p, ts, steps, max_steps, ok)
     return Trajectory(
         t=ts, q=q, p=p, u=u, q_ref=q_ref, p_ref=p_ref, leaders=net.leaders, num_steps=steps, shape=net.shape
     )
@@ -350,11 +361,11 @@ def _simulate_discrete(net, gains, q0, p0, comm, saturation, noise, t_final, num
     )
 
 
-def _raise_on_failure(result, q, p, ts, steps, max_steps):
+def _raise_on_failure(result, q, p, ts, steps, max_steps, ok):
     finite = np.all(np.isfinite(np.asarray(q)), axis=(1, 2)) & np.all(np.isfinite(np.asarray(p)), axis=(1, 2))
-    ok = result == diffrax.RESULTS.successful
     if bool(ok) and finite.all():
         return
+    ts = np.asarray(ts)
     last = int(np.nonzero(finite)[0][-1]) if finite.any() else -1
     t_last = float(ts[last]) if last >= 0 else float(ts[0])
     if not bool(ok):

@@ -132,25 +132,21 @@ class RowAffineTerm(diffrax.ODETerm):
     """An ODE term whose vector field is one affine map applied to every row of the state.
 
     ``y`` is a pytree of (R, d) arrays (row i is agent i).  Besides the full
-    ``vector_field(t, y, args)`` the term gives its row form: ``rates(t, e, w, args)``
-    for a pytree ``e`` of (m, d) rows and weights ``w`` (m,), returning the rows' rates,
-    with
+    ``vector_field(t, y, args)`` the term gives its row form,
 
-        vector_field(t, y, args)[i] = rates(t, y[i] - offset[i], weight[i], args)
+        vector_field(t, y, args)[i] = linear(t, y[i] - offset[i], args) + weight[i] * forcing(t, args),
 
-    and ``rates`` *linear* in (e, w) jointly (no constant term), the same map for every
-    row.  ``offset`` is a pytree like ``y`` (a ``None`` leaf means zero) and ``weight``
-    is (R,).  :class:`AffineTsit5` relies on this; any other solver uses
+    where ``linear(t, e, args)`` maps a pytree ``e`` of (m, d) rows to their rates and is
+    *linear* in ``e`` (the same map for every row), and ``forcing(t, args)`` is a pytree of
+    (d,) vectors.  ``offset`` is a pytree like ``y`` (a ``None`` leaf means zero) and
+    ``weight`` is (R,).  :class:`AffineTsit5` relies on this; any other solver uses
     ``vector_field`` alone.
     """
 
-    rates: Callable[..., Any]
+    linear: Callable[..., Any]
+    forcing: Callable[..., Any]
     offset: Any
     weight: jax.Array
-
-
-def _unwrap(terms):
-    return terms.term if isinstance(terms, WrapTerm) else terms
 
 
 class AffineTsit5(FusedTsit5):
@@ -160,10 +156,10 @@ class AffineTsit5(FusedTsit5):
     offset_i, weight_i)``: every stage value and rate is ``x_i`` times a matrix that
     depends only on t0, the step and the shared map.  So the seven stages run on the
     m = D + 1 basis rows (the unit vectors of the D state columns with weight 0, and zero
-    state with weight 1), and the step's increment and error estimate reach all R rows
-    by one (R, m) x (m, 2D) product.  The same method, tableau, error estimate and
-    dense output as :class:`FusedTsit5` (equal to round-off, tested); at N = 16384 agents
-    a step costs about 0.6 ms against 1.9 ms.
+    state with weight 1), the forcing at the seven stage times in one batched call, and the
+    step's increment and error estimate reach all R rows by one (R, m) x (m, 2D) product.
+    The same method, tableau, error estimate and dense output as :class:`FusedTsit5` (equal
+    to round-off, tested); at N = 16384 agents a step costs about 0.5 ms against 1.9 ms.
     """
 
     term_structure: ClassVar = RowAffineTerm
@@ -172,7 +168,10 @@ class AffineTsit5(FusedTsit5):
         return None  # the basis stages are recomputed every step (cheaper than carrying rates)
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
-        inner = _unwrap(terms)
+        tab = _tsit5_tableau
+        wrapped = isinstance(terms, WrapTerm)  # diffeqsolve wraps terms; t1 < t0 runs in negated time
+        inner = terms.term if wrapped else terms
+        sign = terms.direction if wrapped else 1
         leaves, treedef = jax.tree_util.tree_flatten(y0)
         for x in leaves:
             if x.ndim != 2 or x.shape[0] != leaves[0].shape[0]:
@@ -180,25 +179,32 @@ class AffineTsit5(FusedTsit5):
                     "AffineTsit5: every state leaf must be (rows, columns) with the same rows, got "
                     f"shapes {[tuple(x.shape) for x in leaves]}"
                 )
-        widths = [int(x.shape[1]) for x in leaves]
-        D = sum(widths)
-        dtype = jnp.result_type(*leaves)
-        eye = jnp.eye(D + 1, dtype=dtype)
-        cuts = np.cumsum([0] + widths)
-        e_basis = jax.tree_util.tree_unflatten(treedef, [eye[:, a:b] for a, b in zip(cuts[:-1], cuts[1:])])
-        w_basis = eye[:, D]
-        basis = diffrax.ODETerm(lambda t, e, a: inner.rates(t, e, w_basis, a))
-        if isinstance(terms, WrapTerm):
-            basis = WrapTerm(basis, terms.direction)
-        dt, fs, _ = _stages(basis, t0, t1, e_basis, args, basis.vf(t0, e_basis, args))
-        zero = jax.tree_util.tree_map(jnp.zeros_like, e_basis)
-        inc = jax.tree_util.tree_leaves(_combine(zero, dt, _tsit5_tableau.a_lower[-1], fs[:-1]))
-        err = jax.tree_util.tree_leaves(_combine(zero, dt, _tsit5_tableau.b_error, fs))
         offsets = jax.tree_util.tree_leaves(inner.offset, is_leaf=lambda o: o is None)
         if len(offsets) != len(leaves):
             raise ValueError(
                 f"AffineTsit5: `offset` must be a pytree like the state ({len(leaves)} leaves), got {len(offsets)}"
             )
+        widths = [int(x.shape[1]) for x in leaves]
+        D = sum(widths)
+        cuts = np.cumsum([0] + widths)
+        dtype = jnp.result_type(*leaves)
+        eye = jnp.eye(D + 1, dtype=dtype)
+        e_basis = jax.tree_util.tree_unflatten(treedef, [eye[:, a:b] for a, b in zip(cuts[:-1], cuts[1:])])
+        w_basis = eye[:, D]
+        dt = terms.contr(t0, t1)  # signed
+        times = sign * (t0 + jnp.asarray([0.0] + [float(c) for c in tab.c], dtype) * (t1 - t0))
+        forcing = jax.vmap(lambda t: inner.forcing(t, args))(times)  # every stage's forcing at once
+
+        def rates(i, e):
+            lin = inner.linear(times[i], e, args)
+            return jax.tree_util.tree_map(lambda a, f: a + w_basis[:, None] * f[i][None, :], lin, forcing)
+
+        fs = [rates(0, e_basis)]
+        for i, a_row in enumerate(tab.a_lower, start=1):
+            fs.append(rates(i, _combine(e_basis, dt, a_row, fs)))
+        zero = jax.tree_util.tree_map(jnp.zeros_like, e_basis)
+        inc = jax.tree_util.tree_leaves(_combine(zero, dt, tab.a_lower[-1], fs[:-1]))
+        err = jax.tree_util.tree_leaves(_combine(zero, dt, tab.b_error, fs))
         x = jnp.concatenate(
             [y if o is None else y - o for y, o in zip(leaves, offsets)] + [inner.weight[:, None].astype(dtype)], axis=1
         )

@@ -86,6 +86,8 @@ class Agents(eqx.Module):
             positions (N, n) -> (N, n) (as :class:`HillPotential`), which is used instead.
         potential_params: None, or a pytree of per-agent parameters theta with
             leading axis N (passed row by row to ``potential``).
+        mass_inverse: None (M^-1 is computed from M where it is used), or M^-1 itself as
+            set by :meth:`with_mass_inverse`; leave it None when building agents.
     """
 
     M: jax.Array
@@ -93,6 +95,7 @@ class Agents(eqx.Module):
     G: jax.Array
     potential: Callable[..., Any]
     potential_params: Any = None
+    mass_inverse: Any = eqx.field(default=None, repr=False)
 
     def __post_init__(self):
         _checks.validate_fields(self, (("M", "pd"), ("R", "psd"), ("G", "skew")))
@@ -100,7 +103,20 @@ class Agents(eqx.Module):
     @property
     def M_inv(self):
         """M0^-1, (n, n) or (N, n, n)."""
+        if self.mass_inverse is not None:
+            return self.mass_inverse
         return jnp.linalg.inv(self.M)
+
+    def with_mass_inverse(self) -> Agents:
+        """These agents with M^-1 computed once, now, from M.
+
+        Inside a solve every use of ``M_inv`` would otherwise run the LU inverse again (at every
+        stage of every step: XLA does not hoist it out of the solver's loop), and trace and
+        lower it again, 0.3 s of a 128x128 run's start-up.  Call it inside the traced function,
+        as :func:`formation_jax.solve` does, so that a derivative with respect to M still
+        reaches M through the inverse.
+        """
+        return eqx.tree_at(lambda a: a.mass_inverse, self, jnp.linalg.inv(self.M), is_leaf=lambda x: x is None)
 
     @property
     def n(self) -> int:

@@ -140,14 +140,20 @@ def _golden_max(f, lo: float, hi: float, xatol: float) -> tuple[float, float]:
     return (c, fc) if fc >= fd else (d, fd)
 
 
+def _errors(traj):
+    """(q - q_ref, p - p_ref) as NumPy arrays (differenced in NumPy when the fields are there)."""
+    if all(hasattr(traj, k) for k in ("q", "q_ref", "p", "p_ref")):
+        return (np.asarray(traj.q) - np.asarray(traj.q_ref), np.asarray(traj.p) - np.asarray(traj.p_ref))
+    return np.asarray(traj.q_err), np.asarray(traj.p_err)
+
+
 def amplification(traj) -> float:
     """SAS amplification c_N = sup_t max_i |(qt_i, pt_i)(t)| / max_i |(qt_i, pt_i)(0)|.
 
     ``traj`` is a :class:`formation_jax.Trajectory` (or anything with
     ``q_err`` and ``p_err`` of shape (T, N, n)); the sup is over its save grid.
     """
-    qe = np.asarray(traj.q_err)
-    pe = np.asarray(traj.p_err)
+    qe, pe = _errors(traj)
     norm = np.sqrt(np.sum(qe**2, axis=-1) + np.sum(pe**2, axis=-1))  # (T, N)
     peak0 = norm[0].max()
     if peak0 == 0.0:

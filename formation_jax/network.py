@@ -74,6 +74,12 @@ class Network(eqx.Module):
     def n(self) -> int:
         return int(self.formation.shape[1])
 
+    def with_mass_inverse(self) -> Network:
+        """The same network with the agents' M^-1 computed once (:meth:`Agents.with_mass_inverse`)."""
+        plant = self.plant.with_mass_inverse()
+        model = plant if self.exact_model else self.model.with_mass_inverse()
+        return eqx.tree_at(lambda net: (net.plant, net.model), self, (plant, model))
+
     def leader_state(self, t):
         """q_r(t), qdot_r(t), qddot_r(t), each (n,)."""
         return reference_state(self.ref, t)
@@ -210,7 +216,14 @@ class Network(eqx.Module):
         pdot, _ = self._reduced_rates(t, q, p, gains)
         return pdot, (pdot - self.plant.drift(q, p) if controls else None)
 
-    def _reduced_rates(self, t, q, p, gains: Gains, target=None, reach=None):
+    def _reduced_matrix(self, gains: Gains):
+        """``[[-K^T, 0], [(F M0^-1)^T, M0^-T]]``, (2n, 2n): ``[e_q, e_p] @ B = [pdot, qdot]`` (see below)."""
+        n = self.n
+        Minv = self.model.M_inv
+        F = gains.Jbar - gains.Rbar
+        return jnp.block([[-gains.K.T, jnp.zeros((n, n), Minv.dtype)], [(F @ Minv).T, Minv.T]])
+
+    def _reduced_rates(self, t, q, p, gains: Gains):
         """(pdot, qdot) of :meth:`_accelerations_reduced` from one (N, 2n) x (2n, 2n) product.
 
         ``[pdot - r pdot_r, qdot - r qdot_r] = [e_q, e_p] @ [[-K^T, 0], [(F M0^-1)^T, M0^-T]]``.
@@ -218,24 +231,35 @@ class Network(eqx.Module):
         elementwise form of these small products gets fused into, and recomputed by, every
         Runge-Kutta stage that reads it (measured at 128 x 128: 9.8 ms per Tsit5 step with
         elementwise 3 x 3 products, 3.8 ms with three dots, 3.4 ms with this one).
-
-        ``target`` and ``reach`` replace ``loop_target`` and ``reach`` (rows of any number):
-        with ``target=0`` this is the row-affine form of the closed loop, linear in (q, p, r)
-        jointly, that :class:`formation_jax.AffineTsit5` steps (see :meth:`row_term`).
         """
         qr, vr, ar = self.leader_state(t)
         model = self.model
-        r = (self.reach if reach is None else reach)[:, None]
+        r = self.reach[:, None]
         n = self.n
-        Minv = model.M_inv
-        F = gains.Jbar - gains.Rbar
-        eq = q - ((self.loop_target if target is None else target) + r * qr[None, :])
+        eq = q - (self.loop_target + r * qr[None, :])
         ep = p - r * (model.M @ vr)[None, :]
-        B = jnp.block([[-gains.K.T, jnp.zeros((n, n), q.dtype)], [(F @ Minv).T, Minv.T]])
-        out = jnp.concatenate([eq, ep], axis=1) @ B
+        out = jnp.concatenate([eq, ep], axis=1) @ self._reduced_matrix(gains)
         pdot = out[:, :n] + r * (model.M @ ar)[None, :]
         qdot = out[:, n:] + r * vr[None, :]
         return pdot, qdot
+
+    def _row_linear(self, e, gains: Gains):
+        """The linear part of the closed form's row map: (qdot, pdot) of rows e = (q - Z, p) with r = 0."""
+        n = self.n
+        out = jnp.concatenate(e, axis=1) @ self._reduced_matrix(gains)
+        return out[:, n:], out[:, :n]
+
+    def _row_forcing(self, t, gains: Gains):
+        """The closed form's rates of a row with q - Z = 0, p = 0 and r = 1: (qdot, pdot), each (n,).
+
+        With :meth:`_row_linear`, every agent's rates are ``linear(q_i - Z_i, p_i) + r_i forcing(t)``
+        (equal to :meth:`_reduced_rates`, tested), the structure :class:`formation_jax.AffineTsit5` steps.
+        """
+        qr, vr, ar = self.leader_state(t)
+        M = self.model.M
+        n = self.n
+        out = -(jnp.concatenate([qr, M @ vr]) @ self._reduced_matrix(gains))
+        return out[n:] + vr, out[:n] + M @ ar
 
     def vector_field(self, t, y, gains: Gains):
         """d/dt (q, p) = (M0^-1 p, pdot) of the whole network; y = (q, p) each (N, n)."""

@@ -170,12 +170,13 @@ def run(argv=None) -> int:
     except (ValueError, OSError, fj.SimulationError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    qe = np.asarray(traj.q_err)
+    qe = np.asarray(traj.q) - np.asarray(traj.q_ref)
+    t_end = float(np.asarray(traj.t)[-1])
     print(
         f"mesh {args.mesh} (N={sc.graph.num_agents}), {args.model}"
         f"{'' if args.truth in (None, args.model) else ' controller on ' + args.truth + ' truth'}, "
         f"comm {comm.describe()}{'' if saturation is None else f', umax {saturation.umax} ({saturation.kind})'}"
-        f"{'' if noise is None else f', noise q {noise.q_std} p {noise.p_std}'}, t_final={float(traj.t[-1]):.4g} h, "
+        f"{'' if noise is None else f', noise q {noise.q_std} p {noise.p_std}'}, t_final={t_end:.4g} h, "
         f"{int(traj.num_steps)} steps; abscissa(F_d)={absc:.4g}, contractivity margin={margin:.4g} "
         f"(eps={eps:.2g}); max |q err| at t0={np.abs(qe[0]).max():.4g} km, at t_final="
         f"{np.abs(qe[-1]).max():.3g} km; c_N={c_n:.4f}"

@@ -30,25 +30,27 @@ def _solve(term, solver, y0, args, t0, t1, ts=None, rtol=1e-9):
 
 
 def _toy():
-    """Rows with two leaves of widths 2 and 1: f_i = A (y_i - o_i) + w_i c(t), A shared."""
+    """Rows with two leaves of widths 2 and 1: f_i = a(t) A (y_i - o_i) + w_i c(t), A shared."""
     rng = np.random.default_rng(0)
     R = 5
     A = jnp.asarray(-np.eye(3) + 0.4 * rng.standard_normal((3, 3)))
     o = (jnp.asarray(rng.standard_normal((R, 2))), None)
     w = jnp.asarray(rng.standard_normal(R))
 
-    def c(t):
-        return jnp.stack([jnp.sin(t), jnp.cos(2.0 * t), 0.5 * t])
-
-    def rates(t, e, ww, args):
-        x = jnp.concatenate(e, axis=1) @ A.T + ww[:, None] * c(t)[None, :] * args
+    def linear(t, e, args):
+        x = jnp.concatenate(e, axis=1) @ A.T * (1.0 + 0.1 * jnp.sin(t))  # linear in e, varying in t
         return x[:, :2], x[:, 2:]
 
+    def forcing(t, args):
+        c = jnp.stack([jnp.sin(t), jnp.cos(2.0 * t), 0.5 * t]) * args
+        return c[:2], c[2:]
+
     def vf(t, y, args):
-        return rates(t, (y[0] - o[0], y[1]), w, args)
+        lin = linear(t, (y[0] - o[0], y[1]), args)
+        return jax.tree_util.tree_map(lambda a, f: a + w[:, None] * f[None, :], lin, forcing(t, args))
 
     y0 = (jnp.asarray(rng.standard_normal((R, 2))), jnp.asarray(rng.standard_normal((R, 1))))
-    return fj.RowAffineTerm(vf, rates=rates, offset=o, weight=w), y0
+    return fj.RowAffineTerm(vf, linear=linear, forcing=forcing, offset=o, weight=w), y0
 
 
 @pytest.mark.parametrize("t0, t1", [(0.0, 3.0), (3.0, 0.0)])
@@ -103,6 +105,20 @@ def test_network_default_solver_is_affine_in_closed_form_and_fused_otherwise():
     pf = fj.solve(net, per_agent, q0, p0, ts, solver=fj.FusedTsit5())
     np.testing.assert_array_equal(pa[0], pf[0])
     np.testing.assert_allclose(pa[0], fused[0], rtol=0, atol=1e-10)
+
+
+def test_network_row_form_is_the_closed_form():
+    """linear(q_i - Z_i, p_i) + r_i forcing(t) (AffineTsit5's row form) equals the closed-form rates."""
+    sc = scenario((3, 2), "nonlinear")
+    net = sc.network
+    q, p = (jnp.asarray(a) for a in sc.initial_state(seed=5))
+    for t in (0.0, 1.3):
+        pdot, qdot = net._reduced_rates(t, q, p, sc.gains)
+        lin = net._row_linear((q - net.loop_target, p), sc.gains)
+        f = net._row_forcing(t, sc.gains)
+        r = net.reach[:, None]
+        np.testing.assert_allclose(lin[0] + r * f[0][None, :], qdot, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(lin[1] + r * f[1][None, :], pdot, rtol=0, atol=1e-12)
 
 
 def test_affine_tsit5_under_vmap():

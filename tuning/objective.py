@@ -75,7 +75,7 @@ class Objective(eqx.Module):
         return max(16, min(fit, 1024, self.max_steps))
 
     def _one(self, gains, q0, p0, checkpoints):
-        net = self.net
+        net = self.net.with_mass_inverse()  # once per solve, not at every evaluation
 
         sol = diffrax.diffeqsolve(
             cost_term(net, gains, self.rho),
