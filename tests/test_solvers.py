@@ -131,3 +131,27 @@ def test_affine_tsit5_under_vmap():
     for b in range(2):
         one = fj.solve(sc.network, sc.gains, q0[b], p0[b], ts)[0]
         np.testing.assert_allclose(batched[b], one, rtol=0, atol=1e-11)
+
+
+def test_mass_inverse_once_per_solve_keeps_the_mass_derivative():
+    """solve() computes M0^-1 once inside the trace (Network.with_mass_inverse): a derivative
+    with respect to the mass still reaches M through it (against central differences)."""
+    import equinox as eqx
+
+    sc = scenario((3, 2), "nonlinear")
+    net = sc.network
+    q0, p0 = (jnp.asarray(a) for a in sc.initial_state(seed=6))
+    ts = jnp.asarray([0.0, 1.0])
+
+    def final(m):
+        ag = eqx.tree_at(lambda a: a.M, net.plant, m * jnp.eye(3))
+        heavy = eqx.tree_at(lambda n: (n.plant, n.model), net, (ag, ag))
+        q, _, _, _ = fj.solve(heavy, sc.gains, q0, p0, ts, rtol=1e-10, atol=1e-10)
+        return jnp.sum(q[-1] ** 2)
+
+    assert net.with_mass_inverse().plant.mass_inverse is not None and net.plant.mass_inverse is None
+    g = float(jax.grad(final)(1.0))
+    h = 1e-4
+    fd = (float(final(1.0 + h)) - float(final(1.0 - h))) / (2 * h)
+    assert abs(g) > 1e-6
+    np.testing.assert_allclose(g, fd, rtol=1e-4)
