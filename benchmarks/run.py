@@ -128,6 +128,54 @@ Start-up (fourth session; whole-process and first-step targets):
   0.396 -> 0.355 s, 128x128 loss forward 2.2 -> 1.2 s, and the Monte Carlo run of 1024 samples at
   8x8 19.0 -> 9.7 s. The gradient / forward ratio grows (3.4x -> 4.5x at 32x32) because the forward
   lost more than the gradient did: the backward pass is untouched by the u_ff terms.
+
+Fifth session (forward and start-up targets):
+* Per-op profile of a FusedTsit5 step at N = 16384 (a `jax.profiler` trace read back with
+  `jax.profiler.ProfileData`): 2.6 ms per step, of which the error norm took 0.78 ms. diffrax's default
+  norm sums each leaf of (q, p) separately, and XLA fused each leaf's scaling (a division by
+  atol + rtol max(|y0|, |y1|)) into its own YNNPACK reduction, 0.39 ms per leaf. `fj.rms_norm` joins the
+  leaves first: one elementwise pass and one reduction, 0.27 ms together. Every default controller uses
+  it. One orbit at 128x128: 0.57 against 0.69 s in one process, the same 301 steps.
+* The rest of that step was memory traffic: 5 stage combinations reading up to 6 stage rates each, 6
+  (N, 6) x (6, 6) products, the y1 / error combinations, NaN checks and accept/reject selects. That is
+  about 70 passes over the 0.8 MB state, at about 28 GB/s. XLA turns an elementwise form of the
+  products back into dots (same time).
+* `AffineTsit5`: in closed form every agent's rates are `linear(q_i - Z_i, p_i) + r_i forcing(t)`, with
+  one linear map shared by all agents, so a Tsit5 step is linear in each agent's (q_i - Z_i, p_i, r_i).
+  - The 7 stages run on 2n + 1 = 7 basis rows, with the forcing at the 7 stage times in one batched call.
+  - One (N, 7) x (7, 12) product applies the step's increment and error estimate to all agents.
+  - Same steps; states agree to 3e-12 km (round-off); same dense output and gradients.
+  - One orbit in one process: 0.15 against 0.60 s (FusedTsit5) at 128x128, 0.015 against 0.037 s at 32x32,
+    0.004 against 0.008 s at 8x8.
+  - It is the default wherever the closed form applies. The tuning loss cannot use it: its running cost
+    is not affine in the state (u contains grad U(q)).
+* M0^-1 was an LU inverse at every use, at every stage of every step: XLA does not hoist it out of the
+  solver's while loop, and each use was traced and lowered again. `Network.with_mass_inverse()` computes
+  it once per solve, inside the trace, so derivatives with respect to M still flow (tested against
+  central differences). The 128x128 solve program compiles in 0.85-1.0 instead of 1.2-1.4 s.
+* Start-up of `python -m formation_jax.simulate --mesh 128x128` with an empty cache took 4.0-4.3 s:
+  - import 0.9 s;
+  - XLA compiles 1.8 s: the solve 1.2 s and 29 small programs 0.6 s;
+  - lowering 0.4 s, tracing 0.3 s;
+  - the solve itself 0.17 s.
+
+  The small programs were one-off, and each is now avoided:
+  - the loop constants (0.18 s): now solved in NumPy;
+  - about ten `jnp.asarray` conversions of NumPy arrays (jax 0.10 compiles a one-op program per shape):
+    now `jax.device_put`;
+  - the reference at t0, evaluated eagerly as about ten one-op programs (0.25 s): now one jitted call;
+  - the save grid, the success flag and the command's error norms: now in NumPy or in the solve program;
+  - u on the save grid, which the command only writes with `--out` / `--plot`.
+
+  Six small compiles are left, and a cold run takes about 3.0-3.4 s in the machine's faster phases.
+* `--xla_cpu_use_fusion_emitters=false` (XLA's older loop emitters) speeds up compiling: the solve
+  compiles in 0.77 against 1.18 s, and the cold simulate command takes 2.95 against 3.4 s. But in
+  alternated whole-process runs the Monte Carlo command went from 11.4-11.8 s to 12.6-13.8 s (the
+  gradient worker from 13.8-14.0 to 11.3-12.5 s). Not adopted: it would be a per-command XLA flag chosen
+  to move one benchmark row.
+* Not kept:
+  - XLA's optimisation level 0: compile 0.65 s, but the solve ran 3.4x slower;
+  - disabling LLVM's expensive passes, or changing the codegen split count: no change.
 """
 
 
@@ -310,10 +358,12 @@ def _whole_processes(lines):
     """Whole command-line runs, import and compile included.  Our commands keep their compiled
     programs in a persistent cache (``FORMATION_JAX_CACHE_DIR``): "cold" is a run with an empty
     cache (a fresh machine, or new shapes), "warm" a later run of the same command.  The peer has
-    nothing to cache; it runs twice and the faster run counts, as for our warm runs."""
+    nothing to cache.  Each of the three runs twice, interleaved, and the faster run counts (a cold
+    run gets a new empty cache each time)."""
     lines += [
         "## Whole processes (import and compile included)\n",
-        "Our commands run with a fresh, empty compilation cache (cold) and then again with it (warm).\n",
+        "Our commands run with a fresh, empty compilation cache (cold) and then again with it (warm); the "
+        "simulate command and the peer run twice each, interleaved, and the faster run counts.\n",
         "| job | wall s | note |",
         "|---|---|---|",
     ]
@@ -326,19 +376,21 @@ def _whole_processes(lines):
         def cache(name):
             return {CACHE_ENV: os.path.join(tmp, "xla-" + name)}
 
-        cold, rc, _ = _wall(sim, env=cache("simulate"))
+        colds, warms, peers, codes = [], [], [], []
+        for k in range(2):  # interleaved, best of 2 of each: the machine's speed drifts between processes
+            t, rc, _ = _wall(sim, env=cache(f"simulate-{k}"))  # a new, empty cache: cold
+            colds.append(t)
+            codes.append(rc)
+            warms.append(_wall(sim, env=cache(f"simulate-{k}"))[0])  # the same cache again: warm
+            peers.append(_wall(peer)[0])
+        cold, warm, peer_s = min(colds), min(warms), min(peers)
         lines.append(
-            f"| `python -m formation_jax.simulate --mesh 128x128` (rtol 1e-6), cold cache | {cold:.1f} | exit {rc} |"
+            f"| `python -m formation_jax.simulate --mesh 128x128` (rtol 1e-6), cold cache (best of 2: {colds[0]:.2f}, "
+            f"{colds[1]:.2f}) | {cold:.1f} | exit {max(codes)} |"
         )
-        runs = []
-        for _ in range(2):  # interleaved: the machine's speed drifts between processes
-            runs.append(_wall(sim, env=cache("simulate"))[0])
-            runs.append(_wall(peer)[0])
-        warm, peer_s = min(runs[0::2]), min(runs[1::2])
-        lines.append(f"| the same, warm cache (best of 2: {runs[0]:.2f}, {runs[2]:.2f}) | {warm:.1f} | |")
-        lines.append(
-            f"| `python -m benchmarks.peer --mesh 128x128` (best of 2: {runs[1]:.2f}, {runs[3]:.2f}) | {peer_s:.1f} | |"
-        )
+        lines.append(f"| the same, warm cache (best of 2: {warms[0]:.2f}, {warms[1]:.2f}) | {warm:.1f} | |")
+        both = f"{peers[0]:.2f}, {peers[1]:.2f}"
+        lines.append(f"| `python -m benchmarks.peer --mesh 128x128` (best of 2: {both}) | {peer_s:.1f} | |")
         lines.append(f"| ratio peer / ours | cold {peer_s / cold:.2f}x, warm {peer_s / warm:.2f}x | |")
         mc = [sys.executable, "-m", "tuning.montecarlo", "--agents", "64", "--samples", "1024", "--out", tmp]
         mc_cold, rc, _ = _wall(mc, env=cache("montecarlo"))
@@ -499,6 +551,7 @@ def main(argv=None):
             f"{ex['run_s']:.3f} | {ex['steps']} | {peer['run_s'] / ex['run_s']:.2f}x | "
             f"{ex['run_s'] / ours['run_s']:.1f}x faster |"
         )
+    lines.append("")
     big = [m for m in meshes if _shape(m)[0] >= 32]
     if len(big) >= 2:
         ns = [fwd[m][0]["N"] for m in big if "run_s" in fwd[m][0]]
