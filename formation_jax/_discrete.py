@@ -255,6 +255,7 @@ def rollout(
     max_i |(qt_i, pt_i)|), ``peak0`` (max_i |(qt_i, pt_i)(0)|); and when ``save``: ``q``,
     ``p``, ``u`` on the save grid (T, N, n).
     """
+    net = net.with_mass_inverse()  # once per run, not at every evaluation
     N, n = net.num_agents, net.n
     dt = plan.dt
     mode = comm.mode
