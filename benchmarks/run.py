@@ -358,12 +358,12 @@ def _whole_processes(lines):
     """Whole command-line runs, import and compile included.  Our commands keep their compiled
     programs in a persistent cache (``FORMATION_JAX_CACHE_DIR``): "cold" is a run with an empty
     cache (a fresh machine, or new shapes), "warm" a later run of the same command.  The peer has
-    nothing to cache.  Each of the three runs twice, interleaved, and the faster run counts (a cold
-    run gets a new empty cache each time)."""
+    nothing to cache.  Every command runs twice, interleaved, and the faster run counts (a cold
+    run gets a new empty cache each time): a single run here can take 3x longer in a slow spell."""
     lines += [
         "## Whole processes (import and compile included)\n",
         "Our commands run with a fresh, empty compilation cache (cold) and then again with it (warm); the "
-        "simulate command and the peer run twice each, interleaved, and the faster run counts.\n",
+        "commands run twice each, interleaved with each other, and the faster run counts.\n",
         "| job | wall s | note |",
         "|---|---|---|",
     ]
@@ -393,16 +393,22 @@ def _whole_processes(lines):
         lines.append(f"| `python -m benchmarks.peer --mesh 128x128` (best of 2: {both}) | {peer_s:.1f} | |")
         lines.append(f"| ratio peer / ours | cold {peer_s / cold:.2f}x, warm {peer_s / warm:.2f}x | |")
         mc = [sys.executable, "-m", "tuning.montecarlo", "--agents", "64", "--samples", "1024", "--out", tmp]
-        mc_cold, rc, _ = _wall(mc, env=cache("montecarlo"))
-        mc_warm, _, _ = _wall(mc, env=cache("montecarlo"))
-        lines.append(
-            f"| `python -m tuning.montecarlo --agents 64 --samples 1024` | {mc_cold:.1f} | exit {rc}; cold cache "
-            f"(warm: {mc_warm:.1f} s) |"
-        )
         opt = [sys.executable, "-m", "tuning.optimize", "--agents", "64", "--out", os.path.join(tmp, "opt")]
-        first, _, _ = _wall(opt, until="step    1/", env=cache("optimize"))
+        mcs, firsts, codes = [], [], []
+        for k in range(2):  # best of 2 cold runs (each with a new empty cache), interleaved
+            t, rc, _ = _wall(mc, env=cache(f"montecarlo-{k}"))
+            mcs.append(t)
+            codes.append(rc)
+            firsts.append(_wall(opt, until="step    1/", env=cache(f"optimize-{k}"))[0])
+        mc_warm, _, _ = _wall(mc, env=cache("montecarlo-1"))
+        mc_cold, first = min(mcs), min(firsts)
         lines.append(
-            f"| `python -m tuning.optimize --agents 64`, until its first step is shown | {first:.1f} | cold cache |"
+            f"| `python -m tuning.montecarlo --agents 64 --samples 1024`, cold cache (best of 2: {mcs[0]:.1f}, "
+            f"{mcs[1]:.1f}) | {mc_cold:.1f} | exit {max(codes)}; warm cache: {mc_warm:.1f} s |"
+        )
+        lines.append(
+            f"| `python -m tuning.optimize --agents 64`, until its first step is shown, cold cache (best of 2: "
+            f"{firsts[0]:.1f}, {firsts[1]:.1f}) | {first:.1f} | |"
         )
     print("whole", cold, warm, peer_s, mc_cold, mc_warm, first, flush=True)
     return dict(cold=cold, warm=warm, peer=peer_s, mc=mc_cold, first_step=first)
