@@ -100,6 +100,7 @@ def _term(net: Network, gains: Gains):
     # grad); as one jitted call, later traces reuse its jaxpr and its batched and differentiated
     # forms.  XLA inlines the call, so the compiled program is the same.  Measured: tracing the
     # tuner's value_and_grad on 8x8 15.7 s -> 5.4 s.
+    net = net.with_mass_inverse()  # M0^-1 once per solve, not at every evaluation
     vf = lambda t, y, g: _vector_field(net, t, y, g)  # noqa: E731
     if net._closed_form(gains):
         return RowAffineTerm(
@@ -138,7 +139,6 @@ def solve(
     ``diffrax.PIDController(rtol, atol, norm=formation_jax.rms_norm)``; for a fixed-step run pass
     ``diffrax.ConstantStepSize()`` and ``dt0``.
     """
-    net = net.with_mass_inverse()  # once per solve, not at every evaluation
     term = _term(net, gains)
     if solver is None:
         solver = AffineTsit5() if isinstance(term, RowAffineTerm) else FusedTsit5()

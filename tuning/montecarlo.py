@@ -32,7 +32,6 @@ __all__ = ["rollouts", "summarize", "batch_sharding"]  # batch_sharding re-expor
 
 def _rollout(net, gains, q0, p0, t_final, rho, num_saves, rtol, atol, max_steps):
     ts = jnp.linspace(0.0, t_final, num_saves)
-    net = net.with_mass_inverse()  # once per solve, not at every evaluation
 
     def save(t, y, args):
         q, p, c = y

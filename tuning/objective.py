@@ -34,6 +34,7 @@ def running_cost(net: fj.Network, t, q, p, gains: fj.Gains, rho: float):
 
 def cost_term(net: fj.Network, gains: fj.Gains, rho: float) -> diffrax.ODETerm:
     """The network augmented with its running cost: y = (q, p, c), dc/dt = :func:`running_cost`."""
+    net = net.with_mass_inverse()  # M0^-1 once per solve, not at every evaluation
 
     # One jitted call per evaluation: the solve's many traces of it then reuse one jaxpr (see
     # formation_jax._simulate._term; tracing value_and_grad on 8x8 went from 15.7 s to 5.4 s).
@@ -75,10 +76,8 @@ class Objective(eqx.Module):
         return max(16, min(fit, 1024, self.max_steps))
 
     def _one(self, gains, q0, p0, checkpoints):
-        net = self.net.with_mass_inverse()  # once per solve, not at every evaluation
-
         sol = diffrax.diffeqsolve(
-            cost_term(net, gains, self.rho),
+            cost_term(self.net, gains, self.rho),
             fj.FusedTsit5(),
             t0=0.0,
             t1=self.t_final,
