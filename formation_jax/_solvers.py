@@ -188,20 +188,9 @@ class AffineTsit5(FusedTsit5):
         D = sum(widths)
         cuts = np.cumsum([0] + widths)
         dtype = jnp.result_type(*leaves)
-        eye = jnp.eye(D + 1, dtype=dtype)
-        e_basis = jax.tree_util.tree_unflatten(treedef, [eye[:, a:b] for a, b in zip(cuts[:-1], cuts[1:])])
-        w_basis = eye[:, D]
         dt = terms.contr(t0, t1)  # signed
-        times = sign * (t0 + jnp.asarray([0.0] + [float(c) for c in tab.c], dtype) * (t1 - t0))
-        forcing = jax.vmap(lambda t: inner.forcing(t, args))(times)  # every stage's forcing at once
-
-        def rates(i, e):
-            lin = inner.linear(times[i], e, args)
-            return jax.tree_util.tree_map(lambda a, f: a + w_basis[:, None] * f[i][None, :], lin, forcing)
-
-        fs = [rates(0, e_basis)]
-        for i, a_row in enumerate(tab.a_lower, start=1):
-            fs.append(rates(i, _combine(e_basis, dt, a_row, fs)))
+        stages = affine_basis_stages(inner.linear, inner.forcing, args, t0, t1, dt, sign, treedef, widths, dtype)
+        e_basis, _, fs = stages
         zero = jax.tree_util.tree_map(jnp.zeros_like, e_basis)
         inc = jax.tree_util.tree_leaves(_combine(zero, dt, tab.a_lower[-1], fs[:-1]))
         err = jax.tree_util.tree_leaves(_combine(zero, dt, tab.b_error, fs))
@@ -215,3 +204,34 @@ class AffineTsit5(FusedTsit5):
         k = jax.tree_util.tree_map(lambda *f: jnp.einsum("rm,smd->srd", x, dt * jnp.stack(f)), *fs)
         dense_info = dict(y0=y0, y1=y1, k=k)
         return y1, y_error, dense_info, None, diffrax.RESULTS.successful
+
+
+def affine_basis_stages(linear, forcing, args, t0, t1, dt, sign, treedef, widths, dtype):
+    """Tsit5's seven stages of one step of a :class:`RowAffineTerm` (its ``linear`` and ``forcing``)
+    on the m = D + 1 basis rows.
+
+    Returns ``(e_basis, zs, fs)``: the basis (a pytree like the state of (m, w) leaves: the unit
+    rows of the D state columns, then the row of zero state and weight 1), the seven stage
+    values ``zs`` (``zs[0]`` is the basis, ``zs[6]`` the step's result) and their rates ``fs``.
+    A row x = (y - offset, weight) of the state has stage value ``x @ zs[i]`` (leaves joined).
+    ``dt`` is the signed step ``terms.contr(t0, t1)`` and ``sign`` the direction of the times.
+    """
+    tab = _tsit5_tableau
+    D = sum(widths)
+    cuts = np.cumsum([0] + list(widths))
+    eye = jnp.eye(D + 1, dtype=dtype)
+    e_basis = jax.tree_util.tree_unflatten(treedef, [eye[:, a:b] for a, b in zip(cuts[:-1], cuts[1:])])
+    w_basis = eye[:, D]
+    times = sign * (t0 + jnp.asarray([0.0] + [float(c) for c in tab.c], dtype) * (t1 - t0))
+    force = jax.vmap(lambda t: forcing(t, args))(times)  # every stage's forcing at once
+
+    def rates(i, e):
+        lin = linear(times[i], e, args)
+        return jax.tree_util.tree_map(lambda a, f: a + w_basis[:, None] * f[i][None, :], lin, force)
+
+    zs = [e_basis]
+    fs = [rates(0, e_basis)]
+    for i, a_row in enumerate(tab.a_lower, start=1):
+        zs.append(_combine(e_basis, dt, a_row, fs))
+        fs.append(rates(i, zs[-1]))
+    return e_basis, zs, fs

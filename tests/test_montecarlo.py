@@ -75,8 +75,14 @@ from tuning.montecarlo import rollouts, batch_sharding
 sc = fj.paper_sff((3, 2))
 q0, p0 = sc.initial_states(9, 8)
 res = rollouts(sc.network, sc.gains, q0, p0, 2.0, num_saves=21)
+# The tuner's batch gradient (closed-form reverse pass) on the same sharded batch.
+from tuning.objective import Objective
+from tuning.sharding import shard_batch
+obj = Objective(sc.network, 1.0)
+val, grad = jax.jit(jax.value_and_grad(obj))(sc.gains, shard_batch(q0), shard_batch(p0))
+grad = [float(x) for leaf in jax.tree_util.tree_leaves(grad) for x in leaf.ravel()]
 print(json.dumps({"devices": len(jax.devices()), "sharded": batch_sharding(8) is not None,
-                  "loss": res["loss"].tolist(), "c_n": res["c_n"].tolist()}))
+                  "loss": res["loss"].tolist(), "c_n": res["c_n"].tolist(), "val": float(val), "grad": grad}))
 """
 
 
@@ -95,3 +101,6 @@ def test_sharded_batch_equals_one_device():
     assert four["devices"] == 4 and four["sharded"]
     np.testing.assert_allclose(four["loss"], one["loss"], rtol=1e-12)
     np.testing.assert_allclose(four["c_n"], one["c_n"], rtol=1e-12)
+    assert four["val"] == pytest.approx(one["val"], rel=1e-12)
+    assert np.abs(one["grad"]).max() > 0
+    np.testing.assert_allclose(four["grad"], one["grad"], rtol=0, atol=1e-10 * np.abs(one["grad"]).max())

@@ -2,6 +2,8 @@ import json
 import logging
 import os
 
+import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -13,7 +15,7 @@ from hypothesis import strategies as st
 import formation_jax as fj
 from tuning import params
 from tuning._tune import TuneConfig, most_square_mesh, tune
-from tuning.objective import Objective
+from tuning.objective import Objective, _solve
 from tuning.optimize import run as optimize_run
 from tuning.surrogate import hinf_ratio
 
@@ -66,6 +68,44 @@ def test_loss_gradient_against_finite_differences():
     h = 1e-5
     fd = (f(th0 + h * v) - f(th0 - h * v)) / (2 * h)
     assert float(jnp.dot(g, v)) == pytest.approx(float(fd), rel=1e-5)
+
+
+def test_closed_form_adjoint_equals_checkpoint_adjoint():
+    """The closed-form reverse pass is the same gradient as diffrax's checkpointed one, wrt the
+    gains and the initial states, over a batch (vmap) and several blocks of steps."""
+    sc = scenario((3, 2), "nonlinear")
+    q0, p0 = (jnp.asarray(a) for a in sc.initial_states(2, 2))
+    objs = {a: Objective(sc.network, 2.0, rtol=1e-8, atol=1e-8, adjoint=a) for a in ("closed-form", "checkpoint")}
+    assert objs["closed-form"].closed_form(sc.gains) and not objs["checkpoint"].closed_form(sc.gains)
+    assert Objective(sc.network, 2.0).closed_form(sc.gains)  # the default where it applies
+    adj = diffrax.RecursiveCheckpointAdjoint()
+    sol = _solve(sc.network, sc.gains, q0[0], p0[0], 2.0, 1e-2, 1e-8, 1e-8, 4096, adj, True)
+    steps = int(np.isfinite(np.asarray(sol.ts[1])).sum())
+    assert steps > 2 * 64 and steps % 64  # blocks of 64 steps here: two full ones and a partial one
+    out = {}
+    for a, obj in objs.items():
+        vg = jax.jit(jax.value_and_grad(lambda g, q, p, obj=obj: obj(g, q, p), argnums=(0, 1, 2)))
+        out[a] = vg(sc.gains, q0, p0)
+    (v1, g1), (v2, g2) = out["closed-form"], out["checkpoint"]
+    assert float(v1) == pytest.approx(float(v2), rel=1e-14)
+    for a, b in zip(jax.tree_util.tree_leaves(g1), jax.tree_util.tree_leaves(g2)):
+        assert np.abs(np.asarray(b)).max() > 0
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-10 * np.abs(np.asarray(b)).max())
+
+
+def test_closed_form_adjoint_refuses_what_it_does_not_cover():
+    sc = scenario((3, 2), "nonlinear")
+    with pytest.raises(ValueError, match="`adjoint` must be one of"):
+        Objective(sc.network, 1.0, adjoint="backsolve")
+    per_agent = params.per_agent().gains(params.per_agent().theta(sc.gains, 6))
+    with pytest.raises(ValueError, match="needs the loop in closed form"):
+        Objective(sc.network, 1.0, adjoint="closed-form").closed_form(per_agent)
+    assert not Objective(sc.network, 1.0).closed_form(per_agent)  # auto falls back to checkpoints
+    q0, p0 = (jnp.asarray(a) for a in sc.initial_states(2, 1))
+    obj = Objective(sc.network, 0.2, rtol=1e-6, atol=1e-6)
+    # The network's arrays differentiated (eqx.filter_grad differentiates every float array).
+    with pytest.raises(ValueError, match="holds the network fixed"):
+        eqx.filter_grad(lambda o: o(sc.gains, q0, p0))(obj)
 
 
 def test_parameterisation_round_trip():
