@@ -247,7 +247,9 @@ def worker_forward_peer(mesh, repeats):
     return dict(run_s=min(times), steps=steps, nfev=nfev, N=net.N, final_err=err, peak_mb=_peak_mb())
 
 
-def worker_grad_jax(mesh, batch, repeats=3):
+def worker_grad_jax(mesh, batch, repeats=3, compare=1):
+    """The loss's forward, and value+grad by the default (closed-form) reverse pass; with
+    ``compare`` also by diffrax's checkpointed pass, all alternated in one process."""
     import jax
     import jax.numpy as jnp
 
@@ -257,31 +259,34 @@ def worker_grad_jax(mesh, batch, repeats=3):
 
     sc = fj.paper_sff(_shape(mesh))
     q0, p0 = (jnp.asarray(a) for a in sc.initial_states(0, batch))
-    obj = Objective(sc.network, sc.t_final, rtol=TOL, atol=TOL, max_steps=20_000)
     par = params.shared()
     th = jnp.asarray(par.theta(sc.gains))
-    f = lambda th, q, p: obj(par.gains(th), q, p)  # noqa: E731
+
+    def loss(adjoint):
+        obj = Objective(sc.network, sc.t_final, rtol=TOL, atol=TOL, max_steps=20_000, adjoint=adjoint)
+        return lambda th, q, p: obj(par.gains(th), q, p)
+
+    f = loss("auto")
     t = time.perf_counter()
     fwd = jax.jit(f).lower(th, q0, p0).compile()
     vg = jax.jit(jax.value_and_grad(f)).lower(th, q0, p0).compile()
     compile_s = time.perf_counter() - t
-    fwd_s = grad_s = float("inf")
+    runs = {"forward_s": fwd, "grad_s": vg}
+    if int(compare):
+        runs["grad_checkpoint_s"] = jax.jit(jax.value_and_grad(loss("checkpoint"))).lower(th, q0, p0).compile()
+    best = {k: float("inf") for k in runs}
     for _ in range(int(repeats)):  # alternated, best of each: single timings here vary by 10-20 %
-        t = time.perf_counter()
-        loss = float(jax.block_until_ready(fwd(th, q0, p0)))
-        fwd_s = min(fwd_s, time.perf_counter() - t)
-        t = time.perf_counter()
-        _, g = jax.block_until_ready(vg(th, q0, p0))
-        grad_s = min(grad_s, time.perf_counter() - t)
-    return dict(
-        compile_s=compile_s,
-        forward_s=fwd_s,
-        grad_s=grad_s,
-        loss=loss,
-        params=int(th.size),
-        N=sc.graph.num_agents,
-        peak_mb=_peak_mb(),
-    )
+        for k, fn in runs.items():
+            t = time.perf_counter()
+            jax.block_until_ready(fn(th, q0, p0))
+            best[k] = min(best[k], time.perf_counter() - t)
+    res = dict(compile_s=compile_s, loss=float(fwd(th, q0, p0)), params=int(th.size), N=sc.graph.num_agents)
+    res.update(best)
+    if int(compare):
+        g, gc = np.asarray(vg(th, q0, p0)[1]), np.asarray(runs["grad_checkpoint_s"](th, q0, p0)[1])
+        res["grad_rel_diff"] = float(np.abs(g - gc).max() / np.abs(gc).max())
+    res["peak_mb"] = _peak_mb()
+    return res
 
 
 def worker_fd_peer(mesh, nparams):
@@ -582,6 +587,13 @@ def main(argv=None):
             f"{'' if nfd == 15 else ' (extrapolated from 6)'} | {fd_total / g['grad_s']:.1f}x |",
             f"\nLoss values: ours {g['loss']:.8g}, peer {fd['loss']:.8g}.\n",
         ]
+        if "grad_checkpoint_s" in g:
+            lines.append(
+                f"The value+grad above is the closed-form reverse pass (the default in the paper's setting). "
+                f"diffrax's checkpointed pass (`Objective(adjoint='checkpoint')`), alternated with it in the "
+                f"same process: {g['grad_checkpoint_s']:.3f} s, {g['grad_checkpoint_s'] / g['forward_s']:.2f}x "
+                f"the forward; the two gradients differ by {g['grad_rel_diff']:.1e} (max relative).\n"
+            )
     else:
         lines.append(f"error: {g.get('error', '')} {fd.get('error', '')}\n")
 
@@ -598,7 +610,7 @@ def main(argv=None):
             )
         else:
             lines.append(f"error: {big1['error']}\n")
-        g64 = _spawn("grad-jax", "256x256", 1, 1)  # one timing: a gradient here takes ~50 s
+        g64 = _spawn("grad-jax", "256x256", 1, 1, 0)  # one timing, closed-form pass only
         print("grad 65536", g64, flush=True)
         if "error" not in g64:
             lines.append(
