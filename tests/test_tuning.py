@@ -101,6 +101,9 @@ def test_closed_form_adjoint_refuses_what_it_does_not_cover():
     with pytest.raises(ValueError, match="needs the loop in closed form"):
         Objective(sc.network, 1.0, adjoint="closed-form").closed_form(per_agent)
     assert not Objective(sc.network, 1.0).closed_form(per_agent)  # auto falls back to checkpoints
+    assert not Objective(sc.network, 1.0, checkpoints=8).closed_form(sc.gains)  # as asked
+    with pytest.raises(ValueError, match="`checkpoints` \\(8\\) applies to adjoint='checkpoint' only"):
+        Objective(sc.network, 1.0, checkpoints=8, adjoint="closed-form")
     q0, p0 = (jnp.asarray(a) for a in sc.initial_states(2, 1))
     obj = Objective(sc.network, 0.2, rtol=1e-6, atol=1e-6)
     # The network's arrays differentiated (eqx.filter_grad differentiates every float array).

@@ -59,7 +59,7 @@ class TuneConfig:
     rtol: float = 1e-6
     atol: float = 1e-6
     max_steps: int = 4096
-    checkpoints: int | None = None  # reverse-mode checkpoints; None sizes them to 1 GiB
+    checkpoints: int | None = None  # given: the checkpointed reverse pass with this many (see Objective)
     max_shrink: int = 6
     barrier: float = 1e-3
     # The setting the loss is measured in (robust tuning); defaults are the paper's ideal network.

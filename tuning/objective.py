@@ -71,7 +71,8 @@ class Objective(eqx.Module):
     loss (a scalar, +inf if any solve failed).  ``per_sample`` returns (B,).
 
     ``adjoint`` picks reverse mode (module doc): ``"auto"`` (closed form where it
-    applies, else checkpoints), ``"closed-form"`` or ``"checkpoint"``.  The
+    applies and ``checkpoints`` is not given, else checkpoints), ``"closed-form"``
+    or ``"checkpoint"``.  The
     closed-form pass differentiates the gains and the initial states; it holds
     the network fixed and raises if the network's arrays are differentiated (use
     ``"checkpoint"`` for that).  It is reverse mode only: forward mode
@@ -103,6 +104,11 @@ class Objective(eqx.Module):
     def __check_init__(self):
         if self.adjoint not in _ADJOINTS:
             raise ValueError(f"`adjoint` must be one of {_ADJOINTS}, got {self.adjoint!r}")
+        if self.adjoint == "closed-form" and self.checkpoints is not None:
+            raise ValueError(
+                f"`checkpoints` ({self.checkpoints}) applies to adjoint='checkpoint' only; the closed-form "
+                "pass stores no states"
+            )
 
     def closed_form(self, gains) -> bool:
         """True when the reverse pass is :func:`_closed_form_cost` (see ``adjoint``)."""
@@ -113,7 +119,8 @@ class Objective(eqx.Module):
                 "with reduce=True, its model the plant, one mass matrix, gains without a per-agent axis); "
                 "use adjoint='checkpoint'"
             )
-        return fits and self.adjoint != "checkpoint"
+        # An explicit number of checkpoints asks for the checkpointed pass.
+        return fits and self.adjoint != "checkpoint" and self.checkpoints is None
 
     def _one(self, gains, q0, p0, checkpoints):
         opts = (self.t_final, self.rho, self.rtol, self.atol, self.max_steps)
