@@ -129,6 +129,36 @@ Start-up (fourth session; whole-process and first-step targets):
   8x8 19.0 -> 9.7 s. The gradient / forward ratio grows (3.4x -> 4.5x at 32x32) because the forward
   lost more than the gradient did: the backward pass is untouched by the u_ff terms.
 
+Sixth session (gradient target):
+* Before: the loss's gradient went through diffrax's `RecursiveCheckpointAdjoint`, whose backward pass re-runs
+  every step forward from its stored state before transposing it: 3.9-4.3x the forward at N = 1024.
+* Closed-form reverse pass, `Objective(adjoint="closed-form")`, the default where the closed form applies:
+  - After k accepted steps every agent's state is `[q0_i - Z_i, p0_i, r_i] @ A_k` for one 7 x 7 matrix A_k.
+    Every stage value is `... @ A_k @ S_(k,i)`, with S the basis-row stages of `AffineTsit5`.
+  - The forward solve (FusedTsit5, unchanged) also saves its accepted step times. That is `SaveAt(steps=True)`
+    of a scalar: 0.96-1.0x the plain forward.
+  - The reverse pass first composes the A of every block start (7 x 7 products). It then walks the blocks
+    backwards: one product rebuilds all agents' stage values in the block, one `jax.vjp` of the running cost
+    on them, and only the 7 x 7 cotangent of A is carried between blocks. No step is re-run.
+  - It is the same gradient. diffrax's PID controller stop-gradients its step-size factor, so both passes
+    differentiate the discrete solve on its accepted steps. Tested to 1e-10 relative: gains and initial
+    states, vmap over a batch, several blocks, and sharded over 4 devices.
+* Block size, in single runs at N = 1024 (value+grad / forward):
+  - 2^20 stage values (S = 28 steps): 3.7x;
+  - 2^18 (S = 7), kept: 2.3-2.7x;
+  - 2^17 (S = 3): 3.1x;
+  - one step per block: 3.4x.
+
+  Larger blocks leave the cache, and smaller ones pay XLA's per-op overhead.
+* Profile at N = 16384 (3 h horizon): the reverse pass is the running cost's vjp over 6 x N stage values per
+  step. Its largest single op (14 % of the op time) is XLA writing dZ transposed for the product Y^T dZ.
+  Not kept:
+  - the stage values laid out agents-first: XLA transposed them back for the vmapped cost, 3.07x at N = 1024;
+  - an `optimization_barrier` on dZ: the layout stayed the same;
+  - a broadcast-multiply-sum instead of the product: 9 ms per block against 3 ms.
+* `python -m tuning.optimize --agents 64` now takes 32 s wall with 0.77 GB peak (40-50 s and 1.0 GB before).
+  It gives the same result: validation loss 0.0595996 -> 0.0398509.
+
 Fifth session (forward and start-up targets):
 * Per-op profile of a FusedTsit5 step at N = 16384 (a `jax.profiler` trace read back with
   `jax.profiler.ProfileData`): 2.6 ms per step, of which the error norm took 0.78 ms. diffrax's default
@@ -485,6 +515,8 @@ def _targets(fwd, slope, g, fd, whole, big1, g64):
         add("N = 10^6 within 4 GB peak", f"{big1['peak_mb']:.0f} MB", big1["peak_mb"] <= 4096)
     if g64 and "peak_mb" in g64:
         add("gradient at N = 65536 within 8 GB", f"{g64['peak_mb']:.0f} MB", g64["peak_mb"] <= 8192)
+        r64 = g64["grad_s"] / g64["forward_s"]  # one timing each (the N = 1024 row is the best of 3)
+        add("gradient <= 3x the forward solve at N = 65536 (one timing)", f"{r64:.2f}x", r64 <= 3)
     if not rows:
         return []
     return [
