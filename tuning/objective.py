@@ -70,14 +70,14 @@ class Objective(eqx.Module):
     ``objective(gains, q0, p0)`` with q0, p0 of shape (B, N, n) returns the mean
     loss (a scalar, +inf if any solve failed).  ``per_sample`` returns (B,).
 
-    ``adjoint`` picks reverse mode (module doc): ``"auto"`` (closed form where it
-    applies and ``checkpoints`` is not given, else checkpoints), ``"closed-form"``
-    or ``"checkpoint"``.  The
-    closed-form pass differentiates the gains and the initial states; it holds
-    the network fixed and raises if the network's arrays are differentiated (use
-    ``"checkpoint"`` for that).  It is reverse mode only: forward mode
-    (``jax.jvp``, ``jax.jacfwd``) needs ``"checkpoint"``.  ``checkpoints`` and
-    ``memory_budget`` apply to ``"checkpoint"`` only.
+    ``adjoint`` picks reverse mode (module doc): ``"auto"`` (the closed form where
+    it applies and ``checkpoints`` is not given, else checkpoints),
+    ``"closed-form"`` or ``"checkpoint"``.  The closed-form pass differentiates
+    the gains and the initial states; it holds the network fixed and raises if
+    the network's arrays are differentiated (use ``"checkpoint"`` for that).  Both
+    are reverse mode only, as diffrax's ``RecursiveCheckpointAdjoint`` is (no
+    ``jax.jvp`` or ``jax.jacfwd``).  ``checkpoints`` and ``memory_budget`` apply
+    to ``"checkpoint"`` only.
     """
 
     net: fj.Network
