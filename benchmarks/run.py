@@ -151,11 +151,17 @@ Sixth session (gradient target):
 
   Larger blocks leave the cache, and smaller ones pay XLA's per-op overhead.
 * Profile at N = 16384 (3 h horizon): the reverse pass is the running cost's vjp over 6 x N stage values per
-  step. Its largest single op (14 % of the op time) is XLA writing dZ transposed for the product Y^T dZ.
-  Not kept:
+  step. Its largest single op (14 % of the op time, 3.0 ms a step) is the fusion that computes dZ, the
+  cotangent of the stage values, written transposed for the product Y^T dZ. Not kept:
   - the stage values laid out agents-first: XLA transposed them back for the vmapped cost, 3.07x at N = 1024;
   - an `optimization_barrier` on dZ: the layout stayed the same;
-  - a broadcast-multiply-sum instead of the product: 9 ms per block against 3 ms.
+  - a broadcast-multiply-sum instead of the product: 9 ms per block against 3 ms;
+  - a product batched over the stages, with Y broadcast: dZ comes out in its natural layout, but its fusion
+    still takes 2.3 of the 3.0 ms (it is the running cost's elementwise backward itself). 8 % faster at
+    N = 16384, slower at N = 1024 (3.1x against 2.5-2.7x).
+* So at large N the ratio is bound by JAX's backward of the running cost: 3.4-3.7x at N = 65536 (one timing
+  per full run). Going lower would need a cheaper backward of the cost, e.g. a hand-written one for the Hill
+  potential.
 * `python -m tuning.optimize --agents 64` now takes 32 s wall with 0.77 GB peak (40-50 s and 1.0 GB before).
   It gives the same result: validation loss 0.0595996 -> 0.0398509.
 
