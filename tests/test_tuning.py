@@ -2,7 +2,6 @@ import json
 import logging
 import os
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -15,7 +14,7 @@ from hypothesis import strategies as st
 import formation_jax as fj
 from tuning import params
 from tuning._tune import TuneConfig, most_square_mesh, tune
-from tuning.objective import Objective, _solve
+from tuning.objective import _STEP_TIMES, Objective, _solve
 from tuning.optimize import run as optimize_run
 from tuning.surrogate import hinf_ratio
 
@@ -78,8 +77,7 @@ def test_closed_form_adjoint_equals_checkpoint_adjoint():
     objs = {a: Objective(sc.network, 2.0, rtol=1e-8, atol=1e-8, adjoint=a) for a in ("closed-form", "checkpoint")}
     assert objs["closed-form"].closed_form(sc.gains) and not objs["checkpoint"].closed_form(sc.gains)
     assert Objective(sc.network, 2.0).closed_form(sc.gains)  # the default where it applies
-    adj = diffrax.RecursiveCheckpointAdjoint()
-    sol = _solve(sc.network, sc.gains, q0[0], p0[0], 2.0, 1e-2, 1e-8, 1e-8, 4096, adj, True)
+    sol = _solve(sc.network, sc.gains, q0[0], p0[0], 2.0, 1e-2, 1e-8, 1e-8, 4096, saveat=_STEP_TIMES)
     steps = int(np.isfinite(np.asarray(sol.ts[1])).sum())
     assert steps > 2 * 64 and steps % 64  # blocks of 64 steps here: two full ones and a partial one
     out = {}

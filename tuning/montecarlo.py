@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import formation_jax as fj
-from tuning.objective import cost_term
+from tuning.objective import _solve
 from tuning.sharding import batch_sharding, shard_batch
 
 __all__ = ["rollouts", "summarize", "batch_sharding"]  # batch_sharding re-exported
@@ -40,18 +40,7 @@ def _rollout(net, gains, q0, p0, t_final, rho, num_saves, rtol, atol, max_steps)
         x = jnp.sqrt(jnp.sum(qe**2, axis=-1) + jnp.sum(pe**2, axis=-1))
         return jnp.max(x), jnp.max(jnp.sqrt(jnp.sum(qe**2, axis=-1))), c
 
-    sol = diffrax.diffeqsolve(
-        cost_term(net, gains, rho),
-        fj.FusedTsit5(),
-        t0=0.0,
-        t1=t_final,
-        dt0=None,
-        y0=(q0, p0, jnp.zeros((), q0.dtype)),
-        saveat=diffrax.SaveAt(ts=ts, fn=save),
-        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol, norm=fj.rms_norm),
-        max_steps=max_steps,
-        throw=False,
-    )
+    sol = _solve(net, gains, q0, p0, t_final, rho, rtol, atol, max_steps, saveat=diffrax.SaveAt(ts=ts, fn=save))
     xmax, qmax, cost = sol.ys
     ok = sol.result == diffrax.RESULTS.successful
     return dict(

@@ -127,7 +127,7 @@ class Objective(eqx.Module):
         if self.closed_form(gains):
             c, ok = _closed_form_cost((gains, q0, p0, self.net), opts)
         else:
-            sol = _solve(self.net, gains, q0, p0, *opts, diffrax.RecursiveCheckpointAdjoint(checkpoints), False)
+            sol = _solve(self.net, gains, q0, p0, *opts, diffrax.RecursiveCheckpointAdjoint(checkpoints))
             c, ok = sol.ys[2][-1], sol.result == diffrax.RESULTS.successful
         val = c / self.t_final
         ok = ok & jnp.isfinite(val)
@@ -144,16 +144,9 @@ class Objective(eqx.Module):
 _ADJOINTS = ("auto", "closed-form", "checkpoint")
 
 
-def _solve(net, gains, q0, p0, t_final, rho, rtol, atol, max_steps, adjoint, steps):
-    """The loss's solve: state (q, p, running cost) with FusedTsit5 and the package's PID controller.
-
-    Saves the final state, and with ``steps`` also every accepted step's end time (``sol.ts[1]``,
-    padded with inf to ``max_steps``)."""
-    saveat = diffrax.SaveAt(t1=True)
-    if steps:
-        saveat = diffrax.SaveAt(
-            subs=[diffrax.SubSaveAt(t1=True), diffrax.SubSaveAt(steps=True, fn=lambda t, y, args: jnp.zeros(()))]
-        )
+def _solve(net, gains, q0, p0, t_final, rho, rtol, atol, max_steps, adjoint=None, saveat=None):
+    """The loss's solve: state (q, p, running cost) with FusedTsit5 and the package's PID controller
+    (also the Monte Carlo rollout's).  Saves the final state unless ``saveat`` is given."""
     return diffrax.diffeqsolve(
         cost_term(net, gains, rho),
         fj.FusedTsit5(),
@@ -161,19 +154,25 @@ def _solve(net, gains, q0, p0, t_final, rho, rtol, atol, max_steps, adjoint, ste
         t1=t_final,
         dt0=None,
         y0=(q0, p0, jnp.zeros((), q0.dtype)),
-        saveat=saveat,
+        saveat=diffrax.SaveAt(t1=True) if saveat is None else saveat,
         stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol, norm=fj.rms_norm),
         max_steps=max_steps,
-        adjoint=adjoint,
+        adjoint=diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint,
         throw=False,
     )
+
+
+# The final state, and every accepted step's end time (``sol.ts[1]``, padded with inf to max_steps).
+_STEP_TIMES = diffrax.SaveAt(
+    subs=[diffrax.SubSaveAt(t1=True), diffrax.SubSaveAt(steps=True, fn=lambda t, y, args: jnp.zeros(()))]
+)
 
 
 @eqx.filter_custom_vjp
 def _closed_form_cost(diff, opts):
     """(integral of the running cost over [0, T], solve succeeded) for diff = (gains, q0, p0, net)."""
     gains, q0, p0, net = diff
-    sol = _solve(net, gains, q0, p0, *opts, diffrax.RecursiveCheckpointAdjoint(), False)
+    sol = _solve(net, gains, q0, p0, *opts)
     return sol.ys[2][-1], sol.result == diffrax.RESULTS.successful
 
 
@@ -185,7 +184,7 @@ def _closed_form_cost_fwd(perturbed, diff, opts):
             "the network fixed, but the network's arrays are being differentiated: use adjoint='checkpoint'"
         )
     gains, q0, p0, net = diff
-    sol = _solve(net, gains, q0, p0, *opts, diffrax.RecursiveCheckpointAdjoint(), True)
+    sol = _solve(net, gains, q0, p0, *opts, saveat=_STEP_TIMES)
     out = (sol.ys[0][2][-1], sol.result == diffrax.RESULTS.successful)
     return out, sol.ts[1]
 
