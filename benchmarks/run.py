@@ -159,9 +159,12 @@ Sixth session (gradient target):
   - a product batched over the stages, with Y broadcast: dZ comes out in its natural layout, but its fusion
     still takes 2.3 of the 3.0 ms (it is the running cost's elementwise backward itself). 8 % faster at
     N = 16384, slower at N = 1024 (3.1x against 2.5-2.7x).
-* So at large N the ratio is bound by JAX's backward of the running cost: 3.4-3.7x at N = 65536 (one timing
-  per full run). Going lower would need a cheaper backward of the cost, e.g. a hand-written one for the Hill
-  potential.
+  - `jax.checkpoint` with nothing saved on the per-stage cost: no change;
+  - a hand-written backward of the cost (the closed form's linear parts by hand, the drift's vjp by JAX):
+    the same gradient to 5e-15, about 11 % faster at N = 16384 in one profile, with the transposed write of
+    dZ still the largest op.
+* So at large N the ratio is bound by the backward of the running cost over 6 x N stage values per step:
+  3.4-3.7x at N = 65536 (one timing per full run).
 * `python -m tuning.optimize --agents 64` now takes 32 s wall with 0.77 GB peak (40-50 s and 1.0 GB before).
   It gives the same result: validation loss 0.0595996 -> 0.0398509.
 
