@@ -34,6 +34,7 @@ import jax.numpy as jnp
 from diffrax._solver.tsit5 import _tsit5_tableau
 
 import formation_jax as fj
+from formation_jax._simulate import _term
 from formation_jax._solvers import affine_basis_stages
 
 __all__ = ["Objective", "RobustObjective", "running_cost"]
@@ -201,10 +202,11 @@ def _closed_form_cost_bwd(step_ends, grad_obj, perturbed, diff, opts):
     t_final, rho = opts[0], opts[1]
     cbar = grad_obj[0]
     net = net.with_mass_inverse()
+    term = _term(net, gains)  # the row form AffineTsit5 steps: linear, forcing, offset Z, weight r
     N, n = q0.shape
     D, m = 2 * n, 2 * n + 1
     dtype = q0.dtype
-    Y = jnp.concatenate([q0 - net.loop_target, p0, net.reach[:, None].astype(dtype)], axis=1)
+    Y = jnp.concatenate([q0 - term.offset[0], p0, term.weight[:, None].astype(dtype)], axis=1)
     # Steps per block: about 2^18 stage values (2 MB), measured at N = 1024 (S = 7) against 2^20 (S = 28):
     # value+grad 2.6x against 3.7x the forward; larger blocks leave the cache.
     S = int(max(1, min(64, 2**18 // (6 * N * D))))
@@ -215,7 +217,7 @@ def _closed_form_cost_bwd(step_ends, grad_obj, perturbed, diff, opts):
     starts = jnp.concatenate([starts, jnp.full((pad,), t_final, dtype)]).reshape(L // S, S)
     hs = jnp.concatenate([ends - starts.ravel()[: ends.shape[0]], jnp.zeros((pad,), dtype)]).reshape(L // S, S)
     blocks = (jnp.sum(jnp.isfinite(step_ends)) + S - 1) // S
-    block = _BlockCost(net, rho, S)
+    block = _BlockCost(net, term, rho, S)
 
     def forward(j, A):
         return A.at[j + 1].set(block.maps(A[j], gains, starts[j], hs[j])[0])
@@ -250,6 +252,7 @@ class _BlockCost(eqx.Module):
     """One block of S accepted steps of the closed-form loss (see :func:`_closed_form_cost_bwd`)."""
 
     net: fj.Network
+    term: fj.RowAffineTerm
     rho: float | jax.Array
     S: int = eqx.field(static=True)
 
@@ -260,12 +263,10 @@ class _BlockCost(eqx.Module):
         dtype = A0.dtype
         m = 2 * n + 1
         treedef = jax.tree_util.tree_structure((0, 0))
-
-        def linear(t, e, g):
-            return net._row_linear(e, g)
+        linear, forcing = self.term.linear, self.term.forcing
 
         def step_maps(t0, h):
-            _, zs, _ = affine_basis_stages(linear, net._row_forcing, gains, t0, t0 + h, h, 1, treedef, (n, n), dtype)
+            _, zs, _ = affine_basis_stages(linear, forcing, gains, t0, t0 + h, h, 1, treedef, (n, n), dtype)
             joined = [jnp.concatenate(z, axis=1) for z in zs]  # (m, 2n) each
             phi = jnp.concatenate([joined[6], jnp.eye(m, dtype=dtype)[:, -1:]], axis=1)  # r stays r
             return phi, jnp.stack(joined[:6])
@@ -289,7 +290,7 @@ class _BlockCost(eqx.Module):
         weights = (hs[:, None] * jnp.asarray(tab[1], Y.dtype)[None, :]).ravel()
 
         def cost(t, z):
-            return running_cost(net, t, z[:, :n] + net.loop_target, z[:, n:], gains, self.rho)[0]
+            return running_cost(net, t, z[:, :n] + self.term.offset[0], z[:, n:], gains, self.rho)[0]
 
         return jnp.sum(weights * jax.vmap(cost)(times, Zs)), A1
 
