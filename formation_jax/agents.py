@@ -155,7 +155,10 @@ class Agents(eqx.Module):
 
     def gyro_damping(self, v):
         """(G_i + R_i) v_i for every agent, (N, n)."""
-        return _matvec(self.G + self.R, v)
+        G, R = self.G, self.R
+        if G.ndim != R.ndim:  # one shared, one per agent: (1, n, n) + (N, n, n), no implicit rank promotion
+            G, R = (G[None] if G.ndim == 2 else G), (R[None] if R.ndim == 2 else R)
+        return _matvec(G + R, v)
 
     def drift(self, q, p):
         """Open-loop momentum rate -grad U(q) - (G + R) M0^-1 p, (N, n)."""

@@ -69,15 +69,29 @@ def test_loss_gradient_against_finite_differences():
     assert float(jnp.dot(g, v)) == pytest.approx(float(fd), rel=1e-5)
 
 
-def test_closed_form_adjoint_equals_checkpoint_adjoint():
+def _per_agent_damping(sc):
+    """The paper's network with per-agent damping R_i and a per-agent scale of mu (closed form still)."""
+    rng = np.random.default_rng(5)
+    N = sc.graph.num_agents
+    plant = sc.network.plant
+    R = 0.05 * rng.uniform(0.5, 1.5, (N, 1, 1)) * np.eye(3)
+    theta = jnp.asarray(rng.uniform(0.9, 1.1, N))
+    plant = fj.Agents(M=plant.M, R=R, G=plant.G, potential=plant.potential, potential_params=theta)
+    return fj.network(sc.graph, plant, sc.network.ref)
+
+
+@pytest.mark.parametrize("case", ["paper", "per-agent damping"])
+def test_closed_form_adjoint_equals_checkpoint_adjoint(case):
     """The closed-form reverse pass is the same gradient as diffrax's checkpointed one, wrt the
-    gains and the initial states, over a batch (vmap) and several blocks of steps."""
+    gains and the initial states, over a batch (vmap) and several blocks of steps; with shared
+    G and R (folded into the stage maps) and with per-agent R and potential parameters."""
     sc = scenario((3, 2), "nonlinear")
+    net = sc.network if case == "paper" else _per_agent_damping(sc)
     q0, p0 = (jnp.asarray(a) for a in sc.initial_states(2, 2))
-    objs = {a: Objective(sc.network, 2.0, rtol=1e-8, atol=1e-8, adjoint=a) for a in ("closed-form", "checkpoint")}
+    objs = {a: Objective(net, 2.0, rtol=1e-8, atol=1e-8, adjoint=a) for a in ("closed-form", "checkpoint")}
     assert objs["closed-form"].closed_form(sc.gains) and not objs["checkpoint"].closed_form(sc.gains)
-    assert Objective(sc.network, 2.0).closed_form(sc.gains)  # the default where it applies
-    sol = _solve(sc.network, sc.gains, q0[0], p0[0], 2.0, 1e-2, 1e-8, 1e-8, 4096, saveat=_STEP_TIMES)
+    assert Objective(net, 2.0).closed_form(sc.gains)  # the default where it applies
+    sol = _solve(net, sc.gains, q0[0], p0[0], 2.0, 1e-2, 1e-8, 1e-8, 4096, saveat=_STEP_TIMES)
     steps = int(np.isfinite(np.asarray(sol.ts[1])).sum())
     assert steps > 2 * 64 and steps % 64  # blocks of 64 steps here: two full ones and a partial one
     out = {}

@@ -19,10 +19,12 @@ step-size choice either):
   The forward solve also records its accepted step times; the reverse pass
   then never re-runs the solve.  In the closed form every agent's state after
   k steps is ``[q_i(0) - Z_i, p_i(0), r_i] @ A_k`` for one (2n + 1)-square
-  matrix A_k, and every Runge-Kutta stage value likewise, so the reverse pass
-  rebuilds the stage states of a block of steps from the initial state by one
-  product and differentiates the running cost on all of them at once, carrying
-  only the (2n + 1)-square cotangent of A_k from block to block.
+  matrix A_k, and every Runge-Kutta stage value and rate likewise, so the
+  reverse pass rebuilds what the running cost needs at every stage of a block
+  of steps (positions, and the control less its grad U(q) term) from the
+  initial state by one product, differentiates the running cost on all of
+  them at once, and carries only the (2n + 1)-square cotangent of A_k from
+  block to block.
 """
 
 from __future__ import annotations
@@ -43,10 +45,14 @@ __all__ = ["Objective", "RobustObjective", "running_cost"]
 def running_cost(net: fj.Network, t, q, p, gains: fj.Gains, rho: float):
     """(1/N) sum_i |q_i - q_i^ref|^2 + rho |u_i - u_i^ff|^2 at one instant; also returns pdot."""
     pdot, u = net.accelerations(t, q, p, gains)
+    return _cost(net, t, q, u, rho), pdot
+
+
+def _cost(net: fj.Network, t, q, u, rho):
+    """The running cost of positions q and controls u at time t (:func:`running_cost`)."""
     q_ref, _ = net.reference(t)
     u_ff = net.feedforward(t)
-    cost = jnp.sum((q - q_ref) ** 2) + rho * jnp.sum((u - u_ff) ** 2)
-    return cost / net.num_agents, pdot
+    return (jnp.sum((q - q_ref) ** 2) + rho * jnp.sum((u - u_ff) ** 2)) / net.num_agents
 
 
 def cost_term(net: fj.Network, gains: fj.Gains, rho: float) -> diffrax.ODETerm:
@@ -196,8 +202,9 @@ def _closed_form_cost_bwd(step_ends, grad_obj, perturbed, diff, opts):
 
     Per block: the (m, m) composite maps A_k of its steps from the stored A of the block's first
     step (the basis-row stages of :func:`formation_jax._solvers.affine_basis_stages`), the stage
-    values of all agents ``Y @ A_k @ S_{k,i}`` (Y = [q0 - Z, p0, r]) in one product, and one
-    ``jax.vjp`` of the block's share of the cost wrt (A of its first step, gains, Y)."""
+    rows of all agents ``Y @ C`` (Y = [q0 - Z, p0, r], C from :meth:`_BlockCost.maps`) in one
+    product, and one ``jax.vjp`` of the block's share of the cost wrt (A of its first step,
+    gains, Y)."""
     gains, q0, p0, net = diff
     t_final, rho = opts[0], opts[1]
     cbar = grad_obj[0]
@@ -257,19 +264,30 @@ class _BlockCost(eqx.Module):
     S: int = eqx.field(static=True)
 
     def maps(self, A0, gains, starts, hs):
-        """A after the block, and the composite stage maps C (S, 6, m, 2n) of its steps."""
+        """A after the block, and the composite stage maps C (S, 6, m, w) of its steps.
+
+        A row x = [q0_i - Z_i, p0_i, r_i] has at every stage ``x @ C = [q - Z, u - grad U(q)]``
+        (w = 2n) when G and R are shared, and ``[q - Z, pdot, p]`` (w = 3n) when they are per
+        agent: ``u = pdot - drift(q, p) = pdot + (G + R) M0^-1 p + grad U(q)`` (the plant's drift,
+        :meth:`formation_jax.Agents.drift`), and with shared G and R its part linear in p is
+        folded into C, so the only per-agent work left is grad U and the running cost itself."""
         net = self.net
+        plant = net.plant
         n = net.n
         dtype = A0.dtype
         m = 2 * n + 1
         treedef = jax.tree_util.tree_structure((0, 0))
         linear, forcing = self.term.linear, self.term.forcing
+        fold = self.folds_damping
 
         def step_maps(t0, h):
-            _, zs, _ = affine_basis_stages(linear, forcing, gains, t0, t0 + h, h, 1, treedef, (n, n), dtype)
-            joined = [jnp.concatenate(z, axis=1) for z in zs]  # (m, 2n) each
-            phi = jnp.concatenate([joined[6], jnp.eye(m, dtype=dtype)[:, -1:]], axis=1)  # r stays r
-            return phi, jnp.stack(joined[:6])
+            _, zs, fs = affine_basis_stages(linear, forcing, gains, t0, t0 + h, h, 1, treedef, (n, n), dtype)
+            phi = jnp.concatenate([zs[6][0], zs[6][1], jnp.eye(m, dtype=dtype)[:, -1:]], axis=1)  # r stays r
+            if fold:
+                cols = [[zs[i][0], fs[i][1] + plant.gyro_damping(plant.velocity(zs[i][1]))] for i in range(6)]
+            else:
+                cols = [[zs[i][0], fs[i][1], zs[i][1]] for i in range(6)]
+            return phi, jnp.stack([jnp.concatenate(c, axis=1) for c in cols])
 
         phis, stages = jax.vmap(step_maps)(starts, hs)
 
@@ -279,20 +297,30 @@ class _BlockCost(eqx.Module):
         A1, As = jax.lax.scan(compose, A0, phis)
         return A1, jnp.einsum("sab,sibd->siad", As, stages)
 
+    @property
+    def folds_damping(self) -> bool:
+        """G and R shared by all agents: (G + R) M0^-1 p is one linear map of the row (see :meth:`maps`)."""
+        return self.net.plant.G.ndim == 2 and self.net.plant.R.ndim == 2
+
     def __call__(self, A0, gains, Y, starts, hs):
         """(this block's share of the cost integral, A after the block)."""
         net = self.net
+        plant = net.plant
         n = net.n
         A1, C = self.maps(A0, gains, starts, hs)
-        Zs = jnp.einsum("na,siad->sind", Y, C).reshape(-1, Y.shape[0], 2 * n)
+        X = jnp.einsum("na,siad->sind", Y, C).reshape(-1, Y.shape[0], C.shape[-1])
         tab = _tableau()
         times = (starts[:, None] + jnp.asarray(tab[0], Y.dtype)[None, :] * hs[:, None]).ravel()
         weights = (hs[:, None] * jnp.asarray(tab[1], Y.dtype)[None, :]).ravel()
 
-        def cost(t, z):
-            return running_cost(net, t, z[:, :n] + self.term.offset[0], z[:, n:], gains, self.rho)[0]
+        def cost(t, x):
+            q = x[:, :n] + self.term.offset[0]
+            u = x[:, n : 2 * n] + plant.grad_potential(q)
+            if not self.folds_damping:
+                u = u + plant.gyro_damping(plant.velocity(x[:, 2 * n :]))
+            return _cost(net, t, q, u, self.rho)
 
-        return jnp.sum(weights * jax.vmap(cost)(times, Zs)), A1
+        return jnp.sum(weights * jax.vmap(cost)(times, X)), A1
 
 
 def _tableau():
