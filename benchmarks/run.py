@@ -129,6 +129,30 @@ Start-up (fourth session; whole-process and first-step targets):
   8x8 19.0 -> 9.7 s. The gradient / forward ratio grows (3.4x -> 4.5x at 32x32) because the forward
   lost more than the gradient did: the backward pass is untouched by the u_ff terms.
 
+Seventh session (gradient at large N):
+* The reverse pass evaluated `running_cost` on the rebuilt stage states, which runs the closed loop
+  again: at every stage the products for pdot, M0^-1 p and (G + R) qdot on all agents ((N, 3) or
+  (N, 6) dots), and in the backward their transposes. The profile at 128x128 showed about 15 such
+  products per stage, 0.3-0.8 ms each, beside the 2.9 ms fusion of the cost's elementwise backward.
+* In closed form pdot is a row map too: `affine_basis_stages` also returns the stage rates on the
+  basis rows, so every agent's `[q - Z, pdot, p]` at every stage is `Y @ C` with C (7, 9). With G and
+  R shared, `u - grad U(q) = pdot + (G + R) M0^-1 p` is linear in the row as well and is folded into C:
+  `[q - Z, u - grad U(q)] = Y @ C` with C (7, 6). Per agent only that product, grad U(q), the cost
+  and their vjp remain. Per-agent G or R keep the (7, 9) form (tested against the checkpointed pass).
+* value+grad / forward, one orbit, each set alternated in one process, best of 5:
+  - 128x128: 3.20x (4.34 s against 1.36 s) before; `[q - Z, pdot, p]` 2.92x; folded 1.99x
+    (2.88 s against 1.45 s);
+  - 32x32: `[q - Z, pdot, p]` 2.32x, folded 1.68x (the last full run before had 2.67x);
+  - 256x256 (the benchmark's worker, one timing): 14.1 s against 7.6 s, 1.86x (3.42x in the last full
+    run before).
+* Block size re-checked at 32x32, 2^16, 2^18 and 2^20 stage values per block: 1.98x, 1.85x, 1.94x,
+  within the noise; 2^18 kept.
+* XLA's older CPU emitters (`--xla_cpu_use_fusion_emitters=false`) compile the 128x128 simulate
+  program in 1.1-1.3 s against 1.65-1.76 s (three alternated runs), but the code runs slower: one
+  orbit at 512x512 3.2 s against 2.7-2.9 s, the 8x8 loss at batch 8 0.23 s against 0.11 s. Not set:
+  it trades run time for start-up in every command, and XLA aborts on flags it does not know, so a
+  later jax could fail at start.
+
 Sixth session (gradient target):
 * Before: the loss's gradient went through diffrax's `RecursiveCheckpointAdjoint`, whose backward pass re-runs
   every step forward from its stored state before transposing it: 3.9-4.3x the forward at N = 1024.
