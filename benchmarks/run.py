@@ -147,6 +147,14 @@ Seventh session (gradient at large N):
     run before).
 * Block size re-checked at 32x32, 2^16, 2^18 and 2^20 stage values per block: 1.98x, 1.85x, 1.94x,
   within the noise; 2^18 kept.
+* The mass inverse M0^-1 (`Agents.with_mass_inverse`, once per solve) was `jnp.linalg.inv`, LAPACK's LU.
+  A profile of the cold 128x128 simulate command showed 0.41 s in lowering that one LU: the first
+  LAPACK call lowered in a process imports SciPy (jaxlib looks its LAPACK kernels up there, about 250
+  modules). `formation_jax.agents.spd_inverse` writes the n x n SPD inverse out as elementwise
+  Gauss-Jordan steps (n <= 8; tested against LAPACK with derivatives), and the simulate and Monte Carlo
+  commands no longer import SciPy. Cold 128x128 simulate command, old and new alternated, 8 pairs:
+  3.15-4.00 s against 2.87-3.56 s (new faster in 6 of 8 pairs, by 0.26 s on average). Monte Carlo
+  command, one cold run each: 11.6 against 10.7 s.
 * XLA's older CPU emitters (`--xla_cpu_use_fusion_emitters=false`) compile the 128x128 simulate
   program in 1.1-1.3 s against 1.65-1.76 s (three alternated runs), but the code runs slower: one
   orbit at 512x512 3.2 s against 2.7-2.9 s, the 8x8 loss at batch 8 0.23 s against 0.11 s. Not set:

@@ -67,6 +67,31 @@ def orbit_period(n0: float = N0) -> float:
     return float(2.0 * np.pi / n0)
 
 
+def spd_inverse(M):
+    """The inverse of symmetric positive definite matrices M (..., n, n), for n <= 8 by
+    Gauss-Jordan elimination written out in elementwise operations (no pivoting: SPD
+    pivots stay positive), else ``jnp.linalg.inv``.
+
+    The mass matrices are small, and this keeps LAPACK out of every solve: the first
+    LAPACK call lowered in a process imports SciPy (jaxlib looks its LAPACK kernels up
+    there), 0.4 s of a command's start-up here.
+    """
+    M = jnp.asarray(M)
+    n = M.shape[-1]
+    if n > 8:
+        return jnp.linalg.inv(M)
+    one, zero = jnp.ones_like(M[..., 0, 0]), jnp.zeros_like(M[..., 0, 0])
+    rows = [[M[..., i, j] for j in range(n)] + [one if k == i else zero for k in range(n)] for i in range(n)]
+    for k in range(n):
+        inv_pivot = 1.0 / rows[k][k]
+        rows[k] = [x * inv_pivot for x in rows[k]]
+        for i in range(n):
+            if i != k:
+                f = rows[i][k]
+                rows[i] = [x - f * y for x, y in zip(rows[i], rows[k])]
+    return jnp.stack([jnp.stack(r[n:], axis=-1) for r in rows], axis=-2)
+
+
 def _matvec(mat, x):
     """Apply a shared (n, n) or per-agent (N, n, n) matrix to rows of x (N, n)."""
     if mat.ndim == 2:
@@ -105,18 +130,18 @@ class Agents(eqx.Module):
         """M0^-1, (n, n) or (N, n, n)."""
         if self.mass_inverse is not None:
             return self.mass_inverse
-        return jnp.linalg.inv(self.M)
+        return spd_inverse(self.M)
 
     def with_mass_inverse(self) -> Agents:
         """These agents with M^-1 computed once, now, from M.
 
-        Inside a solve every use of ``M_inv`` would otherwise run the LU inverse again (at every
+        Inside a solve every use of ``M_inv`` would otherwise run :func:`spd_inverse` again (at every
         stage of every step: XLA does not hoist it out of the solver's loop), and trace and
-        lower it again, 0.3 s of a 128x128 run's start-up.  Call it inside the traced function,
+        lower it again (as LAPACK's LU, 0.3 s of a 128x128 run's start-up).  Call it inside the traced function,
         as :func:`formation_jax.solve` does, so that a derivative with respect to M still
         reaches M through the inverse.
         """
-        return eqx.tree_at(lambda a: a.mass_inverse, self, jnp.linalg.inv(self.M), is_leaf=lambda x: x is None)
+        return eqx.tree_at(lambda a: a.mass_inverse, self, spd_inverse(self.M), is_leaf=lambda x: x is None)
 
     @property
     def n(self) -> int:

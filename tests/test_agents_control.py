@@ -91,6 +91,31 @@ def test_hill_potential_gradient_is_autodiff_of_the_potential():
     np.testing.assert_allclose(scaled.grad_potential(q), jax.vmap(jax.grad(pot))(q, theta), rtol=1e-15)
 
 
+def test_spd_inverse_is_the_inverse_and_its_derivative():
+    """The elementwise SPD inverse of the mass matrices (shared and per agent) against LAPACK's,
+    with its derivative, and it lowers without a LAPACK call."""
+    from formation_jax.agents import spd_inverse
+
+    rng = np.random.default_rng(4)
+    for n in (1, 3, 6):
+        A = rng.normal(size=(5, n, n))
+        M = A @ np.swapaxes(A, -1, -2) + 0.5 * np.eye(n)
+        np.testing.assert_allclose(
+            spd_inverse(M), np.linalg.inv(M), rtol=0, atol=1e-12 * np.abs(np.linalg.inv(M)).max()
+        )
+        np.testing.assert_allclose(spd_inverse(M[0]), np.linalg.inv(M[0]), rtol=1e-12, atol=1e-12)
+    dM = rng.normal(size=(3, 3))
+    M3 = M[0, :3, :3]
+    f = lambda m: jnp.sum(jnp.sin(spd_inverse(m)))  # noqa: E731
+    g = lambda m: jnp.sum(jnp.sin(jnp.linalg.inv(m)))  # noqa: E731
+    np.testing.assert_allclose(jax.jvp(f, (M3,), (dM,))[1], jax.jvp(g, (M3,), (dM,))[1], rtol=1e-10)
+    np.testing.assert_allclose(jax.grad(f)(M3), jax.grad(g)(M3), rtol=1e-10)
+    hlo = jax.jit(spd_inverse).lower(jnp.asarray(M3)).as_text()
+    assert "custom_call" not in hlo and "lapack" not in hlo.lower()
+    assert "custom_call" in jax.jit(jnp.linalg.inv).lower(jnp.asarray(M3)).as_text()  # what it avoids
+    np.testing.assert_array_equal(fj.hill("nonlinear").M_inv, np.eye(3))
+
+
 def test_reference_derivatives_by_autodiff():
     ref = fj.gco()
     t = 1.3
