@@ -136,10 +136,10 @@ class Agents(eqx.Module):
         """These agents with M^-1 computed once, now, from M.
 
         Inside a solve every use of ``M_inv`` would otherwise run :func:`spd_inverse` again (at every
-        stage of every step: XLA does not hoist it out of the solver's loop), and trace and
-        lower it again (as LAPACK's LU, 0.3 s of a 128x128 run's start-up).  Call it inside the traced function,
-        as :func:`formation_jax.solve` does, so that a derivative with respect to M still
-        reaches M through the inverse.
+        stage of every step: XLA does not hoist it out of the solver's loop), and trace and lower
+        it again (0.3 s of a 128x128 run's start-up when it was LAPACK's LU).  Call it inside the
+        traced function, as :func:`formation_jax.solve` does, so that a derivative with respect
+        to M still reaches M through the inverse.
         """
         return eqx.tree_at(lambda a: a.mass_inverse, self, spd_inverse(self.M), is_leaf=lambda x: x is None)
 
