@@ -132,8 +132,9 @@ Start-up (fourth session; whole-process and first-step targets):
 Seventh session (gradient at large N):
 * The reverse pass evaluated `running_cost` on the rebuilt stage states, which runs the closed loop
   again: at every stage the products for pdot, M0^-1 p and (G + R) qdot on all agents ((N, 3) or
-  (N, 6) dots), and in the backward their transposes. The profile at 128x128 showed about 15 such
-  products per stage, 0.3-0.8 ms each, beside the 2.9 ms fusion of the cost's elementwise backward.
+  (N, 6) dots), and in the backward their transposes. The profile at 128x128 (one step per block)
+  showed about 15 such products per step, 0.3-0.8 ms each, beside the 2.9 ms fusion of the cost's
+  elementwise backward.
 * In closed form pdot is a row map too: `affine_basis_stages` also returns the stage rates on the
   basis rows, so every agent's `[q - Z, pdot, p]` at every stage is `Y @ C` with C (7, 9). With G and
   R shared, `u - grad U(q) = pdot + (G + R) M0^-1 p` is linear in the row as well and is folded into C:
