@@ -37,7 +37,7 @@ from diffrax._solver.tsit5 import _tsit5_tableau
 
 import formation_jax as fj
 from formation_jax._simulate import _term
-from formation_jax._solvers import affine_basis_stages
+from formation_jax._solvers import affine_basis_stages, pid_controller
 
 __all__ = ["Objective", "RobustObjective", "running_cost"]
 
@@ -162,7 +162,7 @@ def _solve(net, gains, q0, p0, t_final, rho, rtol, atol, max_steps, adjoint=None
         dt0=None,
         y0=(q0, p0, jnp.zeros((), q0.dtype)),
         saveat=diffrax.SaveAt(t1=True) if saveat is None else saveat,
-        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol, norm=fj.rms_norm),
+        stepsize_controller=pid_controller(rtol, atol),
         max_steps=max_steps,
         adjoint=diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint,
         throw=False,
@@ -315,9 +315,10 @@ class _BlockCost(eqx.Module):
 
         def cost(t, x):
             q = x[:, :n] + self.term.offset[0]
-            u = x[:, n : 2 * n] + plant.grad_potential(q)
-            if not self.folds_damping:
-                u = u + plant.gyro_damping(plant.velocity(x[:, 2 * n :]))
+            if self.folds_damping:  # x = [q - Z, u - grad U(q)]
+                u = x[:, n:] + plant.grad_potential(q)
+            else:  # x = [q - Z, pdot, p]
+                u = x[:, n : 2 * n] - plant.drift(q, x[:, 2 * n :])
             return _cost(net, t, q, u, self.rho)
 
         return jnp.sum(weights * jax.vmap(cost)(times, X)), A1
