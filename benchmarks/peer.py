@@ -1,6 +1,6 @@
 """An independent NumPy/SciPy peer of the paper's network, for side-by-side timing.
 
-Written from MODEL.md without formation_jax's code: a vectorised NumPy vector
+Written from docs/model.md without formation_jax's code: a vectorised NumPy vector
 field of the nonlinear Hill-frame spacecraft on a directed mesh (neighbour
 means by grid shifts), the acceleration loop ``(I - W) pdot = b`` by a sparse
 triangular solve (SuperLU with natural ordering on the lower-triangular
@@ -103,7 +103,7 @@ class PeerNetwork:
         out = np.empty_like(y)
         out[: 3 * N] = p.ravel()
         out[3 * N : 6 * N] = pdot.ravel()
-        if y.size > 6 * N:  # running cost of MODEL.md's loss
+        if y.size > 6 * N:  # running cost of docs/model.md's loss
             qr, vr, ar = self.reference(t)
             qref = qr + self.formation
             uff = ar + self.grad_u(qref) + vr @ self.G.T

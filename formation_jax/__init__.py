@@ -2,7 +2,7 @@
 
 Port-Hamiltonian mechanical agents, the timed IDA-PBC law of Javanmardi,
 Borja, Yazdanpanah and Scherpen, directed mesh graphs, on diffrax.  See
-MODEL.md of the project for every equation and unit.
+docs/model.md for every equation and unit.
 
 Importing the package enables float64 in JAX (``jax_enable_x64``): every
 number the project compares is float64.

@@ -1,6 +1,6 @@
 """Fixed-step simulator for non-ideal communication, saturation and noise.
 
-The settings of :mod:`formation_jax.comm` make the network a hybrid system:
+The settings of `formation_jax.comm` make the network a hybrid system:
 delay equations (``"delayed"``), held packets (``"sampled"``, drops), a filter
 state (``"estimated"``), piecewise-constant noise.  Adaptive ODE solvers are
 the wrong tool for that, so these runs use classical RK4 on a fixed grid
@@ -19,7 +19,7 @@ inside one ``lax.scan`` (differentiable, vmappable, jit-compiled once per shape)
   substitution over the edges that are up when packets drop, and a nonlinear
   forward substitution ``pdot_i = drift_i + sat(v_i + mean_j pdot_j)`` by
   topological levels under saturation;
-* the running cost of MODEL.md's loss is an extra RK4 state, and the sup of
+* the running cost of docs/model.md's loss is an extra RK4 state, and the sup of
   max_i |(qt_i, pt_i)| over the step grid is carried for c_N.
 """
 
@@ -215,7 +215,7 @@ def make_loop(net: Network, comm: Comm | None = None, saturation: Saturation | N
 
 
 def _mass_maps(net: Network):
-    """(M^-1 x, M x) with per-agent masses; identities when the mass is shared (MODEL.md)."""
+    """(M^-1 x, M x) with per-agent masses; identities when the mass is shared (docs/model.md)."""
     if not net.hetero_mass:
         return (lambda x: x), (lambda x: x)
     return (lambda x: _matvec(net.model.M_inv, x)), (lambda x: _matvec(net.model.M, x))
@@ -506,7 +506,7 @@ def rollout(
 class FixedStep(eqx.Module):
     """A network under a (non-ideal) setting as a pure function of gains and initial state.
 
-    ``FixedStep(net, comm, t_final)(gains, q0, p0)`` returns :func:`rollout`'s summary
+    ``FixedStep(net, comm, t_final)(gains, q0, p0)`` returns `rollout`'s summary
     (``cost``, ``loss`` = cost / t_final, ``peak``, ``peak0``, ``c_N``, ``final``) of one run; jit,
     grad and vmap it (the tuner's robust loss and the SAS sweep use it).  The schedule and
     the loop structures are built once here, from the concrete network.

@@ -1,7 +1,7 @@
 """Exact solvers of the acceleration loop ``(I - W) a = b``.
 
 With ideal communication a follower's reference acceleration is the mean of
-its in-neighbours' *actual* accelerations at the same instant (MODEL.md,
+its in-neighbours' *actual* accelerations at the same instant (docs/model.md,
 "Controller"), so at every evaluation of the vector field
 
     a_i = b_i + (1 / Q_i) * sum_{j in N(i)} a_j      (followers),
@@ -12,17 +12,17 @@ loop must be solved exactly: any lag or truncation breaks the gain-1
 propagation of errors down the mesh and shows up as false amplification on
 long chains.  Three exact solvers, chosen from the graph:
 
-* :class:`ChainSolver` (1-D mesh, also any mesh with one non-singleton axis):
+* `ChainSolver` (1-D mesh, also any mesh with one non-singleton axis):
   ``a = cumsum(b)``.  O(N) work, parallel.
-* :class:`WavefrontSolver` (D >= 2 meshes): forward substitution by wavefronts
+* `WavefrontSolver` (D >= 2 meshes): forward substitution by wavefronts
   ``s = i^1 + ... + i^D``.  The data is laid out "skewed", one row per
   wavefront, so each of the ``sum(r^k) - D + 1`` sequential steps is a few
   dense vector operations on one wavefront (shifts, no gathers); the layout
   change is one gather each way.  O(N) work, no N x N matrix.
-* :class:`LevelSolver` (general acyclic digraphs): the same forward
+* `LevelSolver` (general acyclic digraphs): the same forward
   substitution by topological levels with padded gathers.  O(L * W * Qmax)
   work for L levels of width at most W.
-* :class:`DenseSolver` (digraphs with a directed cycle among followers):
+* `DenseSolver` (digraphs with a directed cycle among followers):
   multiplication by the precomputed ``(I - W)^-1``.  O(N^2) memory and work
   per evaluation: fine for hundreds of agents, not for 10^4.
 
@@ -31,7 +31,7 @@ and ``jax.vmap`` pass through them.
 
 In the paper's setting (controller model = plant, shared mass and gains) the
 network does not call them per evaluation: ``(I - W)^-1 b`` has a closed form
-there (:meth:`formation_jax.Network._accelerations_reduced`), whose two
+there (`formation_jax.Network._accelerations_reduced`), whose two
 constants are solved once with these solvers when the network is built.
 """
 
@@ -121,7 +121,7 @@ def solve_numpy(graph: Graph, b) -> np.ndarray:
 
     Forward substitution by topological levels on acyclic graphs (each level's agents add
     their in-neighbours' solved values, O(edges)), a dense solve when followers form a
-    cycle.  The same exact solve as :func:`make_solver`'s (tested equal), without compiling
+    cycle.  The same exact solve as `make_solver`'s (tested equal), without compiling
     an XLA program for a single call (0.15-0.2 s at start-up).
     """
     b = np.asarray(b, dtype=float)

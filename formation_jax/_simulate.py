@@ -1,4 +1,4 @@
-"""Integrate a network with diffrax and return a :class:`Trajectory`."""
+"""Integrate a network with diffrax and return a `Trajectory`."""
 
 from __future__ import annotations
 
@@ -57,7 +57,7 @@ class Trajectory(eqx.Module):
 
 
 def save_trajectory(path, traj: Trajectory):
-    """Write MODEL.md's out.npz: t, q, p, u, q_ref (T, N, n), leaders (N,), shape (D,)."""
+    """Write docs/model.md's out.npz: t, q, p, u, q_ref (T, N, n), leaders (N,), shape (D,)."""
     shape = np.asarray(traj.shape if traj.shape is not None else (traj.q.shape[1],), dtype=np.int64)
     u = traj.u if traj.u is not None else np.full(np.shape(traj.q), np.nan)
     with open(path, "wb") as fh:
@@ -89,11 +89,11 @@ def _row_forcing(net, t, gains):
 
 
 def _term(net: Network, gains: Gains):
-    """The network's ODE term; a :class:`RowAffineTerm` when the loop has its closed form.
+    """The network's ODE term; a `RowAffineTerm` when the loop has its closed form.
 
     In closed form every agent's rates are ``linear(q_i - Z_i, p_i) + r_i forcing(t)`` with one
-    shared linear map (:meth:`Network._row_linear`, :meth:`Network._row_forcing`), the structure
-    :class:`AffineTsit5` exploits.
+    shared linear map (`Network._row_linear`, `Network._row_forcing`), the structure
+    `AffineTsit5` exploits.
     """
     # The vector field is its own jitted function: a solve traces it at every stage of every
     # trace of the step (7 stages, and diffrax traces the step several times, more under vmap and
@@ -132,10 +132,10 @@ def solve(
     """The pure diffrax solve: returns ``(q, p, result, num_steps)`` on the grid ``ts``.
 
     Usable under ``jit``, ``grad`` and ``vmap``.  ``ts`` (T,) is the save grid,
-    from ``ts[0]`` to ``ts[-1]``; ``solver`` defaults to Tsit5: :class:`AffineTsit5` when the
+    from ``ts[0]`` to ``ts[-1]``; ``solver`` defaults to Tsit5: `AffineTsit5` when the
     loop has its closed form (the paper's setting: exact model, shared mass and gains), where
     every agent follows one shared affine map and a step is one product over the agents,
-    else :class:`FusedTsit5` (diffrax's Tsit5 tableau with fused stages); ``stepsize_controller`` to
+    else `FusedTsit5` (diffrax's Tsit5 tableau with fused stages); ``stepsize_controller`` to
     ``diffrax.PIDController(rtol, atol, norm=formation_jax.rms_norm)``; for a fixed-step run pass
     ``diffrax.ConstantStepSize()`` and ``dt0``.
     """
@@ -233,26 +233,30 @@ def simulate(
     """Simulate the closed-loop network from ``x0 = (q0, p0)`` (absolute values, (N, n) each).
 
     Args:
+        net: the formation, from `formation_jax.network` (or a scenario's ``network``).
+        x0: initial state ``(q0, p0)``, absolute positions (km) and momenta, (N, n) each.
+        gains: a `formation_jax.Gains`, shared (n, n) or per agent (N, n, n).
         t_final: horizon in hours (default one orbit, 2 pi / n0).
         num_saves: points of the save grid from 0 to ``t_final`` inclusive.
         ts: an explicit increasing save grid instead (first point is t0).
-        solver: a diffrax solver (default Tsit5: :class:`formation_jax.AffineTsit5` when the
-            loop has its closed form, else :class:`formation_jax.FusedTsit5`, see :func:`solve`;
+        solver: a diffrax solver (default Tsit5: `formation_jax.AffineTsit5` when the
+            loop has its closed form, else `formation_jax.FusedTsit5`, see `solve`;
             ``diffrax.Tsit5()`` gives the same steps, slower on CPU).
-        rtol, atol: tolerances of the default ``PIDController``.
+        rtol: relative tolerance of the default ``PIDController``.
+        atol: absolute tolerance of the default ``PIDController``.
         stepsize_controller: any diffrax step controller (overrides rtol/atol).
         max_steps: solver step budget.
         save_controls: also evaluate u on the grid (memory T x N x n).
-        comm: a :class:`formation_jax.Comm` (default ideal: the paper).
-        saturation: a :class:`formation_jax.Saturation` of the controls (default none).
-        noise: a :class:`formation_jax.Noise` on the agents' own measurements (default none).
+        comm: a `formation_jax.Comm` (default ideal: the paper).
+        saturation: a `formation_jax.Saturation` of the controls (default none).
+        noise: a `formation_jax.Noise` on the agents' own measurements (default none).
         dt: largest fixed step in hours of the non-ideal simulator (default 0.005).
         dtype: ``jnp.float32`` runs the whole solve in single precision (network, gains,
             state; about 7 significant digits: loosen rtol/atol to >= 1e-5).  Default: float64,
             which every check of the project uses.
 
     Any non-ideal ``comm``, a ``saturation`` or active ``noise`` runs the fixed-step RK4
-    simulator of :mod:`formation_jax._discrete` on the save grid from 0 to ``t_final``
+    simulator of `formation_jax._discrete` on the save grid from 0 to ``t_final``
     (``ts``, ``solver``, tolerances and step controllers do not apply there).
 
     Raises:

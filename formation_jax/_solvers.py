@@ -15,7 +15,7 @@ row (agent) of the state by one shared affine map, as the paper's closed-loop
 network does when the loop is solved in closed form: one step is then a linear
 function of each row's (offset-removed state, weight), so the stages run on a
 basis of 2n + 1 rows and one (N, 2n + 1) x (2n + 1, 4n) product applies them to
-all N agents (:class:`RowAffineTerm` states the contract).
+all N agents (`RowAffineTerm` states the contract).
 """
 
 from __future__ import annotations
@@ -68,7 +68,7 @@ def rms_norm(y):
 
 
 def pid_controller(rtol, atol):
-    """The package's default step-size controller: diffrax's PID with :func:`rms_norm`."""
+    """The package's default step-size controller: diffrax's PID with `rms_norm`."""
     return diffrax.PIDController(rtol=rtol, atol=atol, norm=rms_norm)
 
 
@@ -139,7 +139,7 @@ class RowAffineTerm(diffrax.ODETerm):
     where ``linear(t, e, args)`` maps a pytree ``e`` of (m, d) rows to their rates and is
     *linear* in ``e`` (the same map for every row), and ``forcing(t, args)`` is a pytree of
     (d,) vectors.  ``offset`` is a pytree like ``y`` (a ``None`` leaf means zero) and
-    ``weight`` is (R,).  :class:`AffineTsit5` relies on this; any other solver uses
+    ``weight`` is (R,).  `AffineTsit5` relies on this; any other solver uses
     ``vector_field`` alone.
     """
 
@@ -150,7 +150,7 @@ class RowAffineTerm(diffrax.ODETerm):
 
 
 class AffineTsit5(FusedTsit5):
-    """Tsit5 for a :class:`RowAffineTerm`: the stages of one step on a basis, one product for all rows.
+    """Tsit5 for a `RowAffineTerm`: the stages of one step on a basis, one product for all rows.
 
     A Runge-Kutta step of a row-affine field is linear in each row's ``x_i = (y0_i -
     offset_i, weight_i)``: every stage value and rate is ``x_i`` times a matrix that
@@ -158,7 +158,7 @@ class AffineTsit5(FusedTsit5):
     m = D + 1 basis rows (the unit vectors of the D state columns with weight 0, and zero
     state with weight 1), the forcing at the seven stage times in one batched call, and the
     step's increment and error estimate reach all R rows by one (R, m) x (m, 2D) product.
-    The same method, tableau, error estimate and dense output as :class:`FusedTsit5` (equal
+    The same method, tableau, error estimate and dense output as `FusedTsit5` (equal
     to round-off, tested); at N = 16384 agents a step costs about 0.5 ms against 1.9 ms.
     """
 
@@ -207,7 +207,7 @@ class AffineTsit5(FusedTsit5):
 
 
 def affine_basis_stages(linear, forcing, args, t0, t1, dt, sign, treedef, widths, dtype):
-    """Tsit5's seven stages of one step of a :class:`RowAffineTerm` (its ``linear`` and ``forcing``)
+    """Tsit5's seven stages of one step of a `RowAffineTerm` (its ``linear`` and ``forcing``)
     on the m = D + 1 basis rows.
 
     Returns ``(e_basis, zs, fs)``: the basis (a pytree like the state of (m, w) leaves: the unit

@@ -7,14 +7,14 @@ Agent i has position q_i in R^n and momentum p_i = M0 qdot_i and obeys
 
 so ``qdot = M0^-1 p`` and ``pdot = -grad U_i(q) - (G_i + R_i) M0^-1 p + u``.
 
-:class:`Agents` holds the whole network's agents as stacked arrays: every
+`Agents` holds the whole network's agents as stacked arrays: every
 matrix is either shared, shape (n, n), or per agent, shape (N, n, n).  The
 potential ``U(q, theta)`` is one JAX function of one agent's position, with
 optional per-agent parameters ``theta`` (a pytree whose leaves have a leading
 axis N), so heterogeneous networks cost one vmapped evaluation.  The gradient
 of U is taken by autodiff.
 
-Units of the spacecraft instances (MODEL.md): km, h, km/h, km/h^2.
+Units of the spacecraft instances (docs/model.md): km, h, km/h, km/h^2.
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ __all__ = [
     "orbit_period",
 ]
 
-#: Earth's gravitational parameter, km^3/s^2 (MODEL.md).
+#: Earth's gravitational parameter, km^3/s^2 (docs/model.md).
 MU_KM3_S2 = 398600.4418
 #: The same in km^3/h^2.
 MU = MU_KM3_S2 * 3600.0**2
@@ -108,11 +108,11 @@ class Agents(eqx.Module):
         G: gyroscopic matrix, (n, n) or (N, n, n), skew-symmetric.
         potential: ``U(q)`` or ``U(q, theta)`` -> scalar, for one agent; grad U is taken by
             autodiff, unless the potential also has a method ``gradient(q)`` for stacked
-            positions (N, n) -> (N, n) (as :class:`HillPotential`), which is used instead.
+            positions (N, n) -> (N, n) (as `HillPotential`), which is used instead.
         potential_params: None, or a pytree of per-agent parameters theta with
             leading axis N (passed row by row to ``potential``).
         mass_inverse: None (M^-1 is computed from M where it is used), or M^-1 itself as
-            set by :meth:`with_mass_inverse`; leave it None when building agents.
+            set by `with_mass_inverse`; leave it None when building agents.
     """
 
     M: jax.Array
@@ -135,10 +135,10 @@ class Agents(eqx.Module):
     def with_mass_inverse(self) -> Agents:
         """These agents with M^-1 computed once, now, from M.
 
-        Inside a solve every use of ``M_inv`` would otherwise run :func:`spd_inverse` again (at every
+        Inside a solve every use of ``M_inv`` would otherwise run `spd_inverse` again (at every
         stage of every step: XLA does not hoist it out of the solver's loop), and trace and lower
         it again (0.3 s of a 128x128 run's start-up when it was LAPACK's LU).  Call it inside the
-        traced function, as :func:`formation_jax.solve` does, so that a derivative with respect
+        traced function, as `formation_jax.solve` does, so that a derivative with respect
         to M still reaches M through the inverse.
         """
         return eqx.tree_at(lambda a: a.mass_inverse, self, spd_inverse(self.M), is_leaf=lambda x: x is None)
@@ -171,7 +171,7 @@ class Agents(eqx.Module):
 
     def grad_potential(self, q):
         """grad U_i(q_i) for every agent, (N, n): the potential's own ``gradient(q)`` of the
-        stacked (N, n) positions when it has one (:class:`HillPotential`), else autodiff."""
+        stacked (N, n) positions when it has one (`HillPotential`), else autodiff."""
         if self.potential_params is None:
             if hasattr(self.potential, "gradient"):
                 return self.potential.gradient(q)
@@ -214,7 +214,7 @@ def mechanical(n: int, M=None, R=None, G=None, potential=None, potential_params=
 
 
 class HillPotential(eqx.Module):
-    """Nonlinear relative-orbit potential in the Hill frame (MODEL.md):
+    """Nonlinear relative-orbit potential in the Hill frame (docs/model.md):
 
     U(q) = -mu / |r0 e_x + q| - mu x / r0^2 - n0^2 (x^2 + y^2) / 2.
 
@@ -239,7 +239,7 @@ class HillPotential(eqx.Module):
         The same function as autodiff of ``__call__`` (tested to round-off), 2.5x faster at
         N = 16384: autodiff's per-agent form reduces over the length-3 axis and scatters, which
         XLA on CPU does not vectorise.  The tuning loss evaluates it twice per evaluation
-        (u and u_ff of MODEL.md)."""
+        (u and u_ff of docs/model.md)."""
         r0 = orbit_radius(self.n0, self.mu)
         x, y, z = q[..., 0], q[..., 1], q[..., 2]
         rx = x + r0
@@ -250,7 +250,7 @@ class HillPotential(eqx.Module):
 
 
 class CWPotential(eqx.Module):
-    """Clohessy-Wiltshire potential U(q) = -3/2 n0^2 x^2 + 1/2 n0^2 z^2 (MODEL.md)."""
+    """Clohessy-Wiltshire potential U(q) = -3/2 n0^2 x^2 + 1/2 n0^2 z^2 (docs/model.md)."""
 
     n0: float = N0
 
@@ -264,7 +264,7 @@ class SSPotential(eqx.Module):
     U(q) = -(5 c^2 - 2) n0^2 x^2 / 2 + (n0 c)^2 z^2 / 2,  with G = [[0, -2 n0 c, 0], [2 n0 c, 0, 0], 0],
 
     i.e. xdd - 2 n0 c yd - (5 c^2 - 2) n0^2 x = u_x, ydd + 2 n0 c xd = u_y, zdd + (n0 c)^2 z = u_z
-    (Schweighart and Sedwick, J. Guid. Control Dyn. 25(6), 2002), c = :func:`ss_coefficient`.
+    (Schweighart and Sedwick, J. Guid. Control Dyn. 25(6), 2002), c = `ss_coefficient`.
     The cross-track equation is the in-plane limit of theirs: the deputy shares the chief's
     inclination and node, so the differential forcing 2 l q cos(q t + phi) vanishes and q = n0 c.
     """
@@ -296,7 +296,7 @@ def hill(model: str = "nonlinear", n0: float = N0, mu: float = MU, mass=None, in
     """Spacecraft in the Hill frame: n = 3, M0 = I, R = 0, G = [[0,-2n0,0],[2n0,0,0],[0,0,0]].
 
     ``model``: ``"nonlinear"`` (default), ``"cw"`` (linear Clohessy-Wiltshire) or ``"j2"``
-    (Schweighart-Sedwick J2-linearised, :class:`SSPotential`, at ``inclination`` degrees).
+    (Schweighart-Sedwick J2-linearised, `SSPotential`, at ``inclination`` degrees).
     ``mass``: optional per-agent masses (N,) > 0; then M_i = m_i I, G_i = m_i G and
     U_i = m_i U (momenta p_i = m_i qdot_i, every force per unit mass unchanged).
     """

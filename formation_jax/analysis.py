@@ -150,7 +150,7 @@ def _errors(traj):
 def amplification(traj) -> float:
     """SAS amplification c_N = sup_t max_i |(qt_i, pt_i)(t)| / max_i |(qt_i, pt_i)(0)|.
 
-    ``traj`` is a :class:`formation_jax.Trajectory` (or anything with
+    ``traj`` is a `formation_jax.Trajectory` (or anything with
     ``q_err`` and ``p_err`` of shape (T, N, n)); the sup is over its save grid.
     """
     qe, pe = _errors(traj)

@@ -1,11 +1,11 @@
 """Communication as it really is, actuators and sensors: the settings.
 
-The paper (and :func:`formation_jax.simulate` by default) assumes ideal
+The paper (and `formation_jax.simulate` by default) assumes ideal
 communication: follower i sees its in-neighbours' q_j, p_j and *actual*
 accelerations pdot_j at the same instant, which closes an algebraic loop that
 is solved exactly.  The settings here break that assumption in the ways a
-real network does; :func:`formation_jax.simulate` routes any non-ideal
-setting to the fixed-step simulator of :mod:`formation_jax._discrete`.
+real network does; `formation_jax.simulate` routes any non-ideal
+setting to the fixed-step simulator of `formation_jax._discrete`.
 
 Modes (``Comm.mode``), for every quantity a follower receives (q_j, p_j, pdot_j):
 
@@ -30,8 +30,8 @@ the value it had just before (held constant) until a packet arrives again.
 With ideal communication an arrived packet means the live value, so the
 acceleration loop over the edges that are up is still solved exactly.
 
-:class:`Saturation` clips each agent's control (per axis or in norm),
-:class:`Noise` adds seeded zero-mean Gaussian errors to the q and p an agent
+`Saturation` clips each agent's control (per axis or in norm),
+`Noise` adds seeded zero-mean Gaussian errors to the q and p an agent
 measures of itself (and therefore sends), redrawn every packet period.
 """
 
@@ -56,14 +56,14 @@ def _positive(name, value, mode=None):
 class Comm(eqx.Module):
     """How followers receive their neighbours' data (see the module doc).
 
-    Args:
+    Attributes:
         mode: ``"ideal"`` (default), ``"delayed"``, ``"sampled"`` or ``"estimated"``.
         delay: H in hours (``"delayed"`` only).
         sample_period: hold period in hours (``"sampled"`` only).
         filter_tau: time constant of the differentiating filter, hours (``"estimated"`` only).
         drop_prob: probability in [0, 1) that one packet on one edge is lost.
         packet_period: hours between packets in the modes other than ``"sampled"``;
-            used by ``drop_prob`` and by :class:`Noise`.
+            used by ``drop_prob`` and by `Noise`.
         seed: seeds the packet losses.
     """
 

@@ -12,7 +12,7 @@ the control law is
           - K (q_i - q*_i) + (Jb - Rb) M0^-1 (p_i - p*_i) + pdot*_i,
 
 the second form being the first with L_i substituted (no K^-1 needed).  The
-part that does not depend on pdot* is :func:`feedback`; the network adds the
+part that does not depend on pdot* is `feedback`; the network adds the
 reference acceleration pdot* after solving the acceleration loop.
 """
 
@@ -55,12 +55,12 @@ class Gains(eqx.Module):
 
     def to_dict(self) -> dict:
         if self.per_agent:
-            raise ValueError("`to_dict` writes MODEL.md's shared (n x n) gains; these are per agent")
+            raise ValueError("`to_dict` writes the shared (n x n) gains of gains.json; these are per agent")
         return {k: np.asarray(getattr(self, k)).tolist() for k in ("K", "Jbar", "Rbar")}
 
 
 def paper_gains() -> Gains:
-    """The paper's gains (MODEL.md): K0 = diag(30, 30, 20), Rb0 = diag(34.4, 42.3, 10.59),
+    """The paper's gains (docs/model.md): K0 = diag(30, 30, 20), Rb0 = diag(34.4, 42.3, 10.59),
     Jb0 = [[0, 1.0615, 0], [-1.0615, 0, 0], [0, 0, 0]] (1.0615 ~ 2 n0, as printed).
     """
     j = 1.0615
@@ -87,7 +87,7 @@ def feedback(model: Agents, gains: Gains, q, p, q_star, p_star):
 
 
 def gains_from_dict(data: dict, source: str = "gains") -> Gains:
-    """Gains from MODEL.md's JSON layout {"K": [[...]], "Jbar": [[...]], "Rbar": [[...]]}."""
+    """Gains from docs/model.md's JSON layout {"K": [[...]], "Jbar": [[...]], "Rbar": [[...]]}."""
     missing = [k for k in ("K", "Jbar", "Rbar") if k not in data]
     if missing:
         raise ValueError(f"{source}: missing key(s) {missing}; expected 'K', 'Jbar', 'Rbar'")
@@ -110,7 +110,7 @@ def gains_from_dict(data: dict, source: str = "gains") -> Gains:
 
 
 def load_gains(path: str | os.PathLike) -> Gains:
-    """Read gains.json (MODEL.md format; extra metadata keys are ignored)."""
+    """Read gains.json (docs/model.md format; extra metadata keys are ignored)."""
     try:
         with open(path) as fh:
             data = json.load(fh)

@@ -1,6 +1,6 @@
 """Leader-rooted communication digraphs: meshes, chains and general edge lists.
 
-Conventions (MODEL.md, "Communication graph"):
+Conventions (docs/model.md, "Communication graph"):
 
 * an edge ``(i, j)`` means *agent i receives from agent j*;
 * the offset of that edge is ``Delta_ij = q_i - q_j`` on the formation;
@@ -8,11 +8,11 @@ Conventions (MODEL.md, "Communication graph"):
   of their zero-based grid index, agent 0 (the origin) is the only leader and
   agent ``i`` receives from ``i - e_k`` along every axis where that exists.
 
-A :class:`Graph` is plain validated NumPy data (it is built once, outside any
+A `Graph` is plain validated NumPy data (it is built once, outside any
 ``jit``).  It carries the in-neighbour index arrays used for gathers and
 segment sums, the formation offsets ``f_i`` (``q_i^ref = q_r(t) + f_i``) and a
 description of how the acceleration loop ``(I - W) a = b`` is solved exactly
-(see :mod:`formation_jax._loop`).
+(see `formation_jax._loop`).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import numpy as np
 
 __all__ = ["Graph", "mesh", "chain", "from_edges", "parse_mesh", "DEFAULT_OFFSETS"]
 
-#: MODEL.md's default per-axis offsets Delta_k (km) of the paper's example.
+#: docs/model.md's default per-axis offsets Delta_k (km) of the paper's example.
 DEFAULT_OFFSETS = ((10.0, 0.0, 0.0), (0.0, 20.0, 0.0), (0.0, 0.0, 15.0))
 
 
@@ -133,7 +133,7 @@ def mesh(shape: Sequence[int] | int, offsets=None, n: int | None = None) -> Grap
     Args:
         shape: ``(r1, ..., rD)``; an int means a chain.
         offsets: (D, n) per-axis offsets Delta_k (``Delta_{i, i - e_k}``).
-            Default: MODEL.md's ``[10,0,0]``, ``[0,20,0]``, ``[0,0,15]``.
+            Default: docs/model.md's ``[10,0,0]``, ``[0,20,0]``, ``[0,0,15]``.
         n: degrees of freedom; only used to check ``offsets`` (default 3 when
             ``offsets`` is None).
     """

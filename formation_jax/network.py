@@ -1,16 +1,16 @@
 """The network: graph + agents + gains + offsets + reference -> one vector field.
 
 State is stacked arrays ``y = (q, p)``, each (N, n).  Per-agent maths is
-vmapped (:mod:`formation_jax.agents`, :mod:`formation_jax.control`);
+vmapped (`formation_jax.agents`, `formation_jax.control`);
 neighbour means are gathers plus ``jax.ops.segment_sum`` over the edge index
-arrays; the acceleration loop is solved exactly by :mod:`formation_jax._loop`.
+arrays; the acceleration loop is solved exactly by `formation_jax._loop`.
 The gains are an argument of the vector field, so ``jax.grad`` reaches K,
 Jbar, Rbar (and the initial state through the solve).
 
 Followers' references ([Frefrence]): q*_i = mean_j (q_j + Delta_ij),
 p*_i = mean_j p_j, pdot*_i = mean_j pdot_j (neighbours' actual accelerations
 at the same instant; with per-agent masses, velocities and accelerations are
-matched instead, see :meth:`Network.received_momentum`); leaders track q_r + f_i, p_r = M0 qdot_r,
+matched instead, see `Network.received_momentum`); leaders track q_r + f_i, p_r = M0 qdot_r,
 pdot_r = M0 qddot_r.  Each agent's momentum rate is
 
     pdot_i = drift_i(q_i, p_i) + u_i,    u_i = feedback_i + pdot*_i,
@@ -19,7 +19,7 @@ so ``pdot = b + W pdot`` with ``b = drift + feedback (+ pdot_r on leaders)``.
 
 When the controller's model is the plant and the mass matrix and gains are
 shared (the paper's setting), ``(I - W)^-1 b`` has a closed form (see
-:meth:`Network._accelerations_reduced`): the exact loop solution costs O(N)
+`Network._accelerations_reduced`): the exact loop solution costs O(N)
 elementwise work per evaluation, with two constants solved once by the loop
 solver.  ``network(..., reduce=False)`` runs the explicit forward substitution
 at every evaluation instead; both are tested equal.
@@ -45,7 +45,7 @@ __all__ = ["Network", "network"]
 
 
 class Network(eqx.Module):
-    """A controlled formation.  Build it with :func:`network`.
+    """A controlled formation.  Build it with `network`.
 
     Array fields (traced, so one compiled function serves every network of
     the same shape): leader mask, edge index arrays, 1/Q_i, edge offsets,
@@ -75,7 +75,7 @@ class Network(eqx.Module):
         return int(self.formation.shape[1])
 
     def with_mass_inverse(self) -> Network:
-        """The same network with the agents' M^-1 computed once (:meth:`Agents.with_mass_inverse`)."""
+        """The same network with the agents' M^-1 computed once (`Agents.with_mass_inverse`)."""
         plant = self.plant.with_mass_inverse()
         model = plant if self.exact_model else self.model.with_mass_inverse()
         return eqx.tree_at(lambda net: (net.plant, net.model), self, (plant, model))
@@ -97,7 +97,7 @@ class Network(eqx.Module):
 
     def feedforward(self, t):
         """u_i^ff(t) = pdot_i^ref - drift_i(q_i^ref, p_i^ref), (N, n): the gain-independent
-        control that keeps every agent exactly on its reference (MODEL.md's tuning loss;
+        control that keeps every agent exactly on its reference (docs/model.md's tuning loss;
         for the spacecraft pdot_r + grad U_i(q_i^ref) + G p_r)."""
         plant = self.plant
         q_ref, p_ref = self.reference(t)
@@ -133,14 +133,14 @@ class Network(eqx.Module):
 
     @property
     def hetero_mass(self) -> bool:
-        """Per-agent mass matrices: followers then match velocities (see :meth:`received_momentum`)."""
+        """Per-agent mass matrices: followers then match velocities (see `received_momentum`)."""
         return self.model.M.ndim == 3
 
     def received_momentum(self, x):
         """p*_i from the neighbours' momenta (or pdot*_i from their momentum rates), (N, n).
 
-        MODEL.md: the mean of the neighbours' values.  With per-agent masses M_i (outside
-        MODEL.md, whose M0 is shared) following a neighbour's *momentum* would make the
+        docs/model.md: the mean of the neighbours' values.  With per-agent masses M_i (beyond
+        the paper, whose M0 is shared) following a neighbour's *momentum* would make the
         formation drift, so agents exchange velocities: M_i mean_j M_j^-1 x_j, which is the
         plain mean when the masses are equal.
         """
@@ -187,7 +187,7 @@ class Network(eqx.Module):
 
     @property
     def reduced(self) -> bool:
-        """True when the loop is solved in closed form (see :meth:`_accelerations_reduced`)."""
+        """True when the loop is solved in closed form (see `_accelerations_reduced`)."""
         return self.loop_target is not None
 
     def _closed_form(self, gains: Gains) -> bool:
@@ -224,7 +224,7 @@ class Network(eqx.Module):
         return jnp.block([[-gains.K.T, jnp.zeros((n, n), Minv.dtype)], [(F @ Minv).T, Minv.T]])
 
     def _reduced_rates(self, t, q, p, gains: Gains):
-        """(pdot, qdot) of :meth:`_accelerations_reduced` from one (N, 2n) x (2n, 2n) product.
+        """(pdot, qdot) of `_accelerations_reduced` from one (N, 2n) x (2n, 2n) product.
 
         ``[pdot - r pdot_r, qdot - r qdot_r] = [e_q, e_p] @ [[-K^T, 0], [(F M0^-1)^T, M0^-T]]``.
         One matrix product per evaluation: on CPU XLA materialises a dot's output, while an
@@ -252,8 +252,8 @@ class Network(eqx.Module):
     def _row_forcing(self, t, gains: Gains):
         """The closed form's rates of a row with q - Z = 0, p = 0 and r = 1: (qdot, pdot), each (n,).
 
-        With :meth:`_row_linear`, every agent's rates are ``linear(q_i - Z_i, p_i) + r_i forcing(t)``
-        (equal to :meth:`_reduced_rates`, tested), the structure :class:`formation_jax.AffineTsit5` steps.
+        With `_row_linear`, every agent's rates are ``linear(q_i - Z_i, p_i) + r_i forcing(t)``
+        (equal to `_reduced_rates`, tested), the structure `formation_jax.AffineTsit5` steps.
         """
         qr, vr, ar = self.leader_state(t)
         M = self.model.M
@@ -286,13 +286,13 @@ def network(
     """Assemble a controlled formation.
 
     Args:
-        graph: the communication graph (:mod:`formation_jax.graphs`).
+        graph: the communication graph (`formation_jax.graphs`).
         agents: the plant, shared over the network or per agent.
-        reference: leader position ``t -> q_r(t)`` (n,), e.g. :func:`formation_jax.gco`.
+        reference: leader position ``t -> q_r(t)`` (n,), e.g. `formation_jax.gco`.
         model: the controller's model of the agents (default: the plant).
-        loop: acceleration-loop solver, see :func:`formation_jax._loop.make_solver`.
+        loop: acceleration-loop solver, see `formation_jax._loop.make_solver`.
         reduce: when the controller's model is the plant and the mass matrix is shared, solve
-            the loop in closed form (:meth:`Network._accelerations_reduced`, exact, O(N) per
+            the loop in closed form (`Network._accelerations_reduced`, exact, O(N) per
             evaluation); ``False`` runs the explicit forward substitution at every evaluation.
             Per-agent gains always use the explicit solve.
     """

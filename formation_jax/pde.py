@@ -12,7 +12,7 @@ then separates qt = X_1(z^1) ... X_D(z^D) T(t), with T solving [eq:second-order]
 [eq:lyapanovEq], stable by the Lyapunov function V = 1/2 y1^T K y1 + 1/2 y2^T M0 y2
 (V' = -y2^T Rb y2 <= 0, LaSalle).
 
-What the numbers say (:func:`continuum_study`, notebook 02):
+What the numbers say (`continuum_study`, notebook 02):
 
 * With ideal communication the network does not *approximate* the PDE, it
   satisfies its operator exactly for every N: w_i = (qt_tt + F2 qt_t + F1 qt)_i
@@ -22,7 +22,7 @@ What the numbers say (:func:`continuum_study`, notebook 02):
   every mesh, coarse or fine.  Refining r^k only makes the backward difference
   (qt_j - qt_i) / delta converge to d qt / dz, at first order, and only for
   smooth initial data.
-* For initial errors drawn independently per agent (MODEL.md's Monte Carlo
+* For initial errors drawn independently per agent (docs/model.md's Monte Carlo
   states) there is no continuum field: the backward differences grow like
   1 / delta = r - 1, and the separable form X(z) T(t) does not hold (a
   product form needs qt(z, 0) and qt_t(z, 0) with one spatial profile).  The
@@ -30,12 +30,12 @@ What the numbers say (:func:`continuum_study`, notebook 02):
   |(qt_i, pt_i)(t)| <= sup_t ||expm(A t)|| |(qt_i, pt_i)(0)| agent by agent,
   not through X and T.
 * The boundary conditions [eq:BC] are not implied by the network: qt(0, t) = 0
-  needs the leader exactly on its reference (MODEL.md perturbs it too; then
+  needs the leader exactly on its reference (docs/model.md perturbs it too; then
   qt(0, t) = T_0(t) decays by the same B), and no agent enforces a Neumann
   condition d qt / dz = c_k at the far boundary.
 * Off the ideal network (delay, hold, estimated acceleration) w_i is no longer 0:
   the PDE's operator does not describe the network, and w travels down the
-  mesh (:func:`operator_residual` measures it).
+  mesh (`operator_residual` measures it).
 """
 
 from __future__ import annotations
@@ -164,9 +164,9 @@ def continuum_study(
 
     Initial errors: a smooth separable profile g(z) = X(z^1) ... X(z^D) [1, 0.5, -0.5] km with
     X(s) = (1 - cos(pi s)) / 2 (zero at the leader, so [eq:BC]'s qt(0, t) = 0 holds), zero momentum
-    error; and, for contrast, MODEL.md's independent draws.  Returns one dict per r: ``match``
+    error; and, for contrast, docs/model.md's independent draws.  Returns one dict per r: ``match``
     (max |qt_i(t) - Phi(t) g(z_i)|, relative; for this separable profile Phi(t) g(z) is exactly
-    the paper's X_1 ... X_D T(t)), ``residual`` (max |w_i|, :func:`operator_residual`),
+    the paper's X_1 ... X_D T(t)), ``residual`` (max |w_i|, `operator_residual`),
     ``grad_error_pointwise`` (max |backward difference along z^1 - d/dz^1 (Phi(t) g)| at z_i and
     t_eval, as [finitediffrence] reads: O(delta)), ``grad_error`` (the same against the midpoint
     z_i - delta / 2 e_1: O(delta^2)) and ``grad_random`` (max |backward difference| for independent

@@ -19,7 +19,7 @@ __all__ = ["GCO", "PCO", "FunctionReference", "gco", "pco", "reference_state"]
 
 
 class GCO(eqx.Module):
-    """General circular orbit (MODEL.md):
+    """General circular orbit (docs/model.md):
 
     q_r(t) = [d/2 cos(n0 t + phase), -d sin(n0 t + phase), sqrt(3)/2 d cos(n0 t + phase)].
 
@@ -38,7 +38,7 @@ class GCO(eqx.Module):
 
 
 class PCO(GCO):
-    """Projected circular orbit: [d/2 cos, -d sin, d cos](n0 t + phase); natural for CW."""
+    """Projected circular orbit: q_r(t) = [d/2 cos th, -d sin th, d cos th], th = n0 t + phase; natural for CW."""
 
     z_scale: ClassVar[float] = 1.0
 

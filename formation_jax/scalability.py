@@ -3,13 +3,13 @@
 ``python -m formation_jax.scalability --out DIR`` runs the controller on
 growing chains and 2-D meshes (up to 10^4 agents by default) from seeded
 initial states bounded by ``alpha`` (q_i(0) - q_i^ref(0) ~ alpha U[-1, 1]^3 km,
-p_i(0) - p_i^ref(0) ~ alpha U[-0.5, 0.5]^3 km/h, MODEL.md's draws scaled), and
+p_i(0) - p_i^ref(0) ~ alpha U[-0.5, 0.5]^3 km/h, docs/model.md's draws scaled), and
 writes ``DIR/scalability.csv`` and ``.json`` (one row per graph, N and mode)
 and ``DIR/scalability.png`` (c_N against N, one curve per mode, log-log); ``seconds`` in
 the table is the wall time of one run, its compilation included.
 
 Every run, the ideal one included, uses the same fixed-step RK4 simulator
-(:mod:`formation_jax._discrete`; ideal communication keeps its exact loop), so
+(`formation_jax._discrete`; ideal communication keeps its exact loop), so
 c_N = sup_t max_i |(qt_i, pt_i)(t)| / max_i |(qt_i, pt_i)(0)| is the sup over
 the same step grid for every mode.
 """
@@ -55,7 +55,7 @@ def mesh_shape(graph: str, num_agents: int) -> tuple[int, ...]:
 
 
 def mode_comm(mode: str, delay=0.05, sample_period=0.02, filter_tau=0.05, drop_prob=0.0, packet_period=0.01, seed=0):
-    """The :class:`Comm` of one sweep mode with the sweep's parameters."""
+    """The `Comm` of one sweep mode with the sweep's parameters."""
     kw = {
         "delayed": {"delay": delay},
         "sampled": {"sample_period": sample_period},
@@ -86,8 +86,8 @@ def sweep(
 ) -> list[dict]:
     """c_N for every graph kind, size and communication setting; one dict per run (FIELDS).
 
-    ``comms``: a list of :class:`Comm` (default: :data:`DEFAULT_MODES` via :func:`mode_comm`).
-    ``plant``: keywords of :func:`formation_jax.paper_sff` (model, truth, spreads).
+    ``comms``: a list of `Comm` (default: `DEFAULT_MODES` via `mode_comm`).
+    ``plant``: keywords of `formation_jax.paper_sff` (model, truth, spreads).
     """
     if not (np.isfinite(alpha) and alpha > 0):
         raise ValueError(f"`alpha` must be > 0 (the bound of the initial errors), got {alpha!r}")
@@ -171,7 +171,7 @@ def build_parser():
     ap.add_argument("--noise-q", type=float, default=0.0)
     ap.add_argument("--noise-p", type=float, default=0.0)
     ap.add_argument("--noise-seed", type=int, default=0)
-    ap.add_argument("--alpha", type=float, default=1.0, help="scale of MODEL.md's initial perturbation")
+    ap.add_argument("--alpha", type=float, default=1.0, help="scale of docs/model.md's initial perturbation")
     ap.add_argument("--seed", type=int, default=0, help="seed of the initial states")
     ap.add_argument("--t-final", type=float, default=None, help="hours (default one orbit)")
     ap.add_argument("--dt", type=float, default=None, help="largest RK4 step, hours (default 0.005)")

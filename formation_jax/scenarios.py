@@ -16,13 +16,13 @@ from .references import gco
 
 __all__ = ["Scenario", "paper_sff", "perturbed_states"]
 
-#: Half-widths of MODEL.md's initial perturbation: U[-1, 1]^3 km, U[-0.5, 0.5]^3 km/h.
+#: Half-widths of docs/model.md's initial perturbation: U[-1, 1]^3 km, U[-0.5, 0.5]^3 km/h.
 Q_SPREAD = 1.0
 P_SPREAD = 0.5
 
 
 def perturbed_states(q_ref0, p_ref0, seed: int, batch: int | None = None):
-    """Seeded initial states of MODEL.md: reference plus independent uniform draws.
+    """Seeded initial states of docs/model.md: reference plus independent uniform draws.
 
     ``rng = numpy.random.default_rng(seed)``; first the position draws
     ``U[-1, 1]`` of shape ([batch,] N, n), then the momentum draws ``U[-0.5, 0.5]``
@@ -58,7 +58,7 @@ class Scenario:
         return np.asarray(q), np.asarray(p)
 
     def initial_state(self, seed: int = 0):
-        """MODEL.md's seeded perturbation of the reference at t = 0: (q0, p0)."""
+        """docs/model.md's seeded perturbation of the reference at t = 0: (q0, p0)."""
         return perturbed_states(*self.reference_state(0.0), seed)
 
     def initial_states(self, seed: int, batch: int):
@@ -80,7 +80,7 @@ def paper_sff(
     inclination: float = 55.0,
 ) -> Scenario:
     """The paper's example on any mesh: Hill-frame spacecraft, GCO leader reference
-    (d = 5 km), MODEL.md's offsets, the paper gains, one orbit.
+    (d = 5 km), docs/model.md's offsets, the paper gains, one orbit.
 
     ``shape``: mesh shape, e.g. (3, 2) (the paper), (64,), (8, 8), (4, 4, 3).
     ``model``: the controller's model, ``"nonlinear"`` (default), ``"cw"`` or ``"j2"``.

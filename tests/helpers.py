@@ -20,7 +20,7 @@ def error_oracle(gains, t, x0_err, M=None):
 
 
 def rebuild_from_local_errors(graph, gains, t, qe0, pe0):
-    """Closed form via the local errors e_i = x_i - mean_j x_j (MODEL.md oracle).
+    """Closed form via the local errors e_i = x_i - mean_j x_j (docs/model.md oracle).
 
     Every e_i obeys the same LTI system; the tracking errors are rebuilt
     along the graph in topological order: x_i = e_i + mean_j x_j.
@@ -42,7 +42,7 @@ def rebuild_from_local_errors(graph, gains, t, qe0, pe0):
 
 
 def numpy_rhs(graph, gains, n0, mu, d=5.0, controller="nonlinear"):
-    """An independent NumPy model of the nonlinear Hill network (MODEL.md).
+    """An independent NumPy model of the nonlinear Hill network (docs/model.md).
 
     ``controller="cw"``: the control law uses the Clohessy-Wiltshire model while the
     plant stays nonlinear (model mismatch).

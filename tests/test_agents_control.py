@@ -36,7 +36,7 @@ def test_paper_gains_checks():
     assert fj.spectral_abscissa(g) < 0
     margin, eps = fj.contractivity_margin(g)
     assert 0 < margin < 1e-2 and eps > 0
-    # MODEL.md: the margin vanishes for larger eps.
+    # docs/model.md: the margin vanishes for larger eps.
     assert fj.contractivity_margin(g, eps=[1.0])[0] == 0.0
     # A gain set with no contractivity margin (weak damping, stiff spring).
     weak = fj.Gains(np.diag([30.0, 30.0, 20.0]), g.Jbar, np.diag([0.5, 0.5, 0.5]))

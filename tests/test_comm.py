@@ -21,7 +21,7 @@ def _qr(sc, t):
 
 
 def _gco_phasor(d=5.0):
-    """q_r(t) = Re(c exp(j n0 t)) for MODEL.md's GCO."""
+    """q_r(t) = Re(c exp(j n0 t)) for docs/model.md's GCO."""
     return np.array([d / 2, 1j * d, np.sqrt(3) / 2 * d])
 
 

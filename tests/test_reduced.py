@@ -129,7 +129,7 @@ def test_reduced_trajectories_and_gradients_equal_explicit():
 
 
 def test_feedforward_and_reference_shared_matrices_equal_per_agent_definition():
-    """u_ff = M0 pdot_r - drift(q_ref, p_ref) (MODEL.md): the shared-matrix shortcut of
+    """u_ff = M0 pdot_r - drift(q_ref, p_ref) (docs/model.md): the shared-matrix shortcut of
     Network.feedforward / reference against the per-agent form, with non-identity M0, damping,
     a gyroscopic term and per-agent potentials (n = 2), and against stacked per-agent matrices."""
     e = [(1, 0), (2, 1), (1, 2), (3, 2), (3, 0)]

@@ -23,7 +23,7 @@ def test_closed_form_network_solution(shape, model):
     q_exact, p_exact = rebuild_from_local_errors(sc.graph, sc.gains, traj.t, qe[0], pe[0])
     assert _rel(qe, q_exact) < 1e-7
     assert _rel(pe, p_exact) < 1e-7
-    # The same oracle applied agent by agent (MODEL.md): x_i(t) = expm(A t) x_i(0).
+    # The same oracle applied agent by agent (docs/model.md): x_i(t) = expm(A t) x_i(0).
     direct = error_oracle(sc.gains, traj.t, np.concatenate([qe[0], pe[0]], axis=1))
     assert _rel(qe, direct[..., :3]) < 1e-7
 

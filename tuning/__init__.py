@@ -2,11 +2,11 @@
 
 ``python -m tuning.optimize --agents 64`` is the command line; the pieces:
 
-* :mod:`tuning.params`: unconstrained theta <-> (K, Jbar, Rbar), PD/skew by construction;
-* :mod:`tuning.objective`: MODEL.md's loss over a Monte Carlo batch;
-* :mod:`tuning.surrogate`: the smooth contractivity barrier;
-* :mod:`tuning.optimizer`: guarded optax steps (pure init / update);
-* :func:`tune`: the whole run with validation and checkpoints.
+* `tuning.params`: unconstrained theta <-> (K, Jbar, Rbar), PD/skew by construction;
+* `tuning.objective`: docs/model.md's loss over a Monte Carlo batch;
+* `tuning.surrogate`: the smooth contractivity barrier;
+* `tuning.optimizer`: guarded optax steps (pure init / update);
+* `tune`: the whole run with validation and checkpoints.
 """
 
 from . import params as params  # noqa: F401

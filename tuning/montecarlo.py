@@ -1,6 +1,6 @@
 """Batched Monte Carlo rollouts: ``python -m tuning.montecarlo --agents 64 --samples 1024``.
 
-Every sample is MODEL.md's seeded perturbation of the reference; every rollout
+Every sample is docs/model.md's seeded perturbation of the reference; every rollout
 integrates the network together with its running cost (the tuning loss
 integrand), and saves on a time grid only two numbers per time: the largest
 agent error norm max_i |(qt_i, pt_i)| (for the SAS amplification c_N) and the
@@ -70,7 +70,7 @@ def rollouts(
 ):
     """Per-sample loss, c_N, final max |q error| and solver steps for a batch (B, N, n).
 
-    ``fixed_step``: integrate with this :class:`formation_jax.FixedStep` instead (RK4 on a fixed
+    ``fixed_step``: integrate with this `formation_jax.FixedStep` instead (RK4 on a fixed
     grid; any communication / saturation / noise setting; c_N's sup is then over the step grid
     and ``num_saves``, ``rtol``, ``atol``, ``max_steps`` do not apply).
 
@@ -141,7 +141,7 @@ def _figure(res, path, title):
     plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
     for ax, key, label in zip(
-        axes, ("loss", "c_n", "final_error"), ("loss (MODEL.md)", "amplification c_N", "final max |q error| [km]")
+        axes, ("loss", "c_n", "final_error"), ("tuning loss", "amplification c_N", "final max |q error| [km]")
     ):
         v = res[key][np.isfinite(res[key])]
         ax.hist(v, bins=40, color="C0")

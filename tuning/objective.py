@@ -1,4 +1,4 @@
-"""MODEL.md's tuning loss over a Monte Carlo batch, differentiable through diffrax.
+"""docs/model.md's tuning loss over a Monte Carlo batch, differentiable through diffrax.
 
     loss = mean_b (1 / (N T)) int_0^T sum_i |q_i - q_i^ref|^2 + rho |u_i - u_i^ff|^2 dt,
 
@@ -15,7 +15,7 @@ step-size choice either):
 * ``adjoint="checkpoint"``: ``diffrax.RecursiveCheckpointAdjoint`` with an
   explicit number of checkpoints (bounded memory).  Any network and gains.
 * ``adjoint="closed-form"`` (the default where it applies: the loop in closed
-  form and shared gains, the paper's setting): see :func:`_closed_form_cost`.
+  form and shared gains, the paper's setting): see `_closed_form_cost`.
   The forward solve also records its accepted step times; the reverse pass
   then never re-runs the solve.  In the closed form every agent's state after
   k steps is ``[q_i(0) - Z_i, p_i(0), r_i] @ A_k`` for one (2n + 1)-square
@@ -49,14 +49,14 @@ def running_cost(net: fj.Network, t, q, p, gains: fj.Gains, rho: float):
 
 
 def _cost(net: fj.Network, t, q, u, rho):
-    """The running cost of positions q and controls u at time t (:func:`running_cost`)."""
+    """The running cost of positions q and controls u at time t (`running_cost`)."""
     q_ref, _ = net.reference(t)
     u_ff = net.feedforward(t)
     return (jnp.sum((q - q_ref) ** 2) + rho * jnp.sum((u - u_ff) ** 2)) / net.num_agents
 
 
 def cost_term(net: fj.Network, gains: fj.Gains, rho: float) -> diffrax.ODETerm:
-    """The network augmented with its running cost: y = (q, p, c), dc/dt = :func:`running_cost`."""
+    """The network augmented with its running cost: y = (q, p, c), dc/dt = `running_cost`."""
     net = net.with_mass_inverse()  # M0^-1 once per solve, not at every evaluation
 
     # One jitted call per evaluation: the solve's many traces of it then reuse one jaxpr (see
@@ -118,7 +118,7 @@ class Objective(eqx.Module):
             )
 
     def closed_form(self, gains) -> bool:
-        """True when the reverse pass is :func:`_closed_form_cost` (see ``adjoint``)."""
+        """True when the reverse pass is `_closed_form_cost` (see ``adjoint``)."""
         fits = self.net._closed_form(gains)
         if self.adjoint == "closed-form" and not fits:
             raise ValueError(
@@ -201,8 +201,8 @@ def _closed_form_cost_bwd(step_ends, grad_obj, perturbed, diff, opts):
     """The reverse pass: blocks of S accepted steps, last block first.
 
     Per block: the (m, m) composite maps A_k of its steps from the stored A of the block's first
-    step (the basis-row stages of :func:`formation_jax._solvers.affine_basis_stages`), the stage
-    rows of all agents ``Y @ C`` (Y = [q0 - Z, p0, r], C from :meth:`_BlockCost.maps`) in one
+    step (the basis-row stages of `formation_jax._solvers.affine_basis_stages`), the stage
+    rows of all agents ``Y @ C`` (Y = [q0 - Z, p0, r], C from `_BlockCost.maps`) in one
     product, and one ``jax.vjp`` of the block's share of the cost wrt (A of its first step,
     gains, Y)."""
     gains, q0, p0, net = diff
@@ -256,7 +256,7 @@ def _closed_form_cost_bwd(step_ends, grad_obj, perturbed, diff, opts):
 
 
 class _BlockCost(eqx.Module):
-    """One block of S accepted steps of the closed-form loss (see :func:`_closed_form_cost_bwd`)."""
+    """One block of S accepted steps of the closed-form loss (see `_closed_form_cost_bwd`)."""
 
     net: fj.Network
     term: fj.RowAffineTerm
@@ -269,7 +269,7 @@ class _BlockCost(eqx.Module):
         A row x = [q0_i - Z_i, p0_i, r_i] has at every stage ``x @ C = [q - Z, u - grad U(q)]``
         (w = 2n) when G and R are shared, and ``[q - Z, pdot, p]`` (w = 3n) when they are per
         agent: ``u = pdot - drift(q, p) = pdot + (G + R) M0^-1 p + grad U(q)`` (the plant's drift,
-        :meth:`formation_jax.Agents.drift`), and with shared G and R its part linear in p is
+        `formation_jax.Agents.drift`), and with shared G and R its part linear in p is
         folded into C, so the only per-agent work left is grad U and the running cost itself."""
         net = self.net
         plant = net.plant
@@ -299,7 +299,7 @@ class _BlockCost(eqx.Module):
 
     @property
     def folds_damping(self) -> bool:
-        """G and R shared by all agents: (G + R) M0^-1 p is one linear map of the row (see :meth:`maps`)."""
+        """G and R shared by all agents: (G + R) M0^-1 p is one linear map of the row (see `maps`)."""
         return self.net.plant.G.ndim == 2 and self.net.plant.R.ndim == 2
 
     def __call__(self, A0, gains, Y, starts, hs):
@@ -334,8 +334,8 @@ def _tableau():
 
 class RobustObjective(eqx.Module):
     """The same loss measured in a non-ideal setting (delays, sampling, estimation, drops,
-    saturation, noise): the fixed-step simulator :class:`formation_jax.FixedStep`, whose
-    running cost is an RK4 state on the step grid.  Same interface as :class:`Objective`;
+    saturation, noise): the fixed-step simulator `formation_jax.FixedStep`, whose
+    running cost is an RK4 state on the step grid.  Same interface as `Objective`;
     reverse mode stores one state per step (``jax.checkpoint`` on the step)."""
 
     model: fj.FixedStep

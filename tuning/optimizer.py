@@ -1,6 +1,6 @@
 """Feasibility-guarded gradient descent on the gains, optax style (pure init / update).
 
-Every accepted iterate satisfies MODEL.md's constraints: K > 0, Rbar > 0,
+Every accepted iterate satisfies docs/model.md's constraints: K > 0, Rbar > 0,
 Jbar = -Jbar^T (by the parameterisation), F_d Hurwitz and a contractivity
 margin at or above ``margin_floor``.  A proposed step that breaks them, or
 whose loss is not finite, is halved (up to ``max_shrink`` times) and otherwise
@@ -31,7 +31,7 @@ class Feasibility(NamedTuple):
 
 
 def check_feasible(gains: fj.Gains, margin_floor: float, M=None) -> Feasibility:
-    """MODEL.md's constraints on concrete gains (structure is guaranteed by theta)."""
+    """docs/model.md's constraints on concrete gains (structure is guaranteed by theta)."""
     absc = fj.spectral_abscissa(gains)
     margin, eps = fj.contractivity_margin(gains, M)
     ok = bool(np.isfinite(absc) and absc < 0 and margin >= margin_floor)

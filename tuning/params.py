@@ -9,7 +9,7 @@ Cholesky factor of K, as many for Rbar, and ``n(n-1)/2`` for Jbar:
 
 So K > 0 and Rbar > 0 (L nonsingular) and Jbar = -Jbar^T for every theta.
 
-Three layouts (:class:`Parameterization`):
+Three layouts (`Parameterization`):
 
 * ``"shared"``: one theta (P,) for every agent (the default);
 * ``"per_agent"``: theta (N, P);
@@ -41,7 +41,7 @@ def softplus_inverse(y):
 
 
 class Parameterization(eqx.Module):
-    """theta <-> Gains.  Build with :func:`shared`, :func:`per_agent` or :func:`field`."""
+    """theta <-> Gains.  Build with `shared`, `per_agent` or `field`."""
 
     n: int = eqx.field(static=True)
     kind: str = eqx.field(static=True)

@@ -1,6 +1,6 @@
 """A smooth contractivity surrogate that steers the tuner inside the feasible set.
 
-The hard check of MODEL.md (no imaginary-axis eigenvalue of N(eps), margin
+The hard check of docs/model.md (no imaginary-axis eigenvalue of N(eps), margin
 >= floor) is discontinuous in the gains: it drops from a positive margin to
 0 in one step, so its gradient says nothing.  N(eps) is the Hamiltonian
 matrix of the bounded-real lemma for F_d with B = sqrt(eta) F_d and
