@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
-__all__ = ["paper_figure", "plot_errors", "plot_paths", "plot_heatmap", "pyplot"]
+__all__ = ["paper_figure", "plot_errors", "plot_paths", "plot_top_view", "plot_heatmap", "animate", "pyplot"]
 
 
 def pyplot():
@@ -60,17 +62,34 @@ def plot_paths(ax, traj, elev=25, azim=-60):
     ax.view_init(elev=elev, azim=azim)
 
 
+def plot_top_view(ax, traj, axes=(0, 1)):
+    """Paths of every agent projected on two Hill-frame axes, on plain 2-D axes (default x-y,
+    the orbital plane seen from above; km).  The leader is black, the initial positions grey."""
+    q = np.asarray(traj.q)
+    leaders = np.asarray(traj.leaders)
+    a, b = axes
+    names = ("x", "y", "z")
+    for i in range(q.shape[1]):
+        kw = dict(color="k", lw=1.6, zorder=3) if leaders[i] else dict(lw=0.8)
+        ax.plot(q[:, i, a], q[:, i, b], **kw)
+    ax.scatter(q[0, :, a], q[0, :, b], marker="o", s=8, color="0.4", zorder=4)
+    ax.set_xlabel(f"{names[a] if a < 3 else 'q%d' % a} [km]")
+    ax.set_ylabel(f"{names[b] if b < 3 else 'q%d' % b} [km]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(alpha=0.3)
+
+
 def paper_figure(traj, path=None, title=None):
-    """Errors and controls of followers 1 and 2, and 3-D paths from two viewing angles."""
+    """Errors and controls of followers 1 and 2, the 3-D paths and the top view (x-y)."""
     plt = pyplot()
     fig = plt.figure(figsize=(13, 8.5))
     ax_e = fig.add_subplot(2, 2, 1)
     ax_u = fig.add_subplot(2, 2, 2)
     plot_errors(ax_e, ax_u, traj)
     ax_p1 = fig.add_subplot(2, 2, 3, projection="3d")
-    ax_p2 = fig.add_subplot(2, 2, 4, projection="3d")
+    ax_p2 = fig.add_subplot(2, 2, 4)
     plot_paths(ax_p1, traj)
-    plot_paths(ax_p2, traj, elev=90, azim=-90)
+    plot_top_view(ax_p2, traj)
     ax_p1.set_title("paths (leader black)")
     ax_p2.set_title("paths, top view (x-y)")
     if title:
@@ -104,3 +123,77 @@ def plot_heatmap(ax, traj, axis: int = 0, component=None, log=False, cmap="virid
     ax.set_xlabel("t [h]")
     ax.set_ylabel(f"z^{axis + 1} (agent index / {r - 1})")
     return im
+
+
+def animate(traj, path, axes=(0, 1), frames: int = 120, fps: int = 20, trail: int = 15, dpi: int = 90):
+    """Write an animation of a formation to ``path`` (``.gif`` with Pillow, ``.mp4`` with ffmpeg).
+
+    Each frame shows, on two Hill-frame axes (default x-y, km), every agent as a dot coloured by
+    its position error |q_i - q_i^ref| (km, log colour scale), every agent's reference
+    q_i^ref(t) as a small cross, the leader's path so far as a black line, and a short trail
+    of each agent's last ``trail`` frames (formations of up to 256 agents).  ``frames`` save
+    points are taken evenly from the trajectory (all of them when it has fewer).  Returns
+    ``path``.
+    """
+    import matplotlib.animation as manimation
+    from matplotlib.colors import LogNorm
+
+    ext = os.path.splitext(str(path))[1].lower()
+    if ext not in (".gif", ".mp4"):
+        raise ValueError(f"`path` must end in .gif or .mp4, got {str(path)!r}")
+    if ext == ".mp4" and not manimation.writers.is_available("ffmpeg"):
+        raise ValueError(f"`path` {str(path)!r} is an MP4, which needs ffmpeg on the PATH; write a .gif instead")
+    if not (isinstance(frames, int) and frames >= 2):
+        raise ValueError(f"`frames` must be an int >= 2, got {frames!r}")
+    if not (isinstance(fps, int) and fps >= 1):
+        raise ValueError(f"`fps` must be an int >= 1, got {fps!r}")
+    q = np.asarray(traj.q)
+    q_ref = np.asarray(traj.q_ref)
+    t = np.asarray(traj.t)
+    leaders = np.asarray(traj.leaders)
+    a, b = axes
+    idx = np.unique(np.linspace(0, t.size - 1, min(frames, t.size)).round().astype(int))
+    err = np.linalg.norm(q - q_ref, axis=-1)  # (T, N)
+    lo = max(float(err[idx].min()), 1e-6 * max(float(err[idx].max()), 1e-12))
+    norm = LogNorm(vmin=lo, vmax=max(float(err[idx].max()), lo * 10))
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6.4, 5.6))
+    names = ("x", "y", "z")
+    pad = 0.05 * (np.ptp(q[..., [a, b]]) + 1e-9)
+    ax.set_xlim(min(q[..., a].min(), q_ref[..., a].min()) - pad, max(q[..., a].max(), q_ref[..., a].max()) + pad)
+    ax.set_ylim(min(q[..., b].min(), q_ref[..., b].min()) - pad, max(q[..., b].max(), q_ref[..., b].max()) + pad)
+    ax.set_aspect("equal", adjustable="box")
+    ax.set_xlabel(f"{names[a] if a < 3 else 'q%d' % a} [km]")
+    ax.set_ylabel(f"{names[b] if b < 3 else 'q%d' % b} [km]")
+    ax.grid(alpha=0.3)
+    refs = ax.scatter(q_ref[0, :, a], q_ref[0, :, b], marker="+", s=30, color="0.5", lw=0.8, label="references")
+    (lead_path,) = ax.plot([], [], color="k", lw=1.4, label="leader's path")
+    # One line per agent: kept for small formations only (a large one is a cloud of dots).
+    n_trails = q.shape[1] if q.shape[1] <= 256 and trail > 0 else 0
+    trails = ax.plot(np.zeros((2, n_trails)), np.zeros((2, n_trails)), color="C0", lw=0.5, alpha=0.4)
+    dots = ax.scatter(q[0, :, a], q[0, :, b], c=err[0], cmap="plasma", norm=norm, s=18, zorder=3, label="agents")
+    fig.colorbar(dots, ax=ax, label="|q - q_ref| [km]")
+    ax.legend(loc="upper right", fontsize=7)
+    title = ax.set_title("")
+    lead = np.flatnonzero(leaders)
+
+    def draw(k):
+        j = idx[k]
+        dots.set_offsets(q[j][:, [a, b]])
+        dots.set_array(err[j])
+        refs.set_offsets(q_ref[j][:, [a, b]])
+        if lead.size:
+            lead_path.set_data(q[: j + 1, lead[0], a], q[: j + 1, lead[0], b])
+        start = idx[max(k - trail, 0)]
+        for i, line in enumerate(trails):
+            line.set_data(q[start : j + 1, i, a], q[start : j + 1, i, b])
+        title.set_text(f"t = {t[j]:.2f} h, max error {err[j].max():.3g} km")
+        return (dots, refs, lead_path, title, *trails)
+
+    anim = manimation.FuncAnimation(fig, draw, frames=idx.size, blit=False)
+    writer = manimation.PillowWriter(fps=fps) if ext == ".gif" else manimation.FFMpegWriter(fps=fps)
+    try:
+        anim.save(str(path), writer=writer, dpi=dpi)
+    finally:
+        plt.close(fig)
+    return path

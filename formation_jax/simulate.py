@@ -1,7 +1,7 @@
 """Command line: ``python -m formation_jax.simulate``.
 
 Simulates a mesh formation of Hill-frame spacecraft (the paper's example by
-default) and writes MODEL.md's ``out.npz`` and the paper's figures.  Bad input
+default) and writes docs/model.md's ``out.npz`` and the paper's figures.  Bad input
 exits non-zero with one line on stderr and writes nothing.
 """
 
@@ -34,7 +34,7 @@ def parse_offsets(text: str, dims: int) -> np.ndarray:
 
 
 def load_state(path: str, num_agents: int, n: int):
-    """Read x0.npz (MODEL.md: q, p each (N, n), absolute values) with checks."""
+    """Read x0.npz (docs/model.md: q, p each (N, n), absolute values) with checks."""
     if not os.path.exists(path):
         raise ValueError(f"--x0 file {path!r} does not exist")
     try:
@@ -57,10 +57,10 @@ def load_state(path: str, num_agents: int, n: int):
 def build_parser():
     ap = argparse.ArgumentParser(
         prog="python -m formation_jax.simulate",
-        description="Simulate a tIDA-PBC spacecraft formation on a directed mesh (MODEL.md).",
+        description="Simulate a tIDA-PBC spacecraft formation on a directed mesh (docs/model.md).",
     )
     ap.add_argument("--mesh", default="3x2", help="mesh shape: '16' (chain), '3x2', '4x4x3' (default 3x2)")
-    ap.add_argument("--offsets", default=None, help="per-axis offsets 'x,y,z;x,y,z' (default MODEL.md's)")
+    ap.add_argument("--offsets", default=None, help="per-axis offsets 'x,y,z;x,y,z' (default docs/model.md's)")
     ap.add_argument("--t-final", type=float, default=None, help="horizon in hours (default one orbit)")
     ap.add_argument("--num-saves", type=int, default=1001, help="save points from 0 to t-final inclusive")
     ap.add_argument("--x0", default=None, help="initial state .npz with q, p (N, 3)")
@@ -69,11 +69,28 @@ def build_parser():
     ap.add_argument("--rtol", type=float, default=1e-8)
     ap.add_argument("--atol", type=float, default=1e-8)
     ap.add_argument("--max-steps", type=int, default=100_000)
-    ap.add_argument("--out", default=None, help="write the trajectory (MODEL.md out.npz)")
+    ap.add_argument("--out", default=None, help="write the trajectory (docs/model.md out.npz)")
     ap.add_argument("--plot", default=None, help="write the paper's figures (PNG)")
+    ap.add_argument("--animate", default=None, metavar="FILE", help="write an animation (.gif, or .mp4 with ffmpeg)")
+    ap.add_argument("--frames", type=int, default=120, help="frames of the --animate animation (120)")
     _cli.add_plant_args(ap)
     _cli.add_setting_args(ap)
     return ap
+
+
+def _check_animation_path(path: str):
+    """--animate must name a .gif (Pillow) or an .mp4 (only when ffmpeg is there) in an existing directory."""
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in (".gif", ".mp4"):
+        raise ValueError(f"--animate must end in .gif or .mp4, got {path!r}")
+    if ext == ".mp4":
+        import matplotlib.animation
+
+        if not matplotlib.animation.writers.is_available("ffmpeg"):
+            raise ValueError(f"--animate {path!r} is an MP4, which needs ffmpeg on the PATH; give a .gif instead")
+    d = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(d):
+        raise ValueError(f"--animate: output directory {d!r} does not exist")
 
 
 class _ArgError(Exception):
@@ -118,6 +135,12 @@ def run(argv=None) -> int:
                 raise ValueError(f"--{name} must be a positive number, got {v}")
         if args.out and not args.out.endswith(".npz"):
             raise ValueError(f"--out must end in .npz, got {args.out!r}")
+        if args.animate:
+            _check_animation_path(args.animate)
+            if args.frames < 2:
+                raise ValueError(f"--frames must be >= 2, got {args.frames}")
+        elif args.frames != 120:
+            raise ValueError("--frames sets the frames of --animate; add --animate FILE")
         comm, saturation, noise = _cli.setting_from_args(args)
         if args.gains is not None and args.gain_spread > 0:
             raise ValueError("--gain-spread spreads the paper gains; it cannot be combined with --gains")
@@ -167,6 +190,10 @@ def run(argv=None) -> int:
 
             title = f"mesh {args.mesh}, {args.model} model, {comm.describe()}, c_N = {c_n:.3f}"
             _atomic_write(args.plot, lambda p: paper_figure(traj, p, title=title))
+        if args.animate:
+            from formation_jax.plotting import animate
+
+            _atomic_write(args.animate, lambda p: animate(traj, p, frames=args.frames))
     except (ValueError, OSError, fj.SimulationError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -24,11 +24,12 @@ paper = nb(
         "md:## Controls and position errors of followers 1 and 2",
         "from formation_jax.plotting import plot_errors\nfig, (a, b) = plt.subplots(1, 2, figsize=(13, 4))\n"
         "plot_errors(a, b, traj)",
-        "md:## 3-D trajectories of the six spacecraft, from several viewing angles",
-        "from formation_jax.plotting import plot_paths\nfig = plt.figure(figsize=(15, 4.5))\n"
-        "for k, (elev, azim) in enumerate([(25, -60), (90, -90), (0, 0), (0, -90)]):\n"
-        "    ax = fig.add_subplot(1, 4, k + 1, projection='3d')\n    plot_paths(ax, traj, elev=elev, azim=azim)\n"
-        "    ax.set_title(f'elev {elev}, azim {azim}')",
+        "md:## Trajectories of the six spacecraft: a 3-D view and the three projections",
+        "from formation_jax.plotting import plot_paths, plot_top_view\nfig = plt.figure(figsize=(17, 4.5))\n"
+        "plot_paths(fig.add_subplot(1, 4, 1, projection='3d'), traj)\n"
+        "for k, (axes, name) in enumerate((((0, 1), 'top view (x-y)'), ((0, 2), 'x-z'), ((1, 2), 'y-z'))):\n"
+        "    ax = fig.add_subplot(1, 4, k + 2)\n    plot_top_view(ax, traj, axes=axes)\n    ax.set_title(name)\n"
+        "fig.subplots_adjust(left=0.02, right=0.98, wspace=0.35)",
         "md:## The checks of Theorem 1: Hurwitz F_d and the contractivity margin of matrix N",
         "g = sc.gains\nmargin, eps = fj.contractivity_margin(g)\nprint('spectral abscissa of F_d:', fj.spectral_abscissa(g))\n"
         "print('contractivity margin:', margin, 'at eps =', eps)\n"
@@ -48,13 +49,13 @@ paper = nb(
 
 scal = nb(
     [
-        "md:# 02 — Scalability, real communication, and the PDE view\n\nc_N (MODEL.md) against N on chains and "
+        "md:# 02 — Scalability, real communication, and the PDE view\n\nc_N (docs/model.md) against N on chains and "
         "2-D meshes for each communication mode, the z-t heat map, one link's frequency response, and the "
         "paper's PDE model checked against the network. Sizes are small so the notebook runs in CI; "
         "`python -m formation_jax.scalability --out DIR` runs the same sweep up to 10^4 agents.",
         HEADER + "\nfrom formation_jax import scalability, pde\nfrom formation_jax.plotting import plot_heatmap",
         "md:## The SAS sweep\n\nEvery run uses the same fixed-step RK4 simulator (ideal communication keeps its "
-        "exact acceleration loop), one orbit, MODEL.md's seeded initial states. Modes: ideal; every received "
+        "exact acceleration loop), one orbit, docs/model.md's seeded initial states. Modes: ideal; every received "
         "value 0.05 h old; zero-order hold of 0.02 h; no acceleration sent, the receiver filters "
         "s/(0.05 s + 1) of the received momentum.",
         "comms = [scalability.mode_comm(m) for m in scalability.DEFAULT_MODES]\n"
@@ -108,7 +109,7 @@ scal = nb(
         "plt.grid(alpha=.3)",
         "md:### The network against its continuum model as r grows\n\nA smooth initial profile g(z) on chains of r "
         "agents, compared with the continuum solution qt(z, t) = Phi(t) g(z) of the PDE, and the backward "
-        "difference of [finitediffrence] against d qt / dz; independent draws (MODEL.md) for contrast.",
+        "difference of [finitediffrence] against d qt / dz; independent draws (docs/model.md) for contrast.",
         "study = pde.continuum_study(sizes=(8, 32, 128, 512))\n"
         "print(f\"{'r':>4s} {'delta':>8s} {'match':>9s} {'residual':>9s} {'dz err (z_i)':>13s} {'dz err (mid)':>13s} "
         "{'|dz| random':>12s}\")\n"
@@ -179,7 +180,7 @@ tune = nb(
 
 mc = nb(
     [
-        "md:# 04 — A batched dispersion study\n\n512 seeded initial states of MODEL.md on the 8x8 mesh, "
+        "md:# 04 — A batched dispersion study\n\n512 seeded initial states of docs/model.md on the 8x8 mesh, "
         "vmapped (and sharded when there are several devices).",
         HEADER + "\nfrom tuning.montecarlo import rollouts, summarize",
         "sc = fj.paper_sff((8, 8))\nq0, p0 = sc.initial_states(0, 512)\n"

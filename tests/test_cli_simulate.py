@@ -26,9 +26,16 @@ def _cli(*args, **environ):
 
 
 def test_cli_paper_example_writes_outputs(tmp_path):
-    out, png = tmp_path / "out.npz", tmp_path / "fig.png"
-    res = _cli("--mesh", "3x2", "--t-final", "11.84", "--num-saves", "101", "--out", str(out), "--plot", str(png))
+    out, png, gif = tmp_path / "out.npz", tmp_path / "fig.png", tmp_path / "run.gif"
+    res = _cli(
+        "--mesh", "3x2", "--t-final", "11.84", "--num-saves", "101", "--out", str(out), "--plot", str(png),
+        "--animate", str(gif), "--frames", "6",
+    )  # fmt: skip
     assert res.returncode == 0, res.stderr
+    from PIL import Image
+
+    with Image.open(gif) as im:
+        assert im.format == "GIF" and im.n_frames == 6
     data = np.load(out)
     assert data["q"].shape == (101, 6, 3) and data["t"][-1] == pytest.approx(11.84)
     err = data["q"] - data["q_ref"]
@@ -39,6 +46,11 @@ def test_cli_paper_example_writes_outputs(tmp_path):
     assert bad.returncode != 0 and "Traceback" not in bad.stderr
     assert bad.stderr.strip().count("\n") == 0 and "mesh" in bad.stderr
     assert not (tmp_path / "no.npz").exists()
+    for flags, word in ((("--animate", str(tmp_path / "run.avi")), "--animate"), (("--frames", "5"), "--frames")):
+        bad = _cli("--mesh", "3x2", "--out", str(tmp_path / "no.npz"), *flags)
+        assert bad.returncode == 2 and "Traceback" not in bad.stderr, bad.stderr
+        assert bad.stderr.strip().count("\n") == 0 and word in bad.stderr
+        assert not (tmp_path / "no.npz").exists() and not (tmp_path / "run.avi").exists()
 
 
 def test_cli_compilation_cache(tmp_path):
