@@ -1,6 +1,6 @@
 """Side-by-side benchmarks: ``python -m benchmarks.run [--quick]``.
 
-formation_jax against the NumPy/SciPy peer of :mod:`benchmarks.peer`, measured
+formation_jax against the NumPy/SciPy peer of `benchmarks.peer`, measured
 in the same run on the same machine: the paper's network on square meshes, one
 orbit, rtol = atol = 1e-6.  Each measurement runs in its own subprocess, so
 compile time, run time and peak memory (max RSS) are those of that job alone.
@@ -248,6 +248,29 @@ Fifth session (forward and start-up targets):
 * Not kept:
   - XLA's optimisation level 0: compile 0.65 s, but the solve ran 3.4x slower;
   - disabling LLVM's expensive passes, or changing the codegen split count: no change.
+## History of full runs
+
+Full runs of `python -m benchmarks.run` and what moved between them (the tables above are the latest):
+
+* 2026-12-15 00:33 and 00:51 UTC: whole process cold 2.52x and 3.04x the peer; gradient / forward
+  2.67x at N = 1024 and 3.42x at N = 65536, before the reverse pass built the running cost's inputs
+  from one product per stage.
+* 2026-12-15 03:30 UTC, after that change: every target met; gradient / forward 1.81x (N = 1024) and
+  2.02x (N = 65536); the cold whole process only just, 3.01x, in a slow spell (the peer took 12.6 s).
+* 2026-12-15 04:04 UTC, after the mass inverse stopped importing SciPy: every target met; cold whole
+  process 3.57x, warm 5.08x; gradient / forward 1.82x and 1.97x.
+
+A cold run of ours spends about 1.4 s importing jax and diffrax, 1 to 1.7 s in XLA's compile, and
+0.16 s in the solve. Ratios move between runs on this machine: the same job's time varies by up to 2x
+between processes, more in slow spells. With the defaults (1001 saves at rtol 1e-8),
+`formation_jax.simulate --mesh 128x128` takes 9-10 s cold and warm alike, so there the compile is a
+small part.
+
+Not in the benchmark yet: the non-ideal settings on the fixed-step simulator. Measured outside it on
+this machine at N = 16384 (128x128, paper gains, one orbit, 201 saves): `--comm delayed --delay 0.05`
+took 70 s for the whole process (59 s compiled solve, 2400 RK4 steps) against 61 s for a vectorised
+NumPy fixed-step RK4 with a history array on the same dt; `--gain-spread 0.2` (per-agent gains, explicit
+loop) took 151 s whole process (10.5 s compiled solve) against 28 s for a SciPy version.
 """
 
 
@@ -648,7 +671,7 @@ def main(argv=None):
     g = _spawn("grad-jax", gmesh, 1)
     fd = _spawn("fd-peer", gmesh, 15 if not args.quick else 3)
     print("grad", g, fd, flush=True)
-    lines += ["## Gradient of the loss (MODEL.md, one initial state)\n"]
+    lines += ["## Gradient of the loss (docs/model.md, one initial state)\n"]
     if "error" not in g and "error" not in fd:
         nfd = 15 if not args.quick else 3
         fd_total = fd["fd_s"] * (15 / nfd)
