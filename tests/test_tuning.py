@@ -31,8 +31,9 @@ def test_loss_matches_independent_scipy_trapezoid():
     obj = Objective(sc.network, T, rho=1e-2, rtol=1e-10, atol=1e-10, max_steps=100_000)
     loss = float(jax.jit(lambda g, q, p: obj(g, q, p))(sc.gains, jnp.asarray(q0), jnp.asarray(p0)))
     rhs = numpy_rhs(sc.graph, sc.gains, fj.N0, fj.MU)
-    # Fine grid where the fast modes live (rates up to ~83 /h in |u|^2), coarser later.
-    grid = np.unique(np.concatenate([np.linspace(0, 0.6, 24001), np.linspace(0.6, T, 6001)]))
+    # Simpson's rule on a fine grid where the fast modes live (rates up to ~83 /h in |u|^2), coarser
+    # later; each piece has an even number of intervals.
+    pieces = (np.linspace(0, 0.6, 6001), np.linspace(0.6, T, 1501))
     vals = []
     for b in range(2):
         sol = scipy.integrate.solve_ivp(
@@ -45,13 +46,16 @@ def test_loss_matches_independent_scipy_trapezoid():
             dense_output=True,
         )
         assert sol.success
-        ys = sol.sol(grid)
-        f = np.empty(grid.size)
-        for k, t in enumerate(grid):
-            _, u, uff, qref = rhs.parts(t, ys[:, k])
-            q = ys[:18, k].reshape(6, 3)
-            f[k] = np.sum((q - qref) ** 2) + 1e-2 * np.sum((u - uff) ** 2)
-        vals.append(np.trapezoid(f, grid) / (6 * T))
+        total = 0.0
+        for grid in pieces:
+            ys = sol.sol(grid)
+            f = np.empty(grid.size)
+            for k, t in enumerate(grid):
+                _, u, uff, qref = rhs.parts(t, ys[:, k])
+                q = ys[:18, k].reshape(6, 3)
+                f[k] = np.sum((q - qref) ** 2) + 1e-2 * np.sum((u - uff) ** 2)
+            total += scipy.integrate.simpson(f, x=grid)
+        vals.append(total / (6 * T))
     assert loss == pytest.approx(np.mean(vals), rel=1e-6)
 
 
