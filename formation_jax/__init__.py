@@ -13,6 +13,7 @@ import jax as _jax
 _jax.config.update("jax_enable_x64", True)
 
 from . import cli as cli  # noqa: E402
+from . import distributed as distributed
 from . import graphs as graphs
 from . import pde as pde
 from ._discrete import FixedStep as FixedStep

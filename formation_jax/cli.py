@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import tempfile
 
 from .comm import MODES, Comm, Noise, Saturation
 
@@ -25,6 +26,7 @@ __all__ = [
     "plant_kwargs",
     "setting_to_json",
     "enable_compilation_cache",
+    "atomic_write",
 ]
 
 
@@ -174,3 +176,23 @@ def plant_kwargs(args) -> dict:
         "gain_spread": args.gain_spread,
         "hetero_seed": args.hetero_seed,
     }
+
+
+def atomic_write(path: str, writer):
+    """Write a file under a temporary name in its directory, then rename it to ``path``: a file
+    that is there is complete.  ``writer(tmp_path)`` writes it; the temporary file is removed on
+    any error."""
+    d = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(d):
+        raise ValueError(f"output directory {d!r} does not exist")
+    fd, tmp = tempfile.mkstemp(dir=d, suffix=os.path.splitext(path)[1])
+    os.close(fd)
+    try:
+        writer(tmp)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600 files
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)

@@ -26,7 +26,7 @@ import time
 import equinox as eqx
 import numpy as np
 
-from . import _discrete
+from . import _discrete, distributed
 from . import cli as _cli
 from .comm import Comm, Noise, Saturation
 from .control import Gains, load_gains
@@ -88,10 +88,17 @@ def sweep(
 
     ``comms``: a list of `Comm` (default: `DEFAULT_MODES` via `mode_comm`).
     ``plant``: keywords of `formation_jax.paper_sff` (model, truth, spreads).
+
+    In a run of several processes (`formation_jax.distributed`) the runs are dealt out round
+    robin, run k on process k mod P, each on that process's own devices, and every process
+    returns all rows (gathered across processes).  ``progress(row)`` sees this process's rows.
     """
     if not (np.isfinite(alpha) and alpha > 0):
         raise ValueError(f"`alpha` must be > 0 (the bound of the initial errors), got {alpha!r}")
     comms = [mode_comm(m) for m in DEFAULT_MODES] if comms is None else list(comms)
+    import jax
+
+    me, count = jax.process_index(), jax.process_count()
     rows = []
     for graph in graphs:
         for N in sizes:
@@ -105,9 +112,13 @@ def sweep(
             T = sc.t_final if t_final is None else float(t_final)
             for comm in comms:
                 model = _discrete.FixedStep(sc.network, comm, T, saturation=saturation, noise=noise, dt=dt)
+                mine = len(rows) % count == me
                 start = time.perf_counter()
-                res = _run(model, g, q0, p0)
-                peak, peak0, final = (float(res[k]) for k in ("peak", "peak0", "final"))
+                if mine:
+                    res = _run(model, g, q0, p0)
+                    peak, peak0, final = (float(res[k]) for k in ("peak", "peak0", "final"))
+                else:  # another process's run: its numbers are gathered below
+                    peak = peak0 = final = float("nan")
                 row = {
                     "graph": graph,
                     "N": int(np.prod(shape)),
@@ -122,8 +133,16 @@ def sweep(
                     "steps": model.plan.num_steps,
                 }
                 rows.append(row)
-                if progress is not None:
+                if progress is not None and mine:
                     progress(row)
+    if count > 1:
+        from jax.experimental import multihost_utils
+
+        local = np.array([[r["peak"], r["peak0"], r["final"], r["seconds"]] for r in rows])
+        every = np.asarray(multihost_utils.process_allgather(local))  # (processes, runs, 4)
+        for k, r in enumerate(rows):
+            r["peak"], r["peak0"], r["final"], r["seconds"] = (float(v) for v in every[k % count, k])
+            r["c_N"] = r["peak"] / r["peak0"] if np.isfinite(r["peak"]) else float("inf")
     return rows
 
 
@@ -177,6 +196,7 @@ def build_parser():
     ap.add_argument("--dt", type=float, default=None, help="largest RK4 step, hours (default 0.005)")
     ap.add_argument("--gains", default=None, help="gains.json (default the paper's)")
     _cli.add_plant_args(ap)
+    distributed.add_args(ap)
     return ap
 
 
@@ -194,6 +214,7 @@ def run(argv=None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
     try:
+        distributed.initialize_from_args(args)
         graphs = _parse_list(args.graphs, str, "graphs")
         sizes = _parse_list(args.sizes, int, "sizes")
         modes = _parse_list(args.modes, str, "modes")
@@ -224,7 +245,8 @@ def run(argv=None) -> int:
         plant = _cli.plant_kwargs(args)
         if not (np.isfinite(args.alpha) and args.alpha > 0):
             raise ValueError(f"--alpha must be > 0, got {args.alpha}")
-        os.makedirs(args.out, exist_ok=True)
+        if distributed.is_main():
+            os.makedirs(args.out, exist_ok=True)
     except (ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -250,10 +272,15 @@ def run(argv=None) -> int:
         plant=plant,
         progress=progress,
     )
-    with open(os.path.join(args.out, "scalability.csv"), "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=FIELDS)
-        w.writeheader()
-        w.writerows(rows)
+    if not distributed.is_main():  # process 0 writes the outputs
+        return 0
+
+    def write_csv(path):
+        with open(path, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=FIELDS)
+            w.writeheader()
+            w.writerows(rows)
+
     meta = {
         "rows": rows,
         "alpha": args.alpha,
@@ -261,16 +288,22 @@ def run(argv=None) -> int:
         "command": " ".join(sys.argv),
         "setting": {"umax": args.umax, "noise_q": args.noise_q, "noise_p": args.noise_p, **plant},
     }
-    with open(os.path.join(args.out, "scalability.json"), "w") as fh:
-        json.dump(meta, fh, indent=1)
-    plot_sweep(rows, os.path.join(args.out, "scalability.png"), title=f"SAS sweep, alpha = {args.alpha}")
+
+    def write_json(path):
+        with open(path, "w") as fh:
+            json.dump(meta, fh, indent=1)
+
+    title = f"SAS sweep, alpha = {args.alpha}"
+    _cli.atomic_write(os.path.join(args.out, "scalability.png"), lambda path: plot_sweep(rows, path, title=title))
+    _cli.atomic_write(os.path.join(args.out, "scalability.json"), write_json)
+    _cli.atomic_write(os.path.join(args.out, "scalability.csv"), write_csv)
     print(f"wrote {args.out}/scalability.csv, scalability.json, scalability.png")
     return 0
 
 
 def main():
     _cli.enable_compilation_cache()
-    sys.exit(run())
+    distributed.exit(distributed.guard(run))
 
 
 if __name__ == "__main__":

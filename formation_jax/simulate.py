@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import tempfile
 import warnings
 
 import numpy as np
@@ -97,23 +96,6 @@ class _ArgError(Exception):
     pass
 
 
-def _atomic_write(path: str, writer):
-    d = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(d):
-        raise ValueError(f"output directory {d!r} does not exist")
-    fd, tmp = tempfile.mkstemp(dir=d, suffix=os.path.splitext(path)[1])
-    os.close(fd)
-    try:
-        writer(tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600 files
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-
-
 def run(argv=None) -> int:
     ap = build_parser()
     ap.error = lambda msg: (_ for _ in ()).throw(_ArgError(msg))  # one-line errors, no usage dump
@@ -184,16 +166,16 @@ def run(argv=None) -> int:
         )
         c_n = fj.amplification(traj)
         if args.out:
-            _atomic_write(args.out, lambda p: fj.save_trajectory(p, traj))
+            _cli.atomic_write(args.out, lambda p: fj.save_trajectory(p, traj))
         if args.plot:
             from formation_jax.plotting import paper_figure
 
             title = f"mesh {args.mesh}, {args.model} model, {comm.describe()}, c_N = {c_n:.3f}"
-            _atomic_write(args.plot, lambda p: paper_figure(traj, p, title=title))
+            _cli.atomic_write(args.plot, lambda p: paper_figure(traj, p, title=title))
         if args.animate:
             from formation_jax.plotting import animate
 
-            _atomic_write(args.animate, lambda p: animate(traj, p, frames=args.frames))
+            _cli.atomic_write(args.animate, lambda p: animate(traj, p, frames=args.frames))
     except (ValueError, OSError, fj.SimulationError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -172,9 +172,9 @@ class Problem:
                 checkpoints=cfg.checkpoints,
             )
         q, p = sc.initial_states(cfg.seed, cfg.batch)
-        self.train = (shard_batch(jnp.asarray(q)), shard_batch(jnp.asarray(p)))
+        self.train = (shard_batch(q, "batch (--batch)"), shard_batch(p, "batch (--batch)"))
         q, p = sc.initial_states(cfg.seed + VALIDATION_SEED_OFFSET, cfg.val_batch)
-        self.val = (shard_batch(jnp.asarray(q)), shard_batch(jnp.asarray(p)))
+        self.val = (shard_batch(q, "val_batch (--val-batch)"), shard_batch(p, "val_batch (--val-batch)"))
         obj, par = self.objective, self.param
         mu = cfg.barrier
 
@@ -271,6 +271,7 @@ def tune(
     """
     prob = _problem(cfg) if start_gains is None else Problem(cfg, start_gains)
     ckpt = os.path.join(out_dir, "checkpoint.npz") if out_dir else None
+    writes = ckpt is not None and fj.distributed.is_main()  # in a run of several processes, process 0 writes
     if resume:
         if not (ckpt and os.path.exists(ckpt)):
             raise ValueError(f"--resume: no checkpoint in {out_dir!r}")
@@ -325,7 +326,7 @@ def tune(
         )
         history.append(row)
         done_here += 1
-        if ckpt:
+        if writes:
             _save_checkpoint(
                 ckpt,
                 state,

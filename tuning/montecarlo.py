@@ -25,7 +25,7 @@ import numpy as np
 
 import formation_jax as fj
 from tuning.objective import _solve
-from tuning.sharding import batch_sharding, shard_batch
+from tuning.sharding import batch_sharding, pad_batch, shard_batch
 
 __all__ = ["rollouts", "summarize", "batch_sharding"]  # batch_sharding re-exported
 
@@ -112,9 +112,12 @@ def rollouts(
         _cache[key] = fn
     outs = []
     for s in range(0, B, chunk):
-        q, p = jnp.asarray(q0[s : s + chunk]), jnp.asarray(p0[s : s + chunk])
-        q, p = shard_batch(q), shard_batch(p)
-        outs.append(jax.device_get(fn(gains, q, p)))
+        # A chunk that does not divide over the devices is padded with copies of its last sample,
+        # and the padding is dropped from every result: the batch is always split over them all.
+        q, count = pad_batch(q0[s : s + chunk])
+        p, _ = pad_batch(p0[s : s + chunk])
+        out = fj.distributed.gather(fn(gains, shard_batch(q), shard_batch(p)))
+        outs.append({k: v[:count] for k, v in out.items()})
     return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
 
 
@@ -174,12 +177,14 @@ def run(argv=None) -> int:
     ap.add_argument("--chunk", type=int, default=256, help="samples integrated at once (256)")
     ap.add_argument("--out", default=None, help="output directory (default runs/mc-<timestamp>)")
     fj.cli.add_setting_args(ap)
+    fj.distributed.add_args(ap)
     try:
         args = ap.parse_args(argv)
     except SystemExit as exc:
         return int(exc.code or 0)
     t0 = time.perf_counter()
     try:
+        fj.distributed.initialize_from_args(args)
         if args.samples < 2:
             raise ValueError(f"--samples must be >= 2, got {args.samples}")
         shape = fj.graphs.parse_mesh(args.mesh) if args.mesh else most_square_mesh(args.agents)
@@ -193,7 +198,9 @@ def run(argv=None) -> int:
         elif args.dt is not None:
             raise ValueError("--dt is the step of the fixed-step simulator: add --fixed-step or a non-ideal setting")
         out = args.out or os.path.join("runs", time.strftime("mc-%Y%m%d-%H%M%S"))
-        os.makedirs(out, exist_ok=True)
+        main = fj.distributed.is_main()  # process 0 writes; the others only compute their shards
+        if main:
+            os.makedirs(out, exist_ok=True)
         q0, p0 = sc.initial_states(args.seed, args.samples)
         res = rollouts(
             sc.network,
@@ -218,15 +225,23 @@ def run(argv=None) -> int:
         seed=args.seed,
         rho=args.rho,
         devices=len(jax.devices()),
+        processes=jax.process_count(),
         seconds=time.perf_counter() - t0,
         gains=args.gains or "paper",
         truth=args.truth or args.model,
         setting=fj.cli.setting_to_json(comm, saturation, noise),
         integrator="fixed-step RK4, dt = %.4g h" % fixed.plan.dt if fixed is not None else "FusedTsit5 adaptive",
     )
-    with open(os.path.join(out, "summary.json"), "w") as fh:
-        json.dump(summary, fh, indent=2)
-    _figure(res, os.path.join(out, "montecarlo.png"), f"{args.samples} samples, mesh {'x'.join(map(str, shape))}")
+    if not main:
+        return 0
+
+    def write_summary(path):
+        with open(path, "w") as fh:
+            json.dump(summary, fh, indent=2)
+
+    title = f"{args.samples} samples, mesh {'x'.join(map(str, shape))}"
+    fj.cli.atomic_write(os.path.join(out, "montecarlo.png"), lambda path: _figure(res, path, title))
+    fj.cli.atomic_write(os.path.join(out, "summary.json"), write_summary)  # last: it marks a complete run
     print(
         f"{args.samples} samples on {summary['devices']} device(s): loss {summary['loss_mean']:.6g} "
         f"+- {summary['loss_sem']:.2g}, c_N median {summary['c_n_percentiles']['50']:.4f} "
@@ -237,7 +252,7 @@ def run(argv=None) -> int:
 
 def main():
     fj.cli.enable_compilation_cache()
-    sys.exit(run())
+    fj.distributed.exit(fj.distributed.guard(run))
 
 
 if __name__ == "__main__":

@@ -52,6 +52,7 @@ def build_parser():
     ap.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR")
     ap.add_argument("--no-plot", action="store_true", help="skip tuning.png")
     fj.cli.add_setting_args(ap)
+    fj.distributed.add_args(ap)
     return ap
 
 
@@ -146,16 +147,17 @@ def write_outputs(out_dir, result, plot=True):
     if cfg.robust:
         meta["c_N_start"] = result.c_n_start
         meta["c_N_final"] = result.c_n_final
-    if g.per_agent:
-        meta["per_agent"] = {k: np.asarray(getattr(g, k)).tolist() for k in ("K", "Jbar", "Rbar")}
-        mean = fj.Gains(*(np.asarray(getattr(g, k)).mean(axis=0) for k in ("K", "Jbar", "Rbar")))
-        fj.save_gains(os.path.join(out_dir, "gains.json"), mean, note="K/Jbar/Rbar: agent mean", **meta)
-    else:
-        fj.save_gains(os.path.join(out_dir, "gains.json"), g, **meta)
     if plot:
         from tuning.plotting import tuning_figure
 
-        tuning_figure(result, os.path.join(out_dir, "tuning.png"))
+        fj.cli.atomic_write(os.path.join(out_dir, "tuning.png"), lambda path: tuning_figure(result, path))
+    # gains.json last, under a temporary name until complete: it marks a finished run.
+    if g.per_agent:
+        meta["per_agent"] = {k: np.asarray(getattr(g, k)).tolist() for k in ("K", "Jbar", "Rbar")}
+        mean = fj.Gains(*(np.asarray(getattr(g, k)).mean(axis=0) for k in ("K", "Jbar", "Rbar")))
+        meta["note"] = "K/Jbar/Rbar: agent mean"
+        g = mean
+    fj.cli.atomic_write(os.path.join(out_dir, "gains.json"), lambda path: fj.save_gains(path, g, **meta))
 
 
 def run(argv=None) -> int:
@@ -166,6 +168,8 @@ def run(argv=None) -> int:
     except SystemExit as exc:
         return int(exc.code or 0)
     try:
+        fj.distributed.initialize_from_args(args)
+        main = fj.distributed.is_main()  # process 0 writes every file; the others only compute
         if args.resume:
             out_dir = args.resume
             cfg_path = os.path.join(out_dir, "config.json")
@@ -178,22 +182,30 @@ def run(argv=None) -> int:
         else:
             cfg = _config_from_args(args, argv)
             out_dir = args.out or os.path.join("runs", time.strftime("%Y%m%d-%H%M%S"))
-            os.makedirs(out_dir, exist_ok=True)
             start = args.start
-            with open(os.path.join(out_dir, "config.json"), "w") as fh:
-                json.dump({"config": cfg.to_json(), "start": start}, fh, indent=2)
+            if main:
+                os.makedirs(out_dir, exist_ok=True)
+                with open(os.path.join(out_dir, "config.json"), "w") as fh:
+                    json.dump({"config": cfg.to_json(), "start": start}, fh, indent=2)
         start_gains = fj.load_gains(start) if start else None
         comm, saturation, noise = cfg.setting()
         where = comm.describe() + ("" if saturation is None else f", umax {saturation.umax}")
         where += "" if noise is None else f", noise q {noise.q_std} p {noise.p_std}"
-        print(
-            f"tuning mesh {'x'.join(map(str, cfg.mesh))} ({cfg.model}), comm {where}, {cfg.steps} steps, "
-            f"batch {cfg.batch}, output {out_dir}",
-            file=sys.stderr,
-        )
+        if main:
+            print(
+                f"tuning mesh {'x'.join(map(str, cfg.mesh))} ({cfg.model}), comm {where}, {cfg.steps} steps, "
+                f"batch {cfg.batch}, output {out_dir}",
+                file=sys.stderr,
+            )
         result = tune(
-            cfg, out_dir=out_dir, resume=bool(args.resume), start_gains=start_gains, progress=Progress(cfg.steps)
+            cfg,
+            out_dir=out_dir,
+            resume=bool(args.resume),
+            start_gains=start_gains,
+            progress=Progress(cfg.steps) if main else None,
         )
+        if not main:
+            return 0
         write_outputs(out_dir, result, plot=not args.no_plot)
     except KeyboardInterrupt:
         print(f"\ninterrupted; continue with: python -m tuning.optimize --resume {out_dir}", file=sys.stderr)
@@ -219,7 +231,7 @@ def _terminate(signum, frame):
 def main():
     signal.signal(signal.SIGTERM, _terminate)
     fj.cli.enable_compilation_cache()
-    sys.exit(run())
+    fj.distributed.exit(fj.distributed.guard(run))
 
 
 class _CallableModule(type(sys)):

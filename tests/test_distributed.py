@@ -1,0 +1,151 @@
+"""Runs over several real processes (JAX's distributed runtime on localhost, CPU collectives).
+
+Every test starts separate Python processes, as a cluster launcher would: one coordinator
+(process 0) and its peers, each with its own CPU device.
+"""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# A process that SIGKILLs itself right after its first tuning step, as a crashed host would.
+DIE_AFTER_ONE_STEP = """
+import functools, os, signal, sys
+import tuning._tune, tuning.optimize
+real = tuning._tune.tune
+def tune(*args, **kwargs):
+    real(*args, stop_after=1, **kwargs)
+    os.kill(os.getpid(), signal.SIGKILL)
+tuning.optimize.tune = tune
+sys.argv = ["tuning.optimize", *sys.argv[1:]]
+tuning.optimize.main()
+"""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def _env():
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env.pop("XLA_FLAGS", None)  # one CPU device per process
+    return env
+
+
+def _start(args, script=None):
+    cmd = [sys.executable, "-c", script, *args] if script else [sys.executable, "-m", *args]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(), cwd=ROOT)
+
+
+def _wait(procs, timeout=600):
+    out = []
+    for p in procs:
+        stdout, stderr = p.communicate(timeout=timeout)
+        out.append((p.returncode, stdout, stderr))
+    return out
+
+
+def _flags(port, k, n=2):
+    return ["--coordinator", f"localhost:{port}", "--num-processes", str(n), "--process-id", str(k)]
+
+
+def test_monte_carlo_on_two_processes_equals_one(tmp_path):
+    # 9 samples in chunks of 4: the last chunk (1 sample) is padded to the 2 devices and cut back.
+    common = ["tuning.montecarlo", "--mesh", "2x2", "--samples", "9", "--chunk", "4", "--t-final", "2"]
+    common += ["--num-saves", "11"]
+    port = _free_port()
+    procs = [_start([*common, "--out", str(tmp_path / f"two{k}"), *_flags(port, k)]) for k in (1, 0)]
+    one = _start([*common, "--out", str(tmp_path / "one")])
+    (rc1, _, err1), (rc0, out0, err0), (rc, _, err) = _wait([*procs, one])
+    assert rc == 0, err
+    assert rc0 == 0 and rc1 == 0, err0 + err1
+    assert not (tmp_path / "two1").exists()  # only process 0 writes
+    single = json.loads((tmp_path / "one" / "summary.json").read_text())
+    double = json.loads((tmp_path / "two0" / "summary.json").read_text())
+    assert single["devices"] == 1 and double["devices"] == 2 and double["processes"] == 2
+    assert double["samples"] == single["samples"] == 9 and double["failed"] == 0
+    assert double["loss_mean"] == pytest.approx(single["loss_mean"], rel=1e-9)
+    assert double["loss_sem"] == pytest.approx(single["loss_sem"], rel=1e-9)
+    assert double["c_n_max"] == pytest.approx(single["c_n_max"], rel=1e-9)
+    assert "2 device(s)" in out0
+
+
+def test_tuning_on_two_processes_survives_a_dead_process_and_resumes(tmp_path):
+    """Two processes tune; process 1 dies after the first step.  Process 0 then fails at the next
+    collective and exits non-zero, leaving no gains.json; resumed on two processes, the run ends
+    with the gains of an uninterrupted single-process run."""
+    common = ["--mesh", "2x2", "--steps", "2", "--batch", "2", "--val-batch", "2", "--horizon", "1", "--no-plot"]
+    common += ["--distributed-timeout", "10"]
+    one = _start(["tuning.optimize", *common, "--out", str(tmp_path / "one")])
+    run = tmp_path / "two"
+    port = _free_port()
+    dying = _start([*common, "--out", str(tmp_path / "unused"), *_flags(port, 1)], script=DIE_AFTER_ONE_STEP)
+    main = _start(["tuning.optimize", *common, "--out", str(run), *_flags(port, 0)])
+    t0 = time.monotonic()
+    (rc1, _, _), (rc0, _, err0) = _wait([dying, main])
+    assert rc1 == -signal.SIGKILL
+    assert rc0 not in (0, -signal.SIGKILL), err0  # failed by itself, not killed
+    assert time.monotonic() - t0 < 120  # within the 10 s timeout of the dead peer, compile included
+    assert err0.strip().splitlines()[-1].startswith("error: "), err0[-2000:]  # one line of its own
+    assert (run / "checkpoint.npz").exists() and not (run / "gains.json").exists()
+    assert not (tmp_path / "unused").exists()
+    port = _free_port()
+    again = ["tuning.optimize", "--resume", str(run), "--distributed-timeout", "10"]
+    procs = [_start([*again, *_flags(port, k)]) for k in (1, 0)]
+    (rc1, _, err1), (rc0, _, err0), (rc, _, err) = _wait([*procs, one])
+    assert rc == 0, err
+    assert rc0 == 0 and rc1 == 0, err0 + err1
+    resumed = json.loads((run / "gains.json").read_text())
+    single = json.loads((tmp_path / "one" / "gains.json").read_text())
+    for key in ("K", "Jbar", "Rbar"):
+        np.testing.assert_allclose(resumed[key], single[key], rtol=1e-9, atol=1e-12)
+    assert resumed["loss_final"] == pytest.approx(single["loss_final"], rel=1e-9)
+    history = (run / "history.csv").read_text().strip().splitlines()
+    assert len(history) == 1 + 3  # header, step 0 and the two steps
+
+
+def test_unreachable_coordinator_fails_in_one_line_after_the_timeout(tmp_path):
+    port = _free_port()  # nobody serves it
+    t0 = time.monotonic()
+    proc = _start(
+        ["tuning.montecarlo", "--mesh", "2x2", "--samples", "4", "--out", str(tmp_path / "mc"), *_flags(port, 1)]
+        + ["--distributed-timeout", "3"]
+    )
+    ((rc, out, err),) = _wait([proc], timeout=120)
+    elapsed = time.monotonic() - t0
+    assert rc == 1, err
+    assert err.strip().count("\n") == 0 and "--distributed-timeout" in err and f"localhost:{port}" in err, err
+    assert 3 <= elapsed < 60
+    assert not (tmp_path / "mc").exists()
+
+
+@pytest.mark.parametrize(
+    "flags, word",
+    [
+        (["--coordinator", "localhost:1234"], "--num-processes, --process-id must be given"),
+        (["--coordinator", "nohost", "--num-processes", "2", "--process-id", "0"], "--coordinator must be HOST:PORT"),
+        (["--coordinator", "h:1", "--num-processes", "2", "--process-id", "2"], "--process-id must be in 0..1"),
+        (["--distributed-timeout", "0"], "--distributed-timeout must be a positive"),
+    ],
+)
+def test_bad_distributed_flags_are_one_line_errors(flags, word, capsys, tmp_path):
+    from formation_jax.scalability import run as sweep_run
+    from tuning.montecarlo import run as mc_run
+    from tuning.optimize import run as tune_run
+
+    for run, extra in ((mc_run, []), (tune_run, []), (sweep_run, ["--out", str(tmp_path / "s")])):
+        assert run([*extra, *flags]) == 2
+        err = capsys.readouterr().err
+        assert err.strip().count("\n") == 0 and word in err, err
+    assert not (tmp_path / "s").exists()
