@@ -128,31 +128,34 @@ def initialize(coordinator=None, num_processes=None, process_id=None, timeout: f
     where = coordinator or os.environ.get("JAX_COORDINATOR_ADDRESS") or "the cluster's coordinator"
     done = threading.Event()
 
+    expected = f"all {num_processes} processes" if num_processes else "all the processes"
+
     def expire():
         if not done.is_set():
             abort(
-                f"the distributed runtime did not start within {timeout:g} s: could not reach {where}, or not all "
-                f"{num_processes or ''} processes connected (--distributed-timeout)".replace("all  ", "all ")
+                f"the distributed runtime did not start within {timeout:g} s: could not reach {where}, or not "
+                f"{expected} connected (--distributed-timeout)"
             )
 
     timer = threading.Timer(timeout, expire)
     timer.daemon = True
     timer.start()
     try:
-        # JAX's own timeout (which aborts the process with a stack dump) is set past ours.
+        # JAX's own timeouts (which abort the process with a stack dump) are set past ours.
         jax.distributed.initialize(
             coordinator_address=coordinator,
             num_processes=num_processes,
             process_id=process_id,
             initialization_timeout=int(timeout) + 60,
+            heartbeat_timeout_seconds=int(timeout) + 60,
         )
+        global _index
+        _index = jax.process_index()  # brings the backend up (the processes exchange their devices)
     except Exception as exc:  # e.g. the coordinator's port is taken
         done.set()
         abort(f"the distributed runtime did not start: {_one_line(exc)}")
     done.set()
     timer.cancel()
-    global _index
-    _index = jax.process_index()  # also brings the backend up, inside the timeout; kept for `abort`
     _active = True
     _watch(timeout)
     return True
@@ -168,9 +171,10 @@ def _watch(timeout: float):
     moved for ``timeout`` seconds (it died or hangs) or the coordinator is gone.  A process that
     finished marks itself done first (`exit`), so the others do not wait for it.
 
-    JAX's own heartbeat (which ends the processes with a stack dump) is left at its default, past
-    this one for the usual timeouts, and gloo's collectives do not notice a peer that dies while
-    they wait on it."""
+    A collective notices a peer that died while it waits (gloo's connection closes), but a peer
+    that hangs, or dies while the others compute without collectives, is noticed only here.
+    JAX's own heartbeat, which would end the processes with a stack dump, is set past this one
+    (`initialize`)."""
     import time
 
     import jax
