@@ -17,6 +17,7 @@ from . import distributed as distributed
 from . import graphs as graphs
 from . import pde as pde
 from ._discrete import FixedStep as FixedStep
+from ._shard import shard_agents as shard_agents
 from ._simulate import SimulationError as SimulationError  # noqa: E402
 from ._simulate import Trajectory as Trajectory
 from ._simulate import astype as astype

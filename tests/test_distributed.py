@@ -81,6 +81,27 @@ def test_monte_carlo_on_two_processes_equals_one(tmp_path):
     assert "2 device(s)" in out0
 
 
+def test_sweep_on_two_processes_equals_one(tmp_path):
+    """The SAS sweep deals its runs out over the processes and gathers every row back."""
+    common = ["formation_jax.scalability", "--graphs", "chain,mesh", "--sizes", "4", "--modes", "ideal,delayed"]
+    common += ["--t-final", "0.5"]
+    port = _free_port()
+    procs = [_start([*common, "--out", str(tmp_path / f"two{k}"), *_flags(port, k)]) for k in (1, 0)]
+    one = _start([*common, "--out", str(tmp_path / "one")])
+    (rc1, out1, err1), (rc0, out0, err0), (rc, _, err) = _wait([*procs, one])
+    assert rc == 0, err
+    assert rc0 == 0 and rc1 == 0, err0 + err1
+    assert not (tmp_path / "two1").exists()
+    assert out0.count("c_N=") == 2 and out1.count("c_N=") == 2  # each process ran two of the four
+    single = json.loads((tmp_path / "one" / "scalability.json").read_text())["rows"]
+    double = json.loads((tmp_path / "two0" / "scalability.json").read_text())["rows"]
+    assert [(r["graph"], r["setting"]) for r in double] == [(r["graph"], r["setting"]) for r in single]
+    for a, b in zip(single, double):
+        for key in ("c_N", "peak", "peak0", "final"):
+            assert b[key] == pytest.approx(a[key], rel=1e-12), (a, b)
+
+
+@pytest.mark.slow  # about 90 s of three tuning processes: `python -m pytest -m slow`
 def test_tuning_on_two_processes_survives_a_dead_process_and_resumes(tmp_path):
     """Two processes tune; process 1 dies after the first step.  Process 0 then fails at the next
     collective and exits non-zero, leaving no gains.json; resumed on two processes, the run ends
@@ -149,3 +170,43 @@ def test_bad_distributed_flags_are_one_line_errors(flags, word, capsys, tmp_path
         err = capsys.readouterr().err
         assert err.strip().count("\n") == 0 and word in err, err
     assert not (tmp_path / "s").exists()
+
+
+AGENT_SHARDS = """
+import json
+import jax
+import numpy as np
+import formation_jax as fj
+
+out = {"devices": len(jax.devices())}
+for name, comm in (("ideal", None), ("delayed", fj.Comm("delayed", delay=0.05))):
+    sc = fj.paper_sff((8, 8))
+    x0 = sc.initial_state(3)
+    kw = dict(t_final=2.0, num_saves=11, comm=comm)
+    one = fj.simulate(sc.network, x0, sc.gains, **kw)
+    net, xs = fj.shard_agents(sc.network, x0)
+    many = fj.simulate(net, xs, sc.gains, **kw)
+    scale = np.abs(np.asarray(one.q)).max()
+    out[name] = {
+        "q": float(np.abs(np.asarray(many.q) - np.asarray(one.q)).max() / scale),
+        "p": float(np.abs(np.asarray(many.p) - np.asarray(one.p)).max() / np.abs(np.asarray(one.p)).max()),
+        "input_devices": len(xs[0].sharding.device_set),
+        "output_devices": len(many.q.sharding.device_set),
+        "output_replicated": bool(many.q.sharding.is_fully_replicated),
+    }
+print(json.dumps(out))
+"""
+
+
+def test_one_formation_sharded_over_four_devices_equals_one_device():
+    env = dict(_env(), XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    res = subprocess.run(
+        [sys.executable, "-c", AGENT_SHARDS], capture_output=True, text=True, env=env, cwd=ROOT, timeout=600
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert out["devices"] == 4
+    for name in ("ideal", "delayed"):
+        r = out[name]
+        assert r["input_devices"] == 4 and r["output_devices"] == 4 and not r["output_replicated"], r
+        assert r["q"] < 1e-12 and r["p"] < 1e-12, r
