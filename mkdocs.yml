@@ -95,5 +95,6 @@ nav:
       - Settings beyond the paper: api/settings.md
       - Solvers: api/solvers.md
       - PDE view, scalability, plots: api/analysis.md
+      - Devices and processes: api/devices.md
       - tuning: api/tuning.md
   - Benchmarks: benchmarks.md
