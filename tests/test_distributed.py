@@ -210,3 +210,44 @@ def test_one_formation_sharded_over_four_devices_equals_one_device():
         r = out[name]
         assert r["input_devices"] == 4 and r["output_devices"] == 4 and not r["output_replicated"], r
         assert r["q"] < 1e-12 and r["p"] < 1e-12, r
+
+
+def test_cluster_launchers_are_detected_and_a_plain_run_is_not(monkeypatch):
+    from formation_jax import distributed
+
+    for key in list(os.environ):
+        if key.startswith(("SLURM_", "OMPI_", "JAX_COORDINATOR")):
+            monkeypatch.delenv(key)
+    assert not distributed._launched_by_cluster()
+    assert distributed.initialize() is False and not distributed.is_active()  # a plain run: no runtime
+    slurm = dict(SLURM_JOB_ID="7", SLURM_STEP_NODELIST="n[1-2]", SLURM_PROCID="0", SLURM_LOCALID="0")
+    for key, value in slurm.items():
+        monkeypatch.setenv(key, value)
+    monkeypatch.setenv("SLURM_NTASKS", "1")
+    assert not distributed._launched_by_cluster()  # srun with one task
+    monkeypatch.setenv("SLURM_NTASKS", "2")
+    assert distributed._launched_by_cluster()
+    for key in (*slurm, "SLURM_NTASKS"):
+        monkeypatch.delenv(key)
+    monkeypatch.setenv("OMPI_MCA_orte_hnp_uri", "123.0;tcp://10.0.0.1:1234")
+    monkeypatch.setenv("OMPI_COMM_WORLD_SIZE", "4")
+    assert distributed._launched_by_cluster()
+    monkeypatch.delenv("OMPI_MCA_orte_hnp_uri")
+    monkeypatch.setenv("JAX_COORDINATOR_ADDRESS", "host0:1234")
+    assert distributed._launched_by_cluster()
+
+
+def test_uneven_tuning_batch_is_refused_not_left_unsharded(tmp_path):
+    env = dict(_env(), XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    res = subprocess.run(
+        [sys.executable, "-m", "tuning.optimize", "--mesh", "2x2", "--batch", "3", "--out", str(tmp_path / "t")],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=ROOT,
+        timeout=300,
+    )
+    assert res.returncode == 2, res.stderr
+    err = res.stderr.strip().splitlines()[-1]
+    assert err.startswith("error: ") and "--batch" in err and "multiple of the 2 devices" in err, res.stderr
+    assert not (tmp_path / "t").exists()  # refused before anything was written

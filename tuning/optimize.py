@@ -21,6 +21,7 @@ import numpy as np
 
 import formation_jax as fj
 from tuning._tune import VALIDATION_SEED_OFFSET, TuneConfig, most_square_mesh, tune
+from tuning.sharding import batch_sharding
 
 
 def build_parser():
@@ -181,6 +182,9 @@ def run(argv=None) -> int:
             start = stored.get("start")
         else:
             cfg = _config_from_args(args, argv)
+            # Batches must divide over the devices (refused here, before anything is written).
+            batch_sharding(cfg.batch, "batch (--batch)")
+            batch_sharding(cfg.val_batch, "val_batch (--val-batch)")
             out_dir = args.out or os.path.join("runs", time.strftime("%Y%m%d-%H%M%S"))
             start = args.start
             if main:
