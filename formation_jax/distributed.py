@@ -1,7 +1,7 @@
 """Several processes, one run: JAX's multi-controller runtime for the command-line tools.
 
 A study that outgrows one machine runs the same command once per process (one per host, or one
-per GPU), every process with the same arguments.  After :func:`initialize` (JAX's
+per GPU), every process with the same arguments.  After `initialize` (JAX's
 ``jax.distributed.initialize``) ``jax.devices()`` lists the devices of every process, the batch
 axis of a Monte Carlo study or a tuning batch is split over all of them, and the results are
 gathered back on every process (``jax.experimental.multihost_utils``).  Process 0 writes the
@@ -18,9 +18,10 @@ How a run is started:
 
 Failures end every process, never hang it: a process that cannot reach the coordinator (or a
 coordinator whose peers never arrive) stops after ``--distributed-timeout`` seconds with one line
-on stderr and exit status 1; when a process dies during the run, the others fail at their next
-collective and stop the same way.  Since only process 0 writes, and it writes each file under a
-temporary name before renaming it, no output is left looking complete.
+on stderr and exit status 1; when a process dies during the run, the others stop the same way at
+their next collective, or once it has not answered for ``--distributed-timeout`` seconds.  Since
+only process 0 writes, and it writes each file under a temporary name before renaming it, no output
+is left looking complete.
 """
 
 from __future__ import annotations
@@ -232,12 +233,12 @@ def _mark_done():
 
 
 def initialize_from_args(args) -> bool:
-    """:func:`initialize` from the flags of :func:`add_args`."""
+    """`initialize` from the flags of `add_args`."""
     return initialize(args.coordinator, args.num_processes, args.process_id, args.distributed_timeout)
 
 
 def is_active() -> bool:
-    """True after :func:`initialize` started the runtime in this process."""
+    """True after `initialize` started the runtime in this process."""
     return _active
 
 
@@ -301,7 +302,7 @@ def abort(message: str, status: int = 1):
 
 def guard(run, *args, **kwargs) -> int:
     """Call ``run(*args, **kwargs)``; in a run of several processes, any exception (a collective
-    that failed because another process died, or a bug) ends this process through :func:`abort`
+    that failed because another process died, or a bug) ends this process through `abort`
     instead of waiting for the others."""
     try:
         return run(*args, **kwargs)  # `run` itself starts the runtime (it parses the flags)

@@ -24,6 +24,7 @@ import sys
 import time
 
 import equinox as eqx
+import jax
 import numpy as np
 
 from . import _discrete, distributed
@@ -96,8 +97,6 @@ def sweep(
     if not (np.isfinite(alpha) and alpha > 0):
         raise ValueError(f"`alpha` must be > 0 (the bound of the initial errors), got {alpha!r}")
     comms = [mode_comm(m) for m in DEFAULT_MODES] if comms is None else list(comms)
-    import jax
-
     me, count = jax.process_index(), jax.process_count()
     rows = []
     for graph in graphs:
