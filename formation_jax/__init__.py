@@ -17,6 +17,8 @@ from . import distributed as distributed
 from . import graphs as graphs
 from . import pde as pde
 from ._discrete import FixedStep as FixedStep
+from ._link import LinkResponse as LinkResponse
+from ._link import link_response as link_response
 from ._shard import shard_agents as shard_agents
 from ._simulate import SimulationError as SimulationError  # noqa: E402
 from ._simulate import Trajectory as Trajectory
