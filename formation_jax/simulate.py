@@ -143,6 +143,12 @@ def run(argv=None) -> int:
             raise ValueError("--dt is the step of the non-ideal simulator; the ideal network is adaptive (use --rtol)")
         if absc >= 0:
             warnings.warn(f"F_d is not Hurwitz (spectral abscissa {absc:.3g}); running anyway", stacklevel=2)
+        from formation_jax.design import design_report, warnings_of
+
+        # The design report's checks (link gain and lag; with --umax, the actuator): warn, never refuse.
+        report = design_report(sc, gains, comm, saturation, args.t_final, actuator=saturation is not None)
+        for line in warnings_of(report):
+            warnings.warn(line, stacklevel=2)
         if margin <= 0:
             warnings.warn(
                 f"the contractivity check fails (margin {margin:.3g} <= 0); it is sufficient, "
@@ -195,6 +201,7 @@ def run(argv=None) -> int:
 
 def main():
     _cli.enable_compilation_cache()
+    warnings.formatwarning = lambda message, *args, **kwargs: f"warning: {message}\n"  # one line each
     sys.exit(run())
 
 
