@@ -63,3 +63,56 @@ def test_link_response_peaks_lags_and_errors():
         fj.link_response(fj.Gains(*(np.broadcast_to(getattr(g, k), (4, 3, 3)) for k in ("K", "Jbar", "Rbar"))))
     with pytest.raises(ValueError, match="`w` must be"):
         fj.link_response(g, w=[-1.0])
+
+
+def test_tuner_holds_every_iterate_to_the_link_gain_limit():
+    """A guarded optimiser pushed straight up the link's peak gain never accepts an iterate above
+    the limit (a hard check like the contractivity margin), and does accept the steps below it."""
+    import optax
+
+    from tuning import params
+    from tuning.optimizer import check_feasible, guarded
+
+    comm, limit = fj.Comm("estimated", filter_tau=0.05), 1.195
+    par = params.shared()
+    theta0 = np.asarray(par.theta(fj.paper_gains()), float)
+
+    def peak(th):
+        return fj.link_response(par.gains(th), comm).peak_gain
+
+    h = 1e-6
+    up = np.array([(peak(theta0 + h * e) - peak(theta0 - h * e)) / (2 * h) for e in np.eye(theta0.size)])
+    assert peak(theta0) < limit and np.linalg.norm(up) > 0
+
+    def climb(th):  # the loss falls as the link gain rises
+        return -float(np.dot(up, np.asarray(th))), jnp.asarray(-up)
+
+    # Each step raises the gain by about 0.002: the limit is reached after three.
+    tuner = guarded(climb, optax.sgd(2e-3 / np.dot(up, up)), par.gains, margin_floor=1e-4, link=(comm, limit))
+    state = tuner.init(jnp.asarray(theta0))
+    gains_seen, refused = [], 0
+    for _ in range(12):
+        state, info = tuner.update(state)
+        refused += (not info.accepted) or info.shrinks > 0
+        gains_seen.append(peak(state.theta))
+        assert info.feasibility.link_gain <= limit
+    assert max(gains_seen) <= limit and max(gains_seen) > peak(theta0)  # it climbed, up to the limit
+    assert refused > 0  # and steps beyond it were cut or refused
+    assert not check_feasible(par.gains(theta0), 1e-4, link=(comm, 1.1)).ok  # the paper gains: 1.189 > 1.1
+
+
+def test_impossible_link_gain_limits_are_refused_at_the_start(tmp_path, capsys):
+    from tuning import TuneConfig
+    from tuning.optimize import run
+
+    with pytest.raises(ValueError, match="cannot be met by any gains with estimated accelerations"):
+        TuneConfig(comm="estimated", filter_tau=0.05, max_link_gain=1.0)
+    with pytest.raises(ValueError, match="peak gain is >= 1"):
+        TuneConfig(max_link_gain=0.9)
+    TuneConfig(comm="delayed", delay=0.05, max_link_gain=1.0)  # a delay's gain is exactly 1: allowed
+    out = tmp_path / "t"
+    args = ["--mesh", "2x2", "--comm", "estimated", "--filter-tau", "0.05", "--max-link-gain", "1", "--out", str(out)]
+    assert run(args) == 2
+    err = capsys.readouterr().err
+    assert err.strip().count("\n") == 0 and "--max-link-gain" in err and "cannot be met" in err
+    assert not out.exists()

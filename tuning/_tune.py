@@ -77,6 +77,7 @@ class TuneConfig:
     noise_p: float = 0.0
     noise_seed: int = 0
     dt: float | None = None
+    max_link_gain: float | None = None  # hard limit on one link's peak gain (None: no limit)
     command: str = ""
 
     def __post_init__(self):
@@ -102,7 +103,26 @@ class TuneConfig:
             v = getattr(self, name)
             if v not in ("nonlinear", "cw", "j2") and not (name == "truth" and v is None):
                 raise ValueError(f"`{name}` must be 'nonlinear', 'cw' or 'j2', got {v!r}")
-        self.setting()  # validates the communication / actuator / sensor fields
+        comm = self.setting()[0]  # validates the communication / actuator / sensor fields
+        g = self.max_link_gain
+        if g is not None:
+            name = "`max_link_gain` (--max-link-gain)"
+            if not (isinstance(g, (int, float)) and np.isfinite(g) and g > 0):
+                raise ValueError(f"{name} must be a positive number, got {g!r}")
+            if self.gains_kind != "shared":
+                raise ValueError(f"{name} needs shared gains: one link's gain is defined for identical agents")
+            if comm.drop_prob > 0:
+                raise ValueError(f"{name}: a lossy link (drop_prob > 0) is not time-invariant and has no link gain")
+            if g < 1:
+                raise ValueError(
+                    f"{name} = {g:g} cannot be met by any gains: every link passes a constant offset with gain "
+                    "exactly 1 (T(0) = I), so its peak gain is >= 1"
+                )
+            if comm.mode == "estimated" and g <= 1:
+                raise ValueError(
+                    f"{name} = {g:g} cannot be met by any gains with estimated accelerations: one such link's gain "
+                    "exceeds 1 at low frequencies for every choice of gains (docs/model.md, one link's transfer)"
+                )
 
     def setting(self):
         """``(comm, saturation, noise)`` of the loss (ValueError naming the field if invalid)."""
@@ -185,7 +205,10 @@ class Problem:
         self._vg = jax.jit(jax.value_and_grad(train_loss))
         self._val = jax.jit(lambda th, q0, p0: obj(par.gains(th), q0, p0))
         self.optimizer = make_optimizer(cfg.lr, cfg.schedule, cfg.steps)
-        self.tuner = guarded(self.value_and_grad, self.optimizer, self.gains_of, cfg.margin_floor, cfg.max_shrink)
+        self.link = None if cfg.max_link_gain is None else (cfg.setting()[0], float(cfg.max_link_gain))
+        self.tuner = guarded(
+            self.value_and_grad, self.optimizer, self.gains_of, cfg.margin_floor, cfg.max_shrink, link=self.link
+        )
 
     def gains_of(self, theta):
         return self.param.gains(theta)
@@ -286,7 +309,7 @@ def tune(
         theta0 = prob.theta0()
         state = prob.tuner.init(theta0)  # raises a clear error on an infeasible start
         loss_initial = prob.validation_loss(theta0)
-        feas = check_feasible(prob.gains_of(theta0), cfg.margin_floor)
+        feas = check_feasible(prob.gains_of(theta0), cfg.margin_floor, link=prob.link)
         history = [
             dict(
                 step=0,
@@ -361,7 +384,7 @@ def tune(
         best_step=int(best_step),
         loss_initial=float(loss_initial),
         loss_final=float(best_val),
-        feasibility=check_feasible(gains, cfg.margin_floor),
+        feasibility=check_feasible(gains, cfg.margin_floor, link=prob.link),
         history=history,
         scenario=prob.scenario,
         config=cfg,

@@ -42,6 +42,9 @@ def build_parser():
         "--seed", type=int, default=d.seed, help=f"training seed (validation: seed + {VALIDATION_SEED_OFFSET})"
     )
     ap.add_argument("--margin-floor", type=float, default=d.margin_floor, help="minimum contractivity margin")
+    ap.add_argument(
+        "--max-link-gain", type=float, default=None, help="hold every accepted iterate to a peak link gain <= this"
+    )
     ap.add_argument("--barrier", type=float, default=d.barrier, help="weight of the smooth contractivity barrier")
     ap.add_argument("--gains-kind", default=d.gains_kind, choices=("shared", "per_agent", "field"))
     ap.add_argument("--field-degree", type=int, default=d.field_degree, help="polynomial degree of gain fields")
@@ -111,6 +114,7 @@ def _config_from_args(args, argv) -> TuneConfig:
         horizon=args.horizon,
         seed=args.seed,
         margin_floor=args.margin_floor,
+        max_link_gain=args.max_link_gain,
         gains_kind=args.gains_kind,
         field_degree=args.field_degree,
         val_every=args.val_every,
@@ -141,6 +145,8 @@ def write_outputs(out_dir, result, plot=True):
         batch=cfg.batch,
         val_batch=cfg.val_batch,
         margin_floor=cfg.margin_floor,
+        max_link_gain=cfg.max_link_gain,
+        link_peak_gain=None if cfg.max_link_gain is None else result.feasibility.link_gain,
         setting=fj.cli.setting_to_json(*cfg.setting()),
         truth=cfg.truth or cfg.model,
         command=cfg.command,

@@ -28,14 +28,23 @@ class Feasibility(NamedTuple):
     abscissa: float
     margin: float
     eps: float
+    link_gain: float = float("nan")  # peak gain of one link, when a limit is set
 
 
-def check_feasible(gains: fj.Gains, margin_floor: float, M=None) -> Feasibility:
-    """docs/model.md's constraints on concrete gains (structure is guaranteed by theta)."""
+def check_feasible(gains: fj.Gains, margin_floor: float, M=None, link=None) -> Feasibility:
+    """docs/model.md's constraints on concrete gains (structure is guaranteed by theta).
+
+    ``link``: optional ``(comm, max_gain)``: the peak gain of one link under ``comm``
+    (`formation_jax.link_response`) must also be <= ``max_gain``."""
     absc = fj.spectral_abscissa(gains)
     margin, eps = fj.contractivity_margin(gains, M)
     ok = bool(np.isfinite(absc) and absc < 0 and margin >= margin_floor)
-    return Feasibility(ok, absc, margin, eps)
+    link_gain = float("nan")
+    if link is not None:
+        comm, max_gain = link
+        link_gain = fj.link_response(gains, comm, M=M).peak_gain
+        ok = ok and link_gain <= max_gain
+    return Feasibility(ok, absc, margin, eps, link_gain)
 
 
 class TunerState(NamedTuple):
@@ -82,6 +91,7 @@ def guarded(
     margin_floor: float = 1e-3,
     max_shrink: int = 6,
     M=None,
+    link=None,
 ) -> Tuner:
     """Build ``init(theta) -> TunerState`` and ``update(state) -> (state, StepInfo)``.
 
@@ -90,18 +100,20 @@ def guarded(
     the optax step from the stored gradient and tries ``theta + 2^-k delta``
     (k = 0..max_shrink) until a candidate is feasible with a finite loss and
     gradient; the optax state advances either way (its moments keep the
-    gradient history), the parameters only on acceptance.
+    gradient history), the parameters only on acceptance.  ``link = (comm, max_gain)`` adds the
+    peak link gain to the feasibility checks (`check_feasible`).
     """
     opt_update = jax.jit(optimizer.update)
 
     def init_fn(theta) -> TunerState:
         theta = jnp.asarray(theta)
-        feas = check_feasible(gains_of(theta), margin_floor, M)
+        feas = check_feasible(gains_of(theta), margin_floor, M, link)
         if not feas.ok:
+            extra = "" if link is None else f", peak link gain {feas.link_gain:.4g} (must be <= {link[1]:g})"
             raise ValueError(
                 f"the starting gains are infeasible: spectral abscissa {feas.abscissa:.4g} "
                 f"(must be < 0), contractivity margin {feas.margin:.4g} (must be >= "
-                f"margin_floor = {margin_floor:g})"
+                f"margin_floor = {margin_floor:g}){extra}"
             )
         loss, grad = value_and_grad(theta)
         if not np.isfinite(float(loss)):
@@ -112,14 +124,14 @@ def guarded(
         updates, opt_state = opt_update(state.grad, state.opt_state, state.theta)
         for k in range(max_shrink + 1):
             cand = state.theta + updates * (0.5**k)
-            feas = check_feasible(gains_of(cand), margin_floor, M)
+            feas = check_feasible(gains_of(cand), margin_floor, M, link)
             if not feas.ok:
                 continue
             loss, grad = value_and_grad(cand)
             if np.isfinite(float(loss)) and bool(jnp.all(jnp.isfinite(grad))):
                 new = TunerState(cand, opt_state, loss, grad, state.step + 1)
                 return new, StepInfo(True, k, float(loss), feas)
-        feas = check_feasible(gains_of(state.theta), margin_floor, M)
+        feas = check_feasible(gains_of(state.theta), margin_floor, M, link)
         new = TunerState(state.theta, opt_state, state.loss, state.grad, state.step + 1)
         return new, StepInfo(False, max_shrink + 1, float(state.loss), feas)
 
