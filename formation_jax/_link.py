@@ -54,30 +54,38 @@ class LinkResponse:
         return self.peak_gain <= 1.0 + 1e-9
 
 
-def _transfer(gains: Gains, comm: Comm, M, s):
+def _transfer(gains: Gains, comm: Comm, M, s, predictor: int = 0):
     """T(s) at complex frequencies ``s`` (W,): (W, n, n)."""
     n = gains.n
     eye = np.eye(n)
     s = np.asarray(s, dtype=complex)[:, None, None]
     if comm.mode == "ideal":
         return np.broadcast_to(eye, (s.shape[0], n, n)).astype(complex)
+    K = np.asarray(gains.K, dtype=float)
+    F = np.asarray(gains.Jbar, dtype=float) - np.asarray(gains.Rbar, dtype=float)
+    if comm.mode == "delayed" and predictor:
+        # The receiver extrapolates over the delay with the received derivatives: q_hat = q + H v
+        # (+ H^2 / 2 a), v_hat = v + H a, a_hat = a; all of them received H late.
+        sh = s * comm.delay
+        taylor_q = 1 + sh + (sh**2 / 2 if predictor >= 2 else 0)
+        taylor_v = 1 + sh
+        right = np.exp(-sh) * (M * s**2 + K * taylor_q - F * s * taylor_v)
+        return np.linalg.solve(M * s**2 - F * s + K, right)
     if comm.mode == "delayed":
         return np.exp(-s * comm.delay) * eye
     if comm.mode == "sampled":  # follower to follower (module doc)
         return np.exp(-s * comm.sample_period) * eye
-    K = np.asarray(gains.K, dtype=float)
-    F = np.asarray(gains.Jbar, dtype=float) - np.asarray(gains.Rbar, dtype=float)
     left = M * s**2 - F * s + K
     right = M * (s**2 / (comm.filter_tau * s + 1.0)) - F * s + K
     return np.linalg.solve(left, right)
 
 
-def _gain(gains, comm, M, w):
-    T = _transfer(gains, comm, M, 1j * np.atleast_1d(np.asarray(w, dtype=float)))
+def _gain(gains, comm, M, w, predictor=0):
+    T = _transfer(gains, comm, M, 1j * np.atleast_1d(np.asarray(w, dtype=float)), predictor)
     return np.linalg.svd(T, compute_uv=False)[:, 0]
 
 
-def link_response(gains: Gains, comm: Comm | None = None, w=None, M=None) -> LinkResponse:
+def link_response(gains: Gains, comm: Comm | None = None, w=None, M=None, predictor: int = 0) -> LinkResponse:
     """The frequency response T(jw) of one link under ``comm`` (module doc), from the neighbour's
     trajectory to the follower's, with its peak gain and where it occurs.
 
@@ -87,6 +95,9 @@ def link_response(gains: Gains, comm: Comm | None = None, w=None, M=None) -> Lin
             link is not time-invariant.
         w: frequencies in rad/h (default 501 points from 0.01 to 1000, log-spaced).
         M: the shared mass matrix M0 (default I).
+        predictor: delayed links only: the receiver extrapolates what it receives over the known
+            delay, to first order (``1``: q + H v, v + H a) or second (``2``: also H^2 / 2 a in q);
+            ``0`` (default) uses the values as received.
 
     Returns:
         A `LinkResponse`: ``T`` (W, n, n), its largest singular value ``gain`` on ``w``, the
@@ -100,6 +111,8 @@ def link_response(gains: Gains, comm: Comm | None = None, w=None, M=None) -> Lin
     comm = Comm() if comm is None else comm
     if not isinstance(comm, Comm):
         raise ValueError(f"`comm` must be a formation_jax Comm, got {type(comm).__name__}")
+    if predictor not in (0, 1, 2) or (predictor and comm.mode != "delayed"):
+        raise ValueError(f"`predictor` must be 0, or 1 or 2 with comm.mode='delayed', got {predictor!r}")
     if comm.drop_prob > 0:
         raise ValueError(
             f"`comm.drop_prob` is {comm.drop_prob}: a lossy link is not time-invariant, so it has no transfer "
@@ -112,31 +125,31 @@ def link_response(gains: Gains, comm: Comm | None = None, w=None, M=None) -> Lin
     w = FREQUENCIES if w is None else np.asarray(w, dtype=float).ravel()
     if w.size == 0 or not np.all(np.isfinite(w)) or np.any(w < 0):
         raise ValueError("`w` must be a non-empty array of frequencies >= 0 (rad/h)")
-    T = _transfer(gains, comm, M, 1j * w)
+    T = _transfer(gains, comm, M, 1j * w, predictor)
     gain = np.linalg.svd(T, compute_uv=False)[:, 0]
     # The peak: the best point of a log grid wide enough for any setting, refined in log w.
     grid = np.logspace(-3, 4, 701)
-    g = _gain(gains, comm, M, grid)
+    g = _gain(gains, comm, M, grid, predictor)
     k = int(np.argmax(g))
     peak, where = float(g[k]), float(grid[k])
-    g0 = float(_gain(gains, comm, M, 0.0)[0])
+    g0 = float(_gain(gains, comm, M, 0.0, predictor)[0])
     if peak <= g0 + 1e-12:
         peak, where = g0, 0.0
     elif 0 < k < grid.size - 1:
         lo, hi = np.log10(grid[k - 1]), np.log10(grid[k + 1])
         for _ in range(60):  # golden section on a unimodal bracket
             a, b = hi - 0.618034 * (hi - lo), lo + 0.618034 * (hi - lo)
-            if _gain(gains, comm, M, 10.0**a)[0] >= _gain(gains, comm, M, 10.0**b)[0]:
+            if _gain(gains, comm, M, 10.0**a, predictor)[0] >= _gain(gains, comm, M, 10.0**b, predictor)[0]:
                 hi = b
             else:
                 lo = a
         x = 10.0 ** (0.5 * (lo + hi))
-        gx = float(_gain(gains, comm, M, x)[0])
+        gx = float(_gain(gains, comm, M, x, predictor)[0])
         if gx > peak:
             peak, where = gx, x
     # Low-frequency lag: -d arg T / dw at w -> 0, from the first diagonal entry (T(0) = I in every setting).
     eps = 1e-4
-    phase = np.angle(_transfer(gains, comm, M, np.array([1j * eps]))[0, 0, 0])
+    phase = np.angle(_transfer(gains, comm, M, np.array([1j * eps]), predictor)[0, 0, 0])
     lag = float(-phase / eps)
     lag = lag if abs(lag) > 1e-9 else 0.0
     return LinkResponse(w=w, T=T, gain=gain, peak_gain=peak, peak_frequency=where, lag=lag)

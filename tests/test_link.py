@@ -116,3 +116,18 @@ def test_impossible_link_gain_limits_are_refused_at_the_start(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.strip().count("\n") == 0 and "--max-link-gain" in err and "cannot be met" in err
     assert not out.exists()
+
+
+def test_a_predictor_removes_the_lag_only_by_amplifying():
+    g = fj.paper_gains()
+    late = fj.Comm("delayed", delay=0.05)
+    plain = fj.link_response(g, late)
+    assert plain.lag == pytest.approx(0.05) and plain.peak_gain == pytest.approx(1.0)
+    for k in (1, 2):
+        r = fj.link_response(g, late, predictor=k)
+        assert abs(r.lag) < 1e-6  # the low-frequency lag is gone
+        assert r.peak_gain > 3.0  # ... and the link amplifies, towards |1 + Rbar H| = 3.115 at high frequency
+    high = fj.link_response(g, late, w=[1e6], predictor=1)
+    assert high.gain[0] == pytest.approx(1 + 42.3 * 0.05, rel=1e-3)
+    with pytest.raises(ValueError, match="`predictor`"):
+        fj.link_response(g, fj.Comm("estimated", filter_tau=0.05), predictor=1)
