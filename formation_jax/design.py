@@ -13,7 +13,8 @@ From the gains, the setting and the graph alone it predicts what a simulation wo
 The transient bound is exact for the CW linearisation with ideal links and identical gains, where
 every agent's tracking error obeys x_i(t) = expm(A t) x_i(0) on its own (docs/model.md, the
 oracle): |u_i - u_i^ff| <= sup_t ||C expm(A t)||_2 max |x_i(0)|, with C = [Hess U - K, F + G] the
-linearised control deviation and max |x_i(0)| that of the seeded perturbation, sqrt(n (1 + 0.25)).
+linearised control deviation (the Hessian of U at the origin: CW's for the nonlinear model) and
+max |x_i(0)| that of the seeded perturbation, sqrt(n (1 + 0.25)).
 In other settings it is the ideal-link value.
 
 ``python -m formation_jax.simulate`` runs the same checks and warns, one line each, when one fails.
@@ -58,36 +59,34 @@ def _feedforward_peaks(net, t_final, num_times=721):
     for s in range(0, ts.size, block):
         chunk = ts[s : s + block]
         chunk = np.concatenate([chunk, np.repeat(chunk[-1:], block - chunk.size)])  # one shape: one compile
-        a, b = peaks(jax.numpy.asarray(chunk))
+        a, b = peaks(jax.device_put(chunk))
         axis, norm = np.maximum(axis, np.asarray(a)), np.maximum(norm, np.asarray(b))
     return axis, norm
 
 
-def _transient_bound(gains, n0, model: str) -> float:
-    """sup_t ||C expm(A t)||_2 max |x(0)| (module doc), with the CW (or J2) Hessian of U."""
+def _transient_bound(gains, agents) -> float | None:
+    """sup_t ||C expm(A t)||_2 max |x(0)| (module doc), with the Hessian of the agents' potential at
+    the formation's origin (the CW one for the nonlinear model); None for per-agent masses."""
+    import jax
     import scipy.linalg
 
+    if agents.M.ndim != 2 or agents.G.ndim != 2 or agents.potential_params is not None:
+        return None
+    n = gains.n
     K = np.asarray(gains.K, float)
     F = np.asarray(gains.Jbar, float) - np.asarray(gains.Rbar, float)
-    w = 2.0 * n0
-    if model == "j2":
-        c = fj.ss_coefficient(55.0, n0)
-        hess = np.diag([-(5 * c**2 - 2) * n0**2, 0.0, (n0 * c) ** 2])
-        w = 2.0 * n0 * c
-    else:  # nonlinear: its linearisation about the reference is CW
-        hess = np.diag([-3.0 * n0**2, 0.0, n0**2])
-    G = np.array([[0.0, -w, 0.0], [w, 0.0, 0.0], [0.0, 0.0, 0.0]])
-    n = K.shape[0]
-    A = np.block([[np.zeros((n, n)), np.eye(n)], [-K, F]])
-    C = np.hstack([hess - K, F + G])
+    Minv = np.linalg.inv(np.asarray(agents.M, float))
+    hess = np.asarray(jax.hessian(agents.potential)(jax.numpy.zeros(n)))
+    G = np.asarray(agents.G, float) + np.asarray(agents.R, float)
+    A = np.block([[np.zeros((n, n)), Minv], [-K, F @ Minv]])
+    C = np.hstack([hess - K, (F + G) @ Minv])
     ts = np.linspace(0.0, 20.0 / max(1e-9, -float(np.linalg.eigvals(A).real.max())), 2001)
     step = scipy.linalg.expm(A * (ts[1] - ts[0]))
     E, worst = np.eye(2 * n), 0.0
     for _ in ts:
         worst = max(worst, float(np.linalg.norm(C @ E, 2)))
         E = step @ E
-    x0 = np.sqrt(n * (Q_SPREAD**2 + P_SPREAD**2))
-    return worst * x0
+    return worst * np.sqrt(n * (Q_SPREAD**2 + P_SPREAD**2))
 
 
 def design_report(
@@ -125,14 +124,13 @@ def design_report(
         max_ff = float(need.max())
     umax = None if saturation is None else saturation.umax
     bad = [] if umax is None else np.flatnonzero(need > umax).tolist()
-    n0 = getattr(sc.network.ref, "n0", fj.N0)
     report["actuator"] = {
         "umax": umax,
         "saturation": kind,
         "feasible": not bad,
         "max_feedforward": max_ff,
         "infeasible_agents": bad,
-        "transient_bound": None if gains.per_agent else _transient_bound(gains, n0, sc.model),
+        "transient_bound": None if gains.per_agent else _transient_bound(gains, sc.network.model),
     }
     return report
 
