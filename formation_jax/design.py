@@ -31,6 +31,7 @@ import numpy as np
 import formation_jax as fj
 from formation_jax import cli as _cli
 from formation_jax.scenarios import P_SPREAD, Q_SPREAD
+from formation_jax.simulate import add_scenario_args, parse_one_line, scenario_from_args
 
 __all__ = ["design_report", "warnings_of", "run", "main"]
 
@@ -166,36 +167,20 @@ def build_parser():
         prog="python -m formation_jax.design",
         description="Predict link gain, lag and actuator demand of a formation before simulating it.",
     )
-    ap.add_argument("--mesh", default="3x2", help="mesh shape: '16' (chain), '3x2', '4x4x3' (default 3x2)")
-    ap.add_argument("--offsets", default=None, help="per-axis offsets 'x,y,z;x,y,z' (default the model's)")
-    ap.add_argument("--gains", default=None, help="gains.json (default: the paper's gains)")
-    ap.add_argument("--t-final", type=float, default=None, help="horizon of the feedforward, hours (one orbit)")
+    add_scenario_args(ap)  # --t-final: the horizon of the feedforward
     ap.add_argument("--json", default=None, metavar="FILE", help="also write the report as JSON")
-    _cli.add_plant_args(ap)
     _cli.add_setting_args(ap)
     return ap
 
 
 def run(argv=None) -> int:
-    from formation_jax.simulate import parse_offsets
-
-    ap = build_parser()
+    args = parse_one_line(build_parser(), argv)  # bad flags: one line, as formation_jax.simulate
+    if args is None:
+        return 2
     try:
-        args = ap.parse_args(argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    try:
-        shape = fj.graphs.parse_mesh(args.mesh)
-        offsets = None if args.offsets is None else parse_offsets(args.offsets, len(shape))
-        if args.t_final is not None and not (np.isfinite(args.t_final) and args.t_final > 0):
-            raise ValueError(f"--t-final must be a positive number of hours, got {args.t_final}")
+        fj.graphs.parse_mesh(args.mesh)  # the mesh's error first, as in formation_jax.simulate
         comm, saturation, _ = _cli.setting_from_args(args)
-        if args.gains is not None and args.gain_spread > 0:
-            raise ValueError("--gain-spread spreads the paper gains; it cannot be combined with --gains")
-        sc = fj.paper_sff(shape, offsets=offsets, **_cli.plant_kwargs(args))
-        gains = sc.gains if args.gains is None else fj.load_gains(args.gains)
-        if gains.n != 3:
-            raise ValueError(f"gains must be 3 x 3 for spacecraft, got {gains.n} x {gains.n}")
+        sc, gains = scenario_from_args(args)
         report = design_report(sc, gains, comm, saturation, args.t_final)
         if args.json:
 

@@ -53,18 +53,40 @@ def load_state(path: str, num_agents: int, n: int):
     return q, p
 
 
+def add_scenario_args(ap: argparse.ArgumentParser):
+    """The scenario flags shared by this command and ``formation_jax.design``: mesh, offsets,
+    horizon, gains and the plant (model, truth, spreads)."""
+    ap.add_argument("--mesh", default="3x2", help="mesh shape: '16' (chain), '3x2', '4x4x3' (default 3x2)")
+    ap.add_argument("--offsets", default=None, help="per-axis offsets 'x,y,z;x,y,z' (default docs/model.md's)")
+    ap.add_argument("--t-final", type=float, default=None, help="horizon in hours (default one orbit)")
+    ap.add_argument("--gains", default=None, help="gains.json (default: the paper's gains)")
+    _cli.add_plant_args(ap)
+
+
+def scenario_from_args(args):
+    """``(scenario, gains)`` from the flags of `add_scenario_args` (ValueError naming the flag)."""
+    shape = fj.graphs.parse_mesh(args.mesh)
+    offsets = None if args.offsets is None else parse_offsets(args.offsets, len(shape))
+    if args.t_final is not None and not (np.isfinite(args.t_final) and args.t_final > 0):
+        raise ValueError(f"--t-final must be a positive number of hours, got {args.t_final}")
+    if args.gains is not None and args.gain_spread > 0:
+        raise ValueError("--gain-spread spreads the paper gains; it cannot be combined with --gains")
+    sc = fj.paper_sff(shape, offsets=offsets, **_cli.plant_kwargs(args))
+    gains = sc.gains if args.gains is None else fj.load_gains(args.gains)
+    if gains.n != 3:
+        raise ValueError(f"gains must be 3 x 3 for spacecraft, got {gains.n} x {gains.n}")
+    return sc, gains
+
+
 def build_parser():
     ap = argparse.ArgumentParser(
         prog="python -m formation_jax.simulate",
         description="Simulate a tIDA-PBC spacecraft formation on a directed mesh (docs/model.md).",
     )
-    ap.add_argument("--mesh", default="3x2", help="mesh shape: '16' (chain), '3x2', '4x4x3' (default 3x2)")
-    ap.add_argument("--offsets", default=None, help="per-axis offsets 'x,y,z;x,y,z' (default docs/model.md's)")
-    ap.add_argument("--t-final", type=float, default=None, help="horizon in hours (default one orbit)")
+    add_scenario_args(ap)
     ap.add_argument("--num-saves", type=int, default=1001, help="save points from 0 to t-final inclusive")
     ap.add_argument("--x0", default=None, help="initial state .npz with q, p (N, 3)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the default initial perturbation")
-    ap.add_argument("--gains", default=None, help="gains.json (default: the paper's gains)")
     ap.add_argument("--rtol", type=float, default=1e-8)
     ap.add_argument("--atol", type=float, default=1e-8)
     ap.add_argument("--max-steps", type=int, default=100_000)
@@ -72,7 +94,6 @@ def build_parser():
     ap.add_argument("--plot", default=None, help="write the paper's figures (PNG)")
     ap.add_argument("--animate", default=None, metavar="FILE", help="write an animation (.gif, or .mp4 with ffmpeg)")
     ap.add_argument("--frames", type=int, default=120, help="frames of the --animate animation (120)")
-    _cli.add_plant_args(ap)
     _cli.add_setting_args(ap)
     return ap
 
@@ -96,21 +117,24 @@ class _ArgError(Exception):
     pass
 
 
-def run(argv=None) -> int:
-    ap = build_parser()
-    ap.error = lambda msg: (_ for _ in ()).throw(_ArgError(msg))  # one-line errors, no usage dump
+def parse_one_line(ap: argparse.ArgumentParser, argv):
+    """``ap.parse_args(argv)``, or None after one ``error: ...`` line on stderr (no usage dump)."""
+    ap.error = lambda msg: (_ for _ in ()).throw(_ArgError(msg))
     try:
-        args = ap.parse_args(argv)
+        return ap.parse_args(argv)
     except _ArgError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return None
+
+
+def run(argv=None) -> int:
+    args = parse_one_line(build_parser(), argv)
+    if args is None:
         return 2
     try:
-        shape = fj.graphs.parse_mesh(args.mesh)
-        offsets = None if args.offsets is None else parse_offsets(args.offsets, len(shape))
+        fj.graphs.parse_mesh(args.mesh)  # the mesh's error first, as it is the first flag
         if args.num_saves < 2:
             raise ValueError(f"--num-saves must be >= 2, got {args.num_saves}")
-        if args.t_final is not None and not (np.isfinite(args.t_final) and args.t_final > 0):
-            raise ValueError(f"--t-final must be a positive number of hours, got {args.t_final}")
         for name in ("rtol", "atol"):
             v = getattr(args, name)
             if not (np.isfinite(v) and v > 0):
@@ -124,12 +148,7 @@ def run(argv=None) -> int:
         elif args.frames != 120:
             raise ValueError("--frames sets the frames of --animate; add --animate FILE")
         comm, saturation, noise = _cli.setting_from_args(args)
-        if args.gains is not None and args.gain_spread > 0:
-            raise ValueError("--gain-spread spreads the paper gains; it cannot be combined with --gains")
-        sc = fj.paper_sff(shape, offsets=offsets, **_cli.plant_kwargs(args))
-        gains = sc.gains if args.gains is None else fj.load_gains(args.gains)
-        if gains.n != 3:
-            raise ValueError(f"gains must be 3 x 3 for spacecraft, got {gains.n} x {gains.n}")
+        sc, gains = scenario_from_args(args)
         x0 = sc.initial_state(args.seed) if args.x0 is None else load_state(args.x0, sc.graph.num_agents, 3)
         absc = fj.spectral_abscissa(gains)
         margin, eps = fj.contractivity_margin(gains)

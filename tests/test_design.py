@@ -72,6 +72,9 @@ def test_bad_input_is_one_line_and_simulate_warns_in_one_line(tmp_path, capsys):
     assert err.strip().count("\n") == 0 and "mesh" in err
     assert run(["--comm", "delayed"]) == 2
     assert "--delay" in capsys.readouterr().err
+    assert run(["--umax", "lots"]) == 2  # argparse's own errors are one line too
+    err = capsys.readouterr().err
+    assert err.strip().count("\n") == 0 and "--umax" in err
     env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
     res = subprocess.run(
         [sys.executable, "-m", "formation_jax.simulate", "--mesh", "4x4", "--umax", "20", "--t-final", "0.5"]
