@@ -295,10 +295,14 @@ class ScaledPotential(eqx.Module):
 def hill(model: str = "nonlinear", n0: float = N0, mu: float = MU, mass=None, inclination: float = 55.0) -> Agents:
     """Spacecraft in the Hill frame: n = 3, M0 = I, R = 0, G = [[0,-2n0,0],[2n0,0,0],[0,0,0]].
 
-    ``model``: ``"nonlinear"`` (default), ``"cw"`` (linear Clohessy-Wiltshire) or ``"j2"``
-    (Schweighart-Sedwick J2-linearised, `SSPotential`, at ``inclination`` degrees).
-    ``mass``: optional per-agent masses (N,) > 0; then M_i = m_i I, G_i = m_i G and
-    U_i = m_i U (momenta p_i = m_i qdot_i, every force per unit mass unchanged).
+    Args:
+        model: ``"nonlinear"`` (default), ``"cw"`` (linear Clohessy-Wiltshire) or ``"j2"``
+            (Schweighart-Sedwick J2-linearised, `SSPotential`, at ``inclination`` degrees).
+        n0: mean motion of the reference orbit, rad/h.
+        mu: gravitational parameter, km^3/h^2.
+        mass: optional per-agent masses (N,) > 0; then M_i = m_i I, G_i = m_i G and U_i = m_i U
+            (momenta p_i = m_i qdot_i, every force per unit mass unchanged).
+        inclination: degrees, for the J2 model.
     """
     if model not in ("nonlinear", "cw", "j2"):
         raise ValueError(f"`model` must be 'nonlinear', 'cw' or 'j2', got {model!r}")

@@ -87,8 +87,19 @@ def sweep(
 ) -> list[dict]:
     """c_N for every graph kind, size and communication setting; one dict per run (FIELDS).
 
-    ``comms``: a list of `Comm` (default: `DEFAULT_MODES` via `mode_comm`).
-    ``plant``: keywords of `formation_jax.paper_sff` (model, truth, spreads).
+    Args:
+        graphs: graph families, ``"chain"`` and / or ``"mesh"`` (the most square r x c).
+        sizes: agent counts.
+        comms: a list of `Comm` (default: `DEFAULT_MODES` via `mode_comm`).
+        alpha: scale of the seeded initial perturbation.
+        seed: seed of the initial states.
+        t_final: horizon, hours (default one orbit).
+        gains: the gains (default the paper's).
+        saturation: an actuator limit for every run.
+        noise: measurement noise for every run.
+        dt: largest fixed step, hours.
+        plant: keywords of `formation_jax.paper_sff` (model, truth, spreads).
+        progress: called with each row this process computes.
 
     In a run of several processes (`formation_jax.distributed`) the runs are dealt out round
     robin, run k on process k mod P, each on that process's own devices, and every process

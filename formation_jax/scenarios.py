@@ -82,13 +82,18 @@ def paper_sff(
     """The paper's example on any mesh: Hill-frame spacecraft, GCO leader reference
     (d = 5 km), docs/model.md's offsets, the paper gains, one orbit.
 
-    ``shape``: mesh shape, e.g. (3, 2) (the paper), (64,), (8, 8), (4, 4, 3).
-    ``model``: the controller's model, ``"nonlinear"`` (default), ``"cw"`` or ``"j2"``.
-    ``truth``: the plant when it differs from the controller's model (model mismatch), e.g.
-    ``model="cw", truth="nonlinear"`` or ``truth="j2"`` (Schweighart-Sedwick, at ``inclination``).
-    ``mass_spread``: heterogeneous agents, masses m_i ~ U[1 - s, 1 + s] (seeded by
-    ``hetero_seed``), known to the controller.  ``gain_spread``: heterogeneous gains,
-    K_i = k_i K0 and Rb_i = r_i Rb0 with k_i, r_i ~ U[1 - s, 1 + s].
+    Args:
+        shape: mesh shape, e.g. (3, 2) (the paper), (64,), (8, 8), (4, 4, 3).
+        model: the controller's model, ``"nonlinear"`` (default), ``"cw"`` or ``"j2"``.
+        offsets: one offset vector per mesh axis, km (default [10, 0, 0], [0, 20, 0], [0, 0, 15]).
+        n0: mean motion of the reference orbit, rad/h.
+        d: size of the leader's GCO, km.
+        truth: the plant when it differs from the controller's model (model mismatch), e.g.
+            ``model="cw", truth="nonlinear"`` or ``truth="j2"`` (Schweighart-Sedwick, at ``inclination``).
+        mass_spread: heterogeneous agents, masses m_i ~ U[1 - s, 1 + s], known to the controller.
+        gain_spread: heterogeneous gains, K_i = k_i K0 and Rb_i = r_i Rb0 with k_i, r_i ~ U[1 - s, 1 + s].
+        hetero_seed: seed of the mass and gain draws.
+        inclination: degrees, for the J2 model.
     """
     graph = mesh(shape, offsets)
     if graph.n != 3:

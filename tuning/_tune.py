@@ -287,10 +287,13 @@ def tune(
 ) -> TuneResult:
     """Run the guarded optimiser; returns the best feasible iterate by validation loss.
 
-    ``out_dir``: checkpoint (every step), history.csv, config.json.
-    ``resume``: continue from ``out_dir``'s checkpoint (same config).
-    ``progress(step, total, row)``: called after every step.
-    ``stop_after``: stop (as if interrupted) after this many steps of this call.
+    Args:
+        cfg: the run's configuration.
+        out_dir: where the checkpoint (every step), history.csv and config.json go (process 0 writes).
+        resume: continue from ``out_dir``'s checkpoint (same config).
+        start_gains: starting gains (default the paper's).
+        progress: ``progress(step, total, row)``, called after every step.
+        stop_after: stop (as if interrupted) after this many steps of this call.
     """
     prob = _problem(cfg) if start_gains is None else Problem(cfg, start_gains)
     ckpt = os.path.join(out_dir, "checkpoint.npz") if out_dir else None

@@ -70,14 +70,23 @@ def rollouts(
 ):
     """Per-sample loss, c_N, final max |q error| and solver steps for a batch (B, N, n).
 
-    ``fixed_step``: integrate with this `formation_jax.FixedStep` instead (RK4 on a fixed
-    grid; any communication / saturation / noise setting; c_N's sup is then over the step grid
-    and ``num_saves``, ``rtol``, ``atol``, ``max_steps`` do not apply).
-
-    ``chunk`` bounds how many samples are integrated at once (memory, and
-    cache: 256 was faster than 1024 at 64 agents, 31 s against 35 s for the
-    1024-sample CLI run); None integrates all at once.  Each chunk is
-    sharded over the devices when there are several.
+    Args:
+        net: the formation.
+        gains: the gains.
+        q0: initial positions (B, N, n), km.
+        p0: initial momenta (B, N, n).
+        t_final: horizon, hours.
+        rho: control weight of the loss.
+        num_saves: grid on which c_N's sup is taken.
+        rtol: relative tolerance of the adaptive solve.
+        atol: absolute tolerance of the adaptive solve.
+        max_steps: step budget of the adaptive solve.
+        chunk: how many samples are integrated at once (memory; 256 was faster than 1024 at 64
+            agents, 31 s against 35 s for the 1024-sample CLI run); None integrates all at once.
+            Each chunk is sharded over the devices, padded to a multiple of their number.
+        fixed_step: integrate with this `formation_jax.FixedStep` instead (RK4 on a fixed grid;
+            any communication / saturation / noise setting; c_N's sup is then over the step grid
+            and ``num_saves``, ``rtol``, ``atol``, ``max_steps`` do not apply).
     """
     B = int(np.shape(q0)[0])
     chunk = B if chunk is None else int(chunk)

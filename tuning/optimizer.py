@@ -34,8 +34,13 @@ class Feasibility(NamedTuple):
 def check_feasible(gains: fj.Gains, margin_floor: float, M=None, link=None) -> Feasibility:
     """docs/model.md's constraints on concrete gains (structure is guaranteed by theta).
 
-    ``link``: optional ``(comm, max_gain)``: the peak gain of one link under ``comm``
-    (`formation_jax.link_response`) must also be <= ``max_gain``."""
+    Args:
+        gains: concrete gains.
+        margin_floor: the smallest contractivity margin accepted.
+        M: the shared mass matrix (default I).
+        link: optional ``(comm, max_gain)``: the peak gain of one link under ``comm``
+            (`formation_jax.link_response`) must also be <= ``max_gain``.
+    """
     absc = fj.spectral_abscissa(gains)
     margin, eps = fj.contractivity_margin(gains, M)
     ok = bool(np.isfinite(absc) and absc < 0 and margin >= margin_floor)
