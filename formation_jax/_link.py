@@ -28,6 +28,7 @@ import dataclasses
 
 import numpy as np
 
+from .analysis import _golden_max
 from .comm import Comm
 from .control import Gains
 
@@ -135,18 +136,15 @@ def link_response(gains: Gains, comm: Comm | None = None, w=None, M=None, predic
     g0 = float(_gain(gains, comm, M, 0.0, predictor)[0])
     if peak <= g0 + 1e-12:
         peak, where = g0, 0.0
-    elif 0 < k < grid.size - 1:
-        lo, hi = np.log10(grid[k - 1]), np.log10(grid[k + 1])
-        for _ in range(60):  # golden section on a unimodal bracket
-            a, b = hi - 0.618034 * (hi - lo), lo + 0.618034 * (hi - lo)
-            if _gain(gains, comm, M, 10.0**a, predictor)[0] >= _gain(gains, comm, M, 10.0**b, predictor)[0]:
-                hi = b
-            else:
-                lo = a
-        x = 10.0 ** (0.5 * (lo + hi))
-        gx = float(_gain(gains, comm, M, x, predictor)[0])
+    elif 0 < k < grid.size - 1:  # refine in log w with the margin search's golden section
+        s, gx = _golden_max(
+            lambda s: float(_gain(gains, comm, M, 10.0**s, predictor)[0]),
+            np.log10(grid[k - 1]),
+            np.log10(grid[k + 1]),
+            xatol=1e-9,
+        )
         if gx > peak:
-            peak, where = gx, x
+            peak, where = gx, float(10.0**s)
     # Low-frequency lag: -d arg T / dw at w -> 0, from the first diagonal entry (T(0) = I in every setting).
     eps = 1e-4
     phase = np.angle(_transfer(gains, comm, M, np.array([1j * eps]), predictor)[0, 0, 0])

@@ -79,7 +79,7 @@ def _transient_bound(gains, agents) -> float | None:
     Minv = np.linalg.inv(np.asarray(agents.M, float))
     hess = np.asarray(jax.hessian(agents.potential)(jax.numpy.zeros(n)))
     G = np.asarray(agents.G, float) + np.asarray(agents.R, float)
-    A = np.block([[np.zeros((n, n)), Minv], [-K, F @ Minv]])
+    A = fj.closed_loop_matrix(gains, agents.M)  # [[0, M0^-1], [-K, F M0^-1]]
     C = np.hstack([hess - K, (F + G) @ Minv])
     ts = np.linspace(0.0, 20.0 / max(1e-9, -float(np.linalg.eigvals(A).real.max())), 2001)
     step = scipy.linalg.expm(A * (ts[1] - ts[0]))

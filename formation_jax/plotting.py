@@ -6,7 +6,16 @@ import os
 
 import numpy as np
 
-__all__ = ["paper_figure", "plot_errors", "plot_paths", "plot_top_view", "plot_heatmap", "animate", "pyplot"]
+__all__ = [
+    "paper_figure",
+    "plot_errors",
+    "plot_paths",
+    "plot_top_view",
+    "plot_heatmap",
+    "animate",
+    "check_animation_path",
+    "pyplot",
+]
 
 
 def pyplot():
@@ -125,6 +134,20 @@ def plot_heatmap(ax, traj, axis: int = 0, component=None, log=False, cmap="virid
     return im
 
 
+def check_animation_path(path, name: str = "`path`") -> str:
+    """The extension of an animation file, ``".gif"`` (Pillow) or ``".mp4"`` (only where ffmpeg is
+    installed); anything else is a ValueError naming ``name``."""
+    ext = os.path.splitext(str(path))[1].lower()
+    if ext not in (".gif", ".mp4"):
+        raise ValueError(f"{name} must end in .gif or .mp4, got {str(path)!r}")
+    if ext == ".mp4":
+        import matplotlib.animation
+
+        if not matplotlib.animation.writers.is_available("ffmpeg"):
+            raise ValueError(f"{name} {str(path)!r} is an MP4, which needs ffmpeg on the PATH; write a .gif instead")
+    return ext
+
+
 def animate(traj, path, axes=(0, 1), frames: int = 120, fps: int = 20, trail: int = 15, dpi: int = 90):
     """Write an animation of a formation to ``path`` (``.gif`` with Pillow, ``.mp4`` with ffmpeg).
 
@@ -138,11 +161,7 @@ def animate(traj, path, axes=(0, 1), frames: int = 120, fps: int = 20, trail: in
     import matplotlib.animation as manimation
     from matplotlib.colors import LogNorm
 
-    ext = os.path.splitext(str(path))[1].lower()
-    if ext not in (".gif", ".mp4"):
-        raise ValueError(f"`path` must end in .gif or .mp4, got {str(path)!r}")
-    if ext == ".mp4" and not manimation.writers.is_available("ffmpeg"):
-        raise ValueError(f"`path` {str(path)!r} is an MP4, which needs ffmpeg on the PATH; write a .gif instead")
+    ext = check_animation_path(path)
     if not (isinstance(frames, int) and frames >= 2):
         raise ValueError(f"`frames` must be an int >= 2, got {frames!r}")
     if not (isinstance(fps, int) and fps >= 1):

@@ -99,15 +99,10 @@ def build_parser():
 
 
 def _check_animation_path(path: str):
-    """--animate must name a .gif (Pillow) or an .mp4 (only when ffmpeg is there) in an existing directory."""
-    ext = os.path.splitext(path)[1].lower()
-    if ext not in (".gif", ".mp4"):
-        raise ValueError(f"--animate must end in .gif or .mp4, got {path!r}")
-    if ext == ".mp4":
-        import matplotlib.animation
+    """--animate must name a .gif or an .mp4 (plotting.animate's check) in an existing directory."""
+    from formation_jax.plotting import check_animation_path
 
-        if not matplotlib.animation.writers.is_available("ffmpeg"):
-            raise ValueError(f"--animate {path!r} is an MP4, which needs ffmpeg on the PATH; give a .gif instead")
+    check_animation_path(path, "--animate")
     d = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(d):
         raise ValueError(f"--animate: output directory {d!r} does not exist")
