@@ -38,7 +38,6 @@ __all__ = [
     "is_active",
     "is_main",
     "process_index",
-    "process_count",
     "global_array",
     "gather",
     "abort",
@@ -246,12 +245,6 @@ def process_index() -> int:
     import jax
 
     return jax.process_index()
-
-
-def process_count() -> int:
-    import jax
-
-    return jax.process_count()
 
 
 def is_main() -> bool:
