@@ -6,7 +6,19 @@ means by grid shifts), the acceleration loop ``(I - W) pdot = b`` by a sparse
 triangular solve (SuperLU with natural ordering on the lower-triangular
 matrix, factored once), and SciPy's RK45 at the requested tolerance.
 
-``python -m benchmarks.peer --mesh 128x128`` is the peer's whole-process run.
+`PeerFixedStep` is the same network off the paper's ideal links, as docs/model.md
+defines them (delayed, sampled, estimated accelerations, packet drops, actuator
+saturation, measurement noise): classical RK4 on the fixed grid formation_jax's
+fixed-step simulator uses (steps split at packets, the delay buffer read by cubic
+Lagrange interpolation), written with NumPy arrays the way a NumPy user would: mesh
+shifts for neighbour means, per-axis arrays for per-edge data, SuperLU for the masked
+acceleration loop, a wavefront loop for the saturated one.  Its draws (drops, noise)
+come from NumPy's generator, so runs with drops or noise agree with formation_jax's
+in distribution, not draw for draw.
+
+``python -m benchmarks.peer --mesh 128x128`` is the peer's whole-process run
+(``--comm delayed --delay 0.05`` and the other flags of `PeerFixedStep` for the
+fixed-step peer).
 """
 
 from __future__ import annotations
@@ -134,22 +146,312 @@ class PeerNetwork:
         return y[-1] / t_final
 
 
+def _lagrange(th):
+    return np.array(
+        [
+            -th * (th - 1) * (th - 2) / 6,
+            (th + 1) * (th - 1) * (th - 2) / 2,
+            -(th + 1) * th * (th - 2) / 2,
+            (th + 1) * th * (th - 1) / 6,
+        ]
+    )
+
+
+class PeerFixedStep:
+    """RK4 on a fixed grid for one non-ideal setting of `PeerNetwork` (module doc).
+
+    ``mode``: "ideal", "delayed" (``delay``), "sampled" (``sample_period``) or "estimated"
+    (``filter_tau``); ``drop_prob`` with packets every ``packet_period`` (every sample when
+    sampled); ``umax`` clips every control component; ``q_std``/``p_std`` measurement noise
+    redrawn every packet.  ``run(q0, p0)`` returns q, p, u on the save grid (T, N, 3).
+    """
+
+    def __init__(
+        self,
+        net,
+        t_final,
+        num_saves,
+        mode="ideal",
+        delay=None,
+        sample_period=None,
+        filter_tau=None,
+        drop_prob=0.0,
+        packet_period=0.01,
+        umax=None,
+        q_std=0.0,
+        p_std=0.0,
+        dt_max=0.005,
+        seed=0,
+    ):
+        self.net, self.mode = net, mode
+        self.H, self.tau, self.drop, self.umax = delay, filter_tau, drop_prob, umax
+        self.q_std, self.p_std = q_std, p_std
+        self.noisy = q_std > 0 or p_std > 0
+        self.per_edge = drop_prob > 0
+        self.tick = sample_period if mode == "sampled" else packet_period
+        self.ticks = mode == "sampled" or self.per_edge or self.noisy
+        cap = dt_max
+        if mode == "delayed":
+            cap = min(cap, delay / 4)
+        if self.ticks:
+            cap = min(cap, self.tick)
+        interval = t_final / (num_saves - 1)
+        self.stride = max(1, int(np.ceil(interval / cap - 1e-9)))
+        self.dt = interval / self.stride
+        self.num_saves = num_saves
+        self.slots = int(np.floor(delay / self.dt)) + 6 if mode == "delayed" else 0
+        self.rng = np.random.default_rng(seed)
+        D = len(net.shape)
+        idx = np.stack(np.unravel_index(np.arange(net.N), net.shape), axis=1)
+        self.has = (idx > 0).T.astype(float)[:, :, None]  # (D, N, 1): the edge along axis k exists
+        self.strides = [int(np.prod(net.shape[k + 1 :])) for k in range(D)]
+        self.ff = None
+        if umax is not None and mode == "ideal":  # wavefronts for the saturated loop
+            s = idx.sum(axis=1)
+            self.fronts = [np.nonzero(s == w)[0] for w in range(int(s.max()) + 1)]
+
+    def shift(self, x, k):
+        """x of every agent's predecessor along axis k (zero where there is none)."""
+        out = np.zeros_like(x)
+        st = self.strides[k]
+        grid_k = self.has[k, :, 0] > 0
+        out[grid_k] = x[np.nonzero(grid_k)[0] - st]
+        return out
+
+    def edge_mean(self, per_axis):
+        """Mean over in-edges of per-axis values (D, N, m)."""
+        return self.net.invQ * np.sum(self.has * per_axis, axis=0)
+
+    def arrivals(self):
+        return (self.rng.random(self.has.shape[:2]) >= self.drop)[:, :, None].astype(float)
+
+    def sat(self, u):
+        return u if self.umax is None else np.clip(u, -self.umax, self.umax)
+
+    def evaluate(self, t, y, d, hist):
+        net = self.net
+        q, p = y["q"], y["p"]
+        qm, pm = (q + d["nu"][:, :3], p + d["nu"][:, 3:]) if self.noisy else (q, p)
+        qr, vr, ar = net.reference(t)
+        gu = net.grad_u(q)
+        drift = -gu - p @ net.G.T
+        gum = net.grad_u(qm) if self.noisy else gu
+        lead = net.leader
+        out = {"qm": qm, "pm": pm}
+        if self.mode == "delayed":
+            u_ = (t - self.H) / self.dt
+            j0 = np.floor(u_)
+            w = _lagrange(u_ - j0)
+            ids = np.mod(int(j0) + np.arange(-1, 3), self.slots)
+            sig = np.tensordot(w, hist[ids], axes=1)  # (N, 9) sent (q, p, pdot) at t - H
+        elif self.mode in ("estimated", "ideal"):
+            sig = np.concatenate([qm, pm, np.zeros_like(q)], axis=1)
+        if self.mode == "sampled":
+            recv = (
+                d["held"] if self.per_edge else np.stack([self.shift(d["held"], k) for k in range(len(self.strides))])
+            )
+        elif self.per_edge:
+            live = d["live"]
+            recv = np.stack(
+                [live[k] * self.shift(sig, k) + (1 - live[k]) * d["held"][k] for k in range(len(self.strides))]
+            )
+        else:
+            recv = np.stack([self.shift(sig, k) for k in range(len(self.strides))])
+        dw = None
+        if self.mode == "estimated":
+            est = (recv[:, :, 3:6] - y["w"]) / self.tau if self.per_edge else (pm - y["w"]) / self.tau
+            dw = est
+            if not self.per_edge:
+                recv[:, :, 6:] = np.stack([self.shift(est, k) for k in range(len(self.strides))])
+            else:
+                recv[:, :, 6:] = est
+        m = self.edge_mean(recv)
+        qs = np.where(lead, qr + net.formation, m[:, :3] + net.mean_off)
+        ps = np.where(lead, vr, m[:, 3:6])
+        v = gum + pm @ net.G.T - (qm - qs) @ net.K.T + (pm - ps) @ net.F.T
+        if self.mode != "ideal":
+            if self.per_edge:
+                out["recv"] = recv
+            u = self.sat(v + np.where(lead, ar, m[:, 6:]))
+            a = drift + u
+        else:
+            base = drift + v + np.where(lead, ar, 0.0)
+            if self.umax is None:
+                # a = base + mean over edges of (live a_src + (1 - live) held a): SuperLU of the masked loop.
+                c = self.edge_mean((1 - d["live"]) * d["held"][:, :, 6:]) if self.per_edge else 0.0
+                a = d["lu"].solve(base + c)
+            else:
+                a = np.zeros_like(q)
+                vb = v + np.where(lead, ar, 0.0)
+                for nodes in self.fronts:
+                    acc = np.zeros((nodes.size, 3))
+                    for k, st in enumerate(self.strides):
+                        ok = self.has[k, nodes, 0] > 0
+                        acc[ok] += a[nodes[ok] - st]
+                    a[nodes] = drift[nodes] + self.sat(vb[nodes] + net.invQ[nodes] * acc)
+            u = a - drift
+            if self.per_edge:
+                sig_a = np.concatenate([qm, pm, a], axis=1)
+                out["recv"] = np.stack(
+                    [
+                        d["live"][k] * self.shift(sig_a, k) + (1 - d["live"][k]) * d["held"][k]
+                        for k in range(len(self.strides))
+                    ]
+                )
+        out.update(u=u, a=a)
+        dy = {"q": p, "p": a}
+        if dw is not None:
+            dy["w"] = dw
+        return dy, out
+
+    def rk4(self, t, h, y, d, hist):
+        k1, aux = self.evaluate(t, y, d, hist)
+        k2, _ = self.evaluate(t + h / 2, {k: y[k] + h / 2 * k1[k] for k in y}, d, hist)
+        k3, _ = self.evaluate(t + h / 2, {k: y[k] + h / 2 * k2[k] for k in y}, d, hist)
+        k4, _ = self.evaluate(t + h, {k: y[k] + h * k3[k] for k in y}, d, hist)
+        return {k: y[k] + h / 6 * (k1[k] + 2 * k2[k] + 2 * k3[k] + k4[k]) for k in y}, aux
+
+    def masked_lu(self, live):
+        net = self.net
+        rows, cols, vals = [], [], []
+        for k, st in enumerate(self.strides):
+            i = np.nonzero((self.has[k, :, 0] > 0) & (live[k, :, 0] > 0))[0]
+            rows.append(i)
+            cols.append(i - st)
+            vals.append(-net.invQ[i, 0])
+        A = sp.identity(net.N, format="csc") + sp.csc_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(net.N, net.N)
+        )
+        return spl.splu(A.tocsc(), permc_spec="NATURAL", diag_pivot_thresh=0.0)
+
+    def on_tick(self, d, out):
+        d = dict(d)
+        if self.mode == "sampled":
+            sample = np.concatenate([out["qm"], out["pm"], out["a"]], axis=1)
+            if self.per_edge:
+                arr = self.arrivals()
+                d["held"] = np.stack(
+                    [arr[k] * self.shift(sample, k) + (1 - arr[k]) * d["held"][k] for k in range(len(self.strides))]
+                )
+            else:
+                d["held"] = sample
+        elif self.per_edge:
+            d["held"] = out["recv"]
+        if self.per_edge and self.mode != "sampled":
+            d["live"] = self.arrivals()
+            if self.mode == "ideal" and self.umax is None:
+                d["lu"] = self.masked_lu(d["live"])
+        if self.noisy:
+            d["nu"] = self.noise()
+        return d
+
+    def noise(self):
+        z = self.rng.standard_normal((self.net.N, 6))
+        return z * np.array([self.q_std] * 3 + [self.p_std] * 3)
+
+    def run(self, q0, p0):
+        net, dt = self.net, self.dt
+        d = {}
+        if self.noisy:
+            d["nu"] = self.noise()
+        qm0, pm0 = (q0 + d["nu"][:, :3], p0 + d["nu"][:, 3:]) if self.noisy else (q0, p0)
+        sig0 = np.concatenate([qm0, pm0, np.zeros_like(q0)], axis=1)
+        D = len(self.strides)
+        if self.per_edge:
+            d["held"] = np.stack([self.shift(sig0, k) for k in range(D)])
+            d["live"] = self.arrivals() if self.mode != "sampled" else np.ones(self.has.shape[:2] + (1,))
+        elif self.mode == "sampled":
+            d["held"] = sig0
+        if self.mode == "ideal" and self.umax is None:
+            d["lu"] = self.masked_lu(d["live"]) if self.per_edge else net.lu
+        y = {"q": q0.copy(), "p": p0.copy()}
+        if self.mode == "estimated":
+            y["w"] = np.stack([self.shift(pm0, k) for k in range(D)]) if self.per_edge else pm0.copy()
+        hist = np.broadcast_to(sig0, (self.slots,) + sig0.shape).copy() if self.mode == "delayed" else None
+        qs, ps, us = [], [], []
+        k, ti = 0, 1
+        for _ in range(self.num_saves - 1):
+            for j in range(self.stride):
+                t = k * dt
+                if self.ticks:
+                    frac = ti * (self.tick / dt) - k
+                    inside = frac <= 1.0 + 1e-9
+                    h1 = min(max(frac, 0.0), 1.0) * dt if inside else dt
+                    y1, aux = self.rk4(t, h1, y, d, hist)
+                    if inside:
+                        _, out = self.evaluate(t + h1, y1, d, hist)
+                        d = self.on_tick(d, out)
+                        ti += 1
+                    y2, _ = self.rk4(t + h1, dt - h1, y1, d, hist) if dt - h1 > 0 else (y1, None)
+                else:
+                    y2, aux = self.rk4(t, dt, y, d, hist)
+                if j == 0:
+                    qs.append(y["q"])
+                    ps.append(y["p"])
+                    us.append(aux["u"])
+                if hist is not None:
+                    hist[k % self.slots] = np.concatenate([aux["qm"], aux["pm"], aux["a"]], axis=1)
+                y = y2
+                k += 1
+        _, out = self.evaluate(k * dt, y, d, hist)
+        qs.append(y["q"])
+        ps.append(y["p"])
+        us.append(out["u"])
+        return np.stack(qs), np.stack(ps), np.stack(us)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m benchmarks.peer")
     ap.add_argument("--mesh", default="3x2")
     ap.add_argument("--rtol", type=float, default=1e-6)
     ap.add_argument("--atol", type=float, default=1e-6)
+    ap.add_argument(
+        "--comm",
+        default=None,
+        choices=["ideal", "delayed", "sampled", "estimated"],
+        help="run the fixed-step peer in this mode (default: the adaptive ideal peer)",
+    )
+    ap.add_argument("--delay", type=float)
+    ap.add_argument("--sample-period", type=float)
+    ap.add_argument("--filter-tau", type=float)
+    ap.add_argument("--drop-prob", type=float, default=0.0)
+    ap.add_argument("--packet-period", type=float, default=0.01)
+    ap.add_argument("--umax", type=float)
+    ap.add_argument("--noise-q", type=float, default=0.0)
+    ap.add_argument("--noise-p", type=float, default=0.0)
+    ap.add_argument("--num-saves", type=int, default=201)
+    ap.add_argument("--dt", type=float, default=0.005)
     args = ap.parse_args(argv)
     shape = tuple(int(r) for r in args.mesh.split("x"))
     t0 = time.perf_counter()
     net = PeerNetwork(shape)
     q0, p0 = net.initial_state(0)
-    y, steps, nfev = net.solve(q0, p0, 2 * np.pi / N0, args.rtol, args.atol)
-    qe = y[: 3 * net.N].reshape(-1, 3) - (net.reference(2 * np.pi / N0)[0] + net.formation)
-    print(
-        f"peer mesh {args.mesh}: {steps} steps, {nfev} evaluations, max |q err| {np.abs(qe).max():.3g} km, "
-        f"{time.perf_counter() - t0:.2f} s"
-    )
+    T = 2 * np.pi / N0
+    if args.comm is None:
+        y, steps, nfev = net.solve(q0, p0, T, args.rtol, args.atol)
+        qf = y[: 3 * net.N].reshape(-1, 3)
+        what = f"{steps} steps, {nfev} evaluations"
+    else:
+        fixed = PeerFixedStep(
+            net,
+            T,
+            args.num_saves,
+            mode=args.comm,
+            delay=args.delay,
+            sample_period=args.sample_period,
+            filter_tau=args.filter_tau,
+            drop_prob=args.drop_prob,
+            packet_period=args.packet_period,
+            umax=args.umax,
+            q_std=args.noise_q,
+            p_std=args.noise_p,
+            dt_max=args.dt,
+        )
+        q, p, u = fixed.run(q0, p0)
+        qf = q[-1]
+        what = f"{(args.num_saves - 1) * fixed.stride} RK4 steps of {fixed.dt:.3g} h"
+    qe = qf - (net.reference(T)[0] + net.formation)
+    print(f"peer mesh {args.mesh}: {what}, max |q err| {np.abs(qe).max():.3g} km, {time.perf_counter() - t0:.2f} s")
     return 0
 
 

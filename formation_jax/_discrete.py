@@ -32,9 +32,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .agents import N0, _matvec, orbit_period
+from .agents import N0, orbit_period
 from .comm import Comm, Noise, Saturation
-from .control import Gains, feedback
+from .control import Gains
 from .network import Network
 
 __all__ = ["Plan", "make_plan", "rollout", "edge_levels", "FixedStep"]
@@ -214,11 +214,35 @@ def make_loop(net: Network, comm: Comm | None = None, saturation: Saturation | N
     return Loop(levels=levels, chain_into=chain)
 
 
+def _mv(mat, x):
+    """``mat x`` row by row, a shared (n, n) or per-agent (N, n, n) matrix on x (N, n).
+
+    Written as n column updates (``sum_j mat[..., j] * x[:, j]``), elementwise, so that XLA
+    fuses it with whatever produces ``x`` and consumes the result: on CPU at N = 16384 a
+    (N, 3) x (3, 3) dot costs 0.065 ms, this 0.033 ms (a copy's time), and a chain of five
+    products in one expression 0.71 against 0.076 ms (benchmarks/RESULTS.md).
+    """
+    out = x[:, :1] * (mat[None, :, 0] if mat.ndim == 2 else mat[:, :, 0])
+    for j in range(1, x.shape[1]):
+        out = out + x[:, j : j + 1] * (mat[None, :, j] if mat.ndim == 2 else mat[:, :, j])
+    return out
+
+
+def _gyro(agents, v):
+    """(G + R) v with shared or per-agent matrices."""
+    return _mv(agents.G, v) + _mv(agents.R, v)
+
+
+def _drift(agents, q, v):
+    """Open-loop momentum rate -grad U(q) - (G + R) v at velocities v = M^-1 p."""
+    return -agents.grad_potential(q) - _gyro(agents, v)
+
+
 def _mass_maps(net: Network):
     """(M^-1 x, M x) with per-agent masses; identities when the mass is shared (docs/model.md)."""
     if not net.hetero_mass:
         return (lambda x: x), (lambda x: x)
-    return (lambda x: _matvec(net.model.M_inv, x)), (lambda x: _matvec(net.model.M, x))
+    return (lambda x: _mv(net.model.M_inv, x)), (lambda x: _mv(net.model.M, x))
 
 
 def _lagrange(theta):
@@ -251,16 +275,30 @@ def rollout(
 
     Returns a dict of scalars: ``final`` (max_i |(qt_i, pt_i)(t_final)|), ``final_q``
     (max_i |qt_i(t_final)|), ``cost`` (the integral over [0, t_final] of
-    (1/N) sum_i |qt_i|^2 + rho |u_i - u_i^ff|^2), ``peak`` (sup over the step grid of
-    max_i |(qt_i, pt_i)|), ``peak0`` (max_i |(qt_i, pt_i)(0)|); and when ``save``: ``q``,
-    ``p``, ``u`` on the save grid (T, N, n).
+    (1/N) sum_i |qt_i|^2 + rho |u_i - u_i^ff|^2; only without ``save``), ``peak`` (sup over
+    the step grid of max_i |(qt_i, pt_i)|), ``peak0`` (max_i |(qt_i, pt_i)(0)|); and when
+    ``save``: ``q``, ``p``, ``u`` on the save grid (T, N, n).
+
+    How a follower's control is formed (docs/model.md, "Controller"): with
+    ``q*, v*, a*`` the means of what it received (positions, velocities, accelerations),
+
+        u_i = grad U_i(q_i) + (G_i + R_i) v_i - K_i q_i + F_i v_i + f_i,
+        f_i = K_i (q*_i + mean offsets_i) - F_i v*_i + M_i a*_i,
+
+    F = Jbar - Rbar, and for leaders ``f_i = K_i (q_r + f_i) - F_i qdot_r + M_i qddot_r``.  The
+    received forcing ``f`` is linear in the received data, so it is formed where the data
+    changes rather than at every evaluation: once per step into the delay buffer (delayed),
+    once per sample (sampled).  With the controller's model equal to the plant, exact
+    measurements and no saturation, ``pdot = drift + u = -K q + F v + f`` (the plant's
+    grad U and (G + R) v cancel symbolically, as in `Network.accelerations`).
     """
     net = net.with_mass_inverse()  # once per run, not at every evaluation
     N, n = net.num_agents, net.n
     dt = plan.dt
     mode = comm.mode
     per_edge = comm.drop_prob > 0
-    ticks = mode == "sampled" or per_edge or (noise is not None and noise.active)
+    noisy = noise is not None and noise.active
+    ticks = mode == "sampled" or per_edge or noisy
     tick = comm.tick
     E = int(net.dst.shape[0])
     lead = net.leaders[:, None]
@@ -279,9 +317,28 @@ def rollout(
     key_noise = jax.random.PRNGKey(noise.seed if noise is not None else 0)
     inv_deg = net.inv_degree
     dst, src = net.dst, net.src
+    model, plant = net.model, net.plant
+    K, F = gains.K, gains.Jbar - gains.Rbar
+    Mm = model.M
+    to_v, from_v = _mass_maps(net)
+    # pdot = -K q + F v + f exactly (see the doc) when nothing breaks the cancellation.
+    cancel = net.exact_model and not noisy and sat is None
+    want_cost = not save
+
+    def v_true(p, vm):
+        """The plant's velocities: the measured ones unless noise or another model separates them."""
+        return vm if net.exact_model and not noisy else _mv(plant.M_inv, p)
 
     def edge_mean(R):
         return inv_deg[:, None] * jax.ops.segment_sum(R, dst, num_segments=N)
+
+    def received(mq, sp_mean, ma):
+        """Followers' received forcing ``K (q* + offsets) - F v* + M a*`` from neighbour means
+        of sent positions, sent momenta (velocities with per-agent masses) and accelerations
+        (``ma`` already in momentum-rate units, or None), offsets excluded."""
+        vstar = sp_mean if net.hetero_mass else _mv(model.M_inv, sp_mean)
+        f = _mv(K, mq) - _mv(F, vstar)
+        return f if ma is None else f + ma
 
     def arrivals(k):
         return jax.random.bernoulli(jax.random.fold_in(key_drop, k), 1.0 - comm.drop_prob, (E,))
@@ -291,7 +348,7 @@ def rollout(
         return z * jnp.concatenate([jnp.full((n,), noise.q_std), jnp.full((n,), noise.p_std)])[None, :]
 
     def measured(q, p, d):
-        if noise is None or not noise.active:
+        if not noisy:
             return q, p
         return q + d["nu"][:, :n], p + d["nu"][:, n:]
 
@@ -302,129 +359,170 @@ def rollout(
         idx = jnp.mod(j0.astype(jnp.int32) + jnp.arange(-1, 3), plan.slots)
         return tuple(jnp.tensordot(w, h[idx], axes=1) for h in hist)
 
+    def leader_forcing(qr, vr, ar):
+        q_lead = qr[None, :] + net.formation
+        v_lead = jnp.broadcast_to(vr[None, :], (N, n))
+        return _mv(K, q_lead) - _mv(F, v_lead) + _mv(Mm, jnp.broadcast_to(ar[None, :], (N, n)))
+
     def evaluate(t, y, d, hist):
         """Right-hand side and what the ticks need, at one instant."""
         q, p = y["q"], y["p"]
         qm, pm = measured(q, p, d)
+        vm = _mv(model.M_inv, pm)
         qr, vr, ar = net.leader_state(t)
-        Mm = net.model.M
-        p_r = _matvec(Mm, jnp.broadcast_to(vr[None, :], (N, n)))
-        pdot_r = _matvec(Mm, jnp.broadcast_to(ar[None, :], (N, n)))
-        drift = net.plant.drift(q, p)
         out = {}
-        # With per-agent masses agents exchange velocities and accelerations (M^-1 p, M^-1 pdot)
-        # and scale what they receive by their own mass (Network.received_momentum).
-        to_v, from_v = _mass_maps(net)
-        # Signals the senders put on the channel (per node), or their values at t - H.
-        if mode == "delayed":
-            sq, sp, sa = delayed(hist, t - comm.delay)
-        elif mode == "sampled":
-            sq = sp = sa = None
+        dw = recv = None
+        if mode == "ideal":
+            a, u, recv = _ideal(t, q, p, qm, pm, vm, qr, vr, ar, d)
         else:
-            sq, sp, sa = qm, to_v(pm), None  # ideal: sa is the loop's unknown; estimated: not sent
-        if per_edge:
-            live = d["live"][:, None]
-            held = d["held"]  # (E, 3n)
-            if mode == "sampled":
-                rq, rp, ra = held[:, :n], held[:, n : 2 * n], held[:, 2 * n :]
-            else:
-                rq = jnp.where(live, sq[src], held[:, :n])
-                rp = jnp.where(live, sp[src], held[:, n : 2 * n])
-                ra = None if sa is None else jnp.where(live, sa[src], held[:, 2 * n :])
-            mq, mp = edge_mean(rq), from_v(edge_mean(rp))
-        else:
-            if mode == "sampled":
-                held = d["held"]  # (N, 3n)
-                sq, sp, sa = held[:, :n], held[:, n : 2 * n], held[:, 2 * n :]
-            mq, mp = net.neighbour_mean(sq), from_v(net.neighbour_mean(sp))
-            ra = None
-        dw = None
-        if mode == "estimated":
-            est = ((rp if per_edge else sp) - y["w"]) / comm.filter_tau
-            dw = est
-            ma = from_v(edge_mean(est) if per_edge else net.neighbour_mean(est))
             if per_edge:
-                ra = est
-        elif mode in ("delayed", "sampled"):
-            ma = from_v(edge_mean(ra) if per_edge else net.neighbour_mean(sa))
-        q_star = jnp.where(lead, qr[None, :] + net.formation, mq + net.mean_offsets)
-        p_star = jnp.where(lead, p_r, mp)
-        v = feedback(net.model, gains, qm, pm, q_star, p_star)
-        if mode != "ideal":
-            u_raw = v + jnp.where(lead, pdot_r, ma)
-            u = u_raw if sat is None else sat(u_raw)
-            a = drift + u
-        else:
-            base = drift + v + jnp.where(lead, pdot_r, 0.0)
-            if ideal_plain:
-                a = from_v(net.solver(to_v(base)))
+                f = _received_per_edge(y, d, hist, t, qm, pm, out)
+                if mode == "estimated":
+                    dw = out.pop("dw")
+            elif mode == "delayed":
+                (f,) = delayed(hist, t - comm.delay)
+            elif mode == "sampled":
+                f = d["f"]
+            else:  # estimated
+                sp = to_v(pm)
+                est = (sp - y["w"]) / comm.filter_tau
+                dw = est
+                f = received(net.neighbour_mean(qm), net.neighbour_mean(sp), from_v(net.neighbour_mean(est)))
+            f = jnp.where(lead, leader_forcing(qr, vr, ar), f + _mv(K, net.mean_offsets))
+            lin = f - _mv(K, qm) + _mv(F, vm)
+            if cancel:
+                a = lin
+                u = None
             else:
-                # In accelerations alpha = M^-1 pdot: alpha_i = M_i^-1 base_i + mean over edges of
-                # (alpha_src if the packet arrived, else the held alpha).
-                if per_edge:
-                    c = edge_mean((1.0 - live) * held[:, 2 * n :])
-                    ew = d["live"].astype(q.dtype) * inv_deg[dst]
-                else:
-                    c = jnp.zeros_like(q)
-                    ew = inv_deg[dst]
-                if sat is None:
-                    alpha = loop.masked(to_v(base) + c, ew)
-                else:
-                    pad = lambda x: jnp.concatenate([x, jnp.zeros((1,) + x.shape[1:], x.dtype)], axis=0)  # noqa: E731
-                    vr_pad, dr_pad, c_pad = pad(v + jnp.where(lead, pdot_r, 0.0)), pad(drift), pad(c)
-                    if net.hetero_mass:
-                        M_pad, Mi_pad = pad(net.model.M), pad(net.model.M_inv)
-
-                        def post(idx, m):
-                            acc = dr_pad[idx] + sat(vr_pad[idx] + jnp.einsum("wij,wj->wi", M_pad[idx], c_pad[idx] + m))
-                            return jnp.einsum("wij,wj->wi", Mi_pad[idx], acc)
-                    else:
-
-                        def post(idx, m):
-                            return dr_pad[idx] + sat(vr_pad[idx] + c_pad[idx] + m)
-
-                    alpha = loop.levels(drift, ew, post=post)
-                a = from_v(alpha)
-                if per_edge:
-                    ra = jnp.where(live, alpha[src], held[:, 2 * n :])
-            u = a - drift
+                u = model.grad_potential(qm) + _gyro(model, vm) + lin
+                u = u if sat is None else sat(u)
+                a = _drift(plant, q, v_true(p, vm)) + u
+            if u is None and (want_cost or save):
+                u = a - _drift(plant, q, v_true(p, vm))
         q_ref = qr[None, :] + net.formation
-        u_ff = net.feedforward(t)
-        dy = {"q": net.plant.velocity(p), "p": a}
+        dy = {"q": v_true(p, vm), "p": a}
         if dw is not None:
             dy["w"] = dw
         if "c" in y:
+            u_ff = net.feedforward(t)
             dy["c"] = (jnp.sum((q - q_ref) ** 2) + rho * jnp.sum((u - u_ff) ** 2)) / N
         out.update(u=u, a=a, qm=qm, pm=pm)
-        if per_edge:
-            out["recv"] = jnp.concatenate([rq, rp, ra], axis=1)
+        if recv is not None:
+            out["recv"] = recv
         return dy, out
 
+    def _received_per_edge(y, d, hist, t, qm, pm, out):
+        """Packet drops in the delayed, sampled and estimated modes: per-edge held values."""
+        live = d["live"][:, None]
+        held = d["held"]  # (E, 3n)
+        if mode == "sampled":
+            rq, rp, ra = held[:, :n], held[:, n : 2 * n], held[:, 2 * n :]
+        else:
+            if mode == "delayed":
+                sq, sp, sa = delayed(hist, t - comm.delay)
+            else:
+                sq, sp, sa = qm, to_v(pm), None
+            rq = jnp.where(live, sq[src], held[:, :n])
+            rp = jnp.where(live, sp[src], held[:, n : 2 * n])
+            ra = None if sa is None else jnp.where(live, sa[src], held[:, 2 * n :])
+        if mode == "estimated":
+            est = (rp - y["w"]) / comm.filter_tau
+            out["dw"] = est
+            ra = est
+        out["recv"] = jnp.concatenate([rq, rp, ra], axis=1)
+        return received(edge_mean(rq), edge_mean(rp), from_v(edge_mean(ra)))
+
+    def _ideal(t, q, p, qm, pm, vm, qr, vr, ar, d):
+        """Ideal links: the acceleration loop solved exactly.  Returns (pdot, u, received accelerations)."""
+        recv = None
+        if per_edge:
+            live = d["live"][:, None]
+            held = d["held"]
+            rq = jnp.where(live, qm[src], held[:, :n])
+            rp = jnp.where(live, to_v(pm)[src], held[:, n : 2 * n])
+            mq, mp = edge_mean(rq), from_v(edge_mean(rp))
+        else:
+            mq, mp = net.neighbour_mean(qm), from_v(net.neighbour_mean(to_v(pm)))
+        lead_q = qr[None, :] + net.formation
+        q_star = jnp.where(lead, lead_q, mq + net.mean_offsets)
+        v_star = jnp.where(lead, vr[None, :], _mv(model.M_inv, mp))
+        v_fb = model.grad_potential(qm) + _gyro(model, vm) - _mv(K, qm - q_star) + _mv(F, vm - v_star)
+        pdot_r = _mv(Mm, jnp.broadcast_to(ar[None, :], (N, n)))
+        drift = _drift(plant, q, v_true(p, vm))
+        base = drift + v_fb + jnp.where(lead, pdot_r, 0.0)
+        if ideal_plain:
+            a = from_v(net.solver(to_v(base)))
+            return a, a - drift, None
+        # In accelerations alpha = M^-1 pdot: alpha_i = M_i^-1 base_i + mean over edges of
+        # (alpha_src if the packet arrived, else the held alpha).
+        if per_edge:
+            c = edge_mean((1.0 - live) * held[:, 2 * n :])
+            ew = d["live"].astype(q.dtype) * inv_deg[dst]
+        else:
+            c = jnp.zeros_like(q)
+            ew = inv_deg[dst]
+        if sat is None:
+            alpha = loop.masked(to_v(base) + c, ew)
+        else:
+            pad = lambda x: jnp.concatenate([x, jnp.zeros((1,) + x.shape[1:], x.dtype)], axis=0)  # noqa: E731
+            vr_pad, dr_pad, c_pad = pad(v_fb + jnp.where(lead, pdot_r, 0.0)), pad(drift), pad(c)
+            if net.hetero_mass:
+                M_pad, Mi_pad = pad(net.model.M), pad(net.model.M_inv)
+
+                def post(idx, m):
+                    acc = dr_pad[idx] + sat(vr_pad[idx] + _mv(M_pad[idx], c_pad[idx] + m))
+                    return _mv(Mi_pad[idx], acc)
+            else:
+
+                def post(idx, m):
+                    return dr_pad[idx] + sat(vr_pad[idx] + c_pad[idx] + m)
+
+            alpha = loop.levels(drift, ew, post=post)
+        a = from_v(alpha)
+        if per_edge:
+            recv = jnp.concatenate([rq, rp, jnp.where(live, alpha[src], held[:, 2 * n :])], axis=1)
+        return a, a - drift, recv
+
     def rk4(t, h, y, d, hist):
+        """One classical RK4 step; returns (y(t + h), the first stage's aux).
+
+        The stages run as a 4-iteration loop rather than unrolled: each evaluation's result is
+        then materialised once.  Unrolled, XLA on CPU fuses the cheap elementwise vector field
+        into every later stage and the final combination, recomputing it (7x slower at N = 16384).
+        """
         k1, aux = evaluate(t, y, d, hist)
-        add = lambda yy, kk, c: jax.tree_util.tree_map(lambda a, b: a + c * b, yy, kk)  # noqa: E731
-        k2, _ = evaluate(t + h / 2, add(y, k1, h / 2), d, hist)
-        k3, _ = evaluate(t + h / 2, add(y, k2, h / 2), d, hist)
-        k4, _ = evaluate(t + h, add(y, k3, h), d, hist)
-        y_new = jax.tree_util.tree_map(
-            lambda a, b1, b2, b3, b4: a + h / 6 * (b1 + 2 * b2 + 2 * b3 + b4), y, k1, k2, k3, k4
-        )
-        return y_new, aux
+        tree = jax.tree_util.tree_map
+
+        def stage(carry, coef):
+            acc, k = carry
+            c_in, w = coef[0], coef[1]
+            k, _ = evaluate(t + c_in * h, tree(lambda a, b: a + (c_in * h) * b, y, k), d, hist)
+            return (tree(lambda a, b: a + w * b, acc, k), k), None
+
+        coefs = jnp.asarray([[0.5, 2.0], [0.5, 2.0], [1.0, 1.0]], dtype=jnp.result_type(h))
+        (acc, _), _ = jax.lax.scan(stage, (k1, k1), coefs)
+        return tree(lambda a, b: a + (h / 6) * b, y, acc), aux
+
+    def sent_forcing(qm, pm, a):
+        """What the delay buffer and the samples hold without drops: the received forcing of
+        every follower from its neighbours' sent (q, p, pdot) (linear, so it commutes with the
+        interpolation in time)."""
+        sv, sa = to_v(pm), to_v(a)
+        return received(net.neighbour_mean(qm), net.neighbour_mean(sv), from_v(net.neighbour_mean(sa)))
 
     def on_tick(d, out, k):
         d = dict(d)
         if mode == "sampled":
-            to_v, _ = _mass_maps(net)
-            sample = jnp.concatenate([out["qm"], to_v(out["pm"]), to_v(out["a"])], axis=1)
             if per_edge:
+                sample = jnp.concatenate([out["qm"], to_v(out["pm"]), to_v(out["a"])], axis=1)
                 d["held"] = jnp.where(arrivals(k)[:, None], sample[src], d["held"])
             else:
-                d["held"] = sample
+                d["f"] = sent_forcing(out["qm"], out["pm"], out["a"])
         elif per_edge:
             d["held"] = out["recv"]
         if per_edge:
             d["live"] = arrivals(k)
-        if noise is not None and noise.active:
+        if noisy:
             d["nu"] = draw_noise(k)
         return d
 
@@ -435,29 +533,40 @@ def rollout(
 
     # Initial discrete state: packet 0 at t = 0; before it nothing was sent (q(0), p(0), 0).
     d0 = {}
-    if noise is not None and noise.active:
+    if noisy:
         d0["nu"] = draw_noise(0)
     qm0, pm0 = measured(q0, p0, d0)
-    vm0 = _mass_maps(net)[0](pm0)
-    sig0 = jnp.concatenate([qm0, vm0, jnp.zeros_like(q0)], axis=1)
-    if mode == "sampled" or per_edge:
-        d0["held"] = sig0[src] if per_edge else sig0
+    vm0 = to_v(pm0)
+    zero = jnp.zeros_like(q0)
+    sig0 = jnp.concatenate([qm0, vm0, zero], axis=1)
     if per_edge:
+        d0["held"] = sig0[src]
         d0["live"] = arrivals(0) if mode != "sampled" else jnp.ones((E,), bool)
-    y0 = {"q": q0, "p": p0, "c": jnp.zeros((), q0.dtype)}
+    elif mode == "sampled":
+        d0["f"] = sent_forcing(qm0, pm0, zero)
+    y0 = {"q": q0, "p": p0}
+    if want_cost:
+        y0["c"] = jnp.zeros((), q0.dtype)
     if mode == "estimated":
         y0["w"] = vm0[src] if per_edge else vm0
     hist0 = None
     if mode == "delayed":
-        hist0 = tuple(jnp.broadcast_to(x[None], (plan.slots, N, n)) for x in (qm0, vm0, jnp.zeros_like(q0)))
+        if per_edge:
+            hist0 = tuple(jnp.broadcast_to(x[None], (plan.slots, N, n)) for x in (qm0, vm0, zero))
+        else:
+            hist0 = (jnp.broadcast_to(sent_forcing(qm0, pm0, zero)[None], (plan.slots, N, n)),)
 
     def step(carry, _):
         y, d, hist, k, ti, peak = carry
         t = k * dt
         if ticks:
-            tau = ti * tick
-            inside = tau <= t + dt
-            h1 = jnp.where(inside, jnp.clip(tau - t, 0.0, dt), dt)
+            # Where the next packet falls in this step, in steps.  A packet within 1e-9 steps of the
+            # step's end is taken at that end (so a save there reports the control after it),
+            # decided the same way however XLA rounds k * dt and ti * tick: packets on the step
+            # grid are the common case.
+            frac = ti * (tick / dt) - k
+            inside = frac <= 1.0 + 1e-9
+            h1 = jnp.where(inside, jnp.clip(frac, 0.0, 1.0) * dt, dt)
             y1, aux = rk4(t, h1, y, d, hist)
             _, out = evaluate(t + h1, y1, d, hist)
             d_new = on_tick(d, out, ti)
@@ -468,11 +577,13 @@ def rollout(
             y2, aux = rk4(t, dt, y, d, hist)
         if hist is not None:
             slot = jnp.mod(k, plan.slots)
-            to_v, _ = _mass_maps(net)
-            sent = (aux["qm"], to_v(aux["pm"]), to_v(aux["a"]))
+            if per_edge:
+                sent = (aux["qm"], to_v(aux["pm"]), to_v(aux["a"]))
+            else:
+                sent = (sent_forcing(aux["qm"], aux["pm"], aux["a"]),)
             hist = tuple(h.at[slot].set(x) for h, x in zip(hist, sent))
         peak = jnp.maximum(peak, err_norm(t + dt, y2))
-        return (y2, d, hist, k + 1, ti, peak), (aux["u"] if save else None)
+        return (y2, d, hist, k + 1, ti, peak), None
 
     peak0 = err_norm(0.0, y0)
     carry = (y0, d0, hist0, jnp.zeros((), jnp.int32), jnp.ones((), jnp.int32), peak0)
@@ -480,9 +591,10 @@ def rollout(
     if save:
 
         def block(carry, _):
-            y = carry[0]
-            carry, us = jax.lax.scan(step, carry, None, length=plan.stride)
-            return carry, (y["q"], y["p"], us[0])
+            y, d, hist, k = carry[:4]
+            _, out = evaluate(k * dt, y, d, hist)
+            carry, _ = jax.lax.scan(step, carry, None, length=plan.stride)
+            return carry, (y["q"], y["p"], out["u"])
 
         carry, (qs, ps, us) = jax.lax.scan(block, carry, None, length=plan.num_saves - 1)
         y, d, hist = carry[0], carry[1], carry[2]
@@ -495,7 +607,7 @@ def rollout(
     else:
         # Reverse mode keeps only the carry per step and recomputes the stages (memory O(steps * N)).
         carry, _ = jax.lax.scan(jax.checkpoint(step), carry, None, length=plan.num_steps)
-    result["cost"] = carry[0]["c"]
+        result["cost"] = carry[0]["c"]
     result["peak"] = carry[5]
     result["final"] = err_norm(plan.t_final, carry[0])
     q_ref_T, _ = net.reference(plan.t_final)
