@@ -376,13 +376,15 @@ class PeerFixedStep:
                 if self.ticks:
                     frac = ti * (self.tick / dt) - k
                     inside = frac <= 1.0 + 1e-9
-                    h1 = min(max(frac, 0.0), 1.0) * dt if inside else dt
+                    h1 = dt if frac >= 1.0 - 1e-9 else min(max(frac, 0.0), 1.0) * dt
                     y1, aux = self.rk4(t, h1, y, d, hist)
                     if inside:
                         _, out = self.evaluate(t + h1, y1, d, hist)
                         d = self.on_tick(d, out)
                         ti += 1
-                    y2, _ = self.rk4(t + h1, dt - h1, y1, d, hist) if dt - h1 > 0 else (y1, None)
+                        y2 = self.rk4(t + h1, dt - h1, y1, d, hist)[0] if h1 < dt else y1
+                    else:
+                        y2 = y1
                 else:
                     y2, aux = self.rk4(t, dt, y, d, hist)
                 if j == 0:

@@ -563,16 +563,22 @@ def rollout(
             # Where the next packet falls in this step, in steps.  A packet within 1e-9 steps of the
             # step's end is taken at that end (so a save there reports the control after it),
             # decided the same way however XLA rounds k * dt and ti * tick: packets on the step
-            # grid are the common case.
+            # grid are the common case.  The packet and the second part of a split step run under
+            # `lax.cond`, so a step without a packet costs one RK4 step, and a packet at a step's
+            # end one evaluation more (under vmap both branches run, as selects).
             frac = ti * (tick / dt) - k
             inside = frac <= 1.0 + 1e-9
-            h1 = jnp.where(inside, jnp.clip(frac, 0.0, 1.0) * dt, dt)
+            h1 = jnp.where(frac >= 1.0 - 1e-9, dt, jnp.clip(frac, 0.0, 1.0) * dt)
             y1, aux = rk4(t, h1, y, d, hist)
-            _, out = evaluate(t + h1, y1, d, hist)
-            d_new = on_tick(d, out, ti)
-            d = jax.tree_util.tree_map(lambda a, b: jnp.where(inside, a, b), d_new, d)
-            ti = ti + inside.astype(ti.dtype)
-            y2, _ = rk4(t + h1, dt - h1, y1, d, hist)
+
+            def packet(args):
+                y1, d, ti = args
+                _, out = evaluate(t + h1, y1, d, hist)
+                d = on_tick(d, out, ti)
+                y2 = jax.lax.cond(h1 < dt, lambda: rk4(t + h1, dt - h1, y1, d, hist)[0], lambda: y1)
+                return y2, d, ti + 1
+
+            y2, d, ti = jax.lax.cond(inside, packet, lambda args: args, (y1, d, ti))
         else:
             y2, aux = rk4(t, dt, y, d, hist)
         if hist is not None:
