@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .agents import N0, orbit_period
-from .comm import Comm, Noise, Saturation
+from .comm import Comm, Noise, Saturation, _values
 from .control import Gains
 from .network import Network
 
@@ -70,12 +70,24 @@ def horizon(net: Network, t_final=None) -> float:
     return value
 
 
+def _bound(name, value, pick):
+    """The smallest or largest concrete value of a setting (``pick`` is min or max)."""
+    v = _values(value)
+    if v is None:
+        raise ValueError(
+            f"`{name}` is traced: the fixed-step schedule needs concrete values; build the FixedStep (or "
+            "plan) with the values, or the range of values, it will run with"
+        )
+    return float(pick(v))
+
+
 def make_plan(
     comm: Comm, t_final: float, num_saves: int, dt_max: float | None = None, noise: Noise | None = None
 ) -> Plan:
     """Choose ``dt``: the largest step <= ``dt_max`` (default 0.005 h), ``delay / 4`` and (with
     packets: drops, sampling or noise) the packet period that divides ``t_final / (num_saves - 1)``,
-    so at most one packet falls in a step."""
+    so at most one packet falls in a step.  With settings given as arrays (a sweep), the smallest
+    delay and packet period set the step and the largest delay the delay buffer."""
     dt_max = 0.005 if dt_max is None else dt_max
     if not (isinstance(dt_max, (int, float)) and math.isfinite(dt_max) and dt_max > 0):
         raise ValueError(f"`dt` must be a positive number of hours, got {dt_max!r}")
@@ -83,14 +95,45 @@ def make_plan(
         raise ValueError(f"`num_saves` must be >= 2, got {num_saves!r}")
     cap = float(dt_max)
     if comm.mode == "delayed":
-        cap = min(cap, comm.delay / 4.0)
-    if comm.mode == "sampled" or comm.drop_prob > 0 or (noise is not None and noise.active):
-        cap = min(cap, comm.tick)
+        cap = min(cap, _bound("delay", comm.delay, np.min) / 4.0)
+    if comm.mode == "sampled" or comm.lossy or (noise is not None and noise.active):
+        cap = min(cap, _bound("packet period", comm.tick, np.min))
     interval = float(t_final) / (int(num_saves) - 1)
     stride = max(1, math.ceil(interval / cap - 1e-9))
     dt = interval / stride
-    slots = int(math.floor(comm.delay / dt)) + 6 if comm.mode == "delayed" else 0
+    slots = int(math.floor(_bound("delay", comm.delay, np.max) / dt)) + 6 if comm.mode == "delayed" else 0
     return Plan(dt=dt, num_saves=int(num_saves), stride=stride, slots=slots)
+
+
+def check_settings(comm: Comm, plan: Plan, noise: Noise | None = None):
+    """Raise (concrete values) or attach a runtime error (traced values) when settings leave what
+    ``plan`` was built for: a delay outside [4 dt, the delay buffer], or packets closer than dt.
+    Returns a function that wraps a result with the traced checks."""
+    checks = []
+    if comm.mode == "delayed":
+        hi = (plan.slots - 5) * plan.dt
+        checks.append(("delay", comm.delay, 4.0 * plan.dt * (1 - 1e-9), hi, "the step and delay buffer"))
+    if comm.mode == "sampled" or comm.lossy or (noise is not None and noise.active):
+        name = "sample_period" if comm.mode == "sampled" else "packet_period"
+        checks.append((name, comm.tick, plan.dt * (1 - 1e-9), math.inf, "the step (one packet per step)"))
+    traced = []
+    for name, value, lo, hi, what in checks:
+        v = _values(value)
+        if v is None:
+            traced.append((name, value, lo, hi, what))
+        elif not (np.all(v >= lo) and np.all(v < hi)):
+            raise ValueError(
+                f"`{name}` {value!r} is outside [{lo:.6g}, {hi:.6g}) h, the range {what} of this run were built "
+                f"for (dt = {plan.dt:.6g} h); build the FixedStep with this value or range"
+            )
+
+    def wrap(x):
+        for name, value, lo, hi, what in traced:
+            bad = jnp.any(jnp.asarray(value) < lo) | jnp.any(jnp.asarray(value) >= hi)
+            x = eqx.error_if(x, bad, f"`{name}` is outside the range {what} were built for")
+        return x
+
+    return wrap
 
 
 class EdgeLevels(eqx.Module):
@@ -207,7 +250,7 @@ def make_loop(net: Network, comm: Comm | None = None, saturation: Saturation | N
     """The loop structures a run needs: only ideal communication with drops or saturation uses
     them (the other modes have no loop; plain ideal uses the network's own solver).  With
     ``comm`` None both are built."""
-    if comm is not None and not (comm.mode == "ideal" and (comm.drop_prob > 0 or saturation is not None)):
+    if comm is not None and not (comm.mode == "ideal" and (comm.lossy or saturation is not None)):
         return Loop(levels=None, chain_into=None)
     chain = _chain_edges(net)
     levels = None if chain is not None and saturation is None and comm is not None else edge_levels(net)
@@ -296,8 +339,9 @@ def rollout(
     N, n = net.num_agents, net.n
     dt = plan.dt
     mode = comm.mode
-    per_edge = comm.drop_prob > 0
+    per_edge = comm.lossy
     noisy = noise is not None and noise.active
+    guard = check_settings(comm, plan, noise)
     ticks = mode == "sampled" or per_edge or noisy
     tick = comm.tick
     E = int(net.dst.shape[0])
@@ -354,7 +398,7 @@ def rollout(
 
     def delayed(hist, s):
         u = s / dt
-        j0 = jnp.floor(u)
+        j0 = jnp.floor(u + 1e-9)  # a read on the step grid takes that node, however u rounds
         w = _lagrange(u - j0)
         idx = jnp.mod(j0.astype(jnp.int32) + jnp.arange(-1, 3), plan.slots)
         return tuple(jnp.tensordot(w, h[idx], axes=1) for h in hist)
@@ -544,7 +588,7 @@ def rollout(
         d0["live"] = arrivals(0) if mode != "sampled" else jnp.ones((E,), bool)
     elif mode == "sampled":
         d0["f"] = sent_forcing(qm0, pm0, zero)
-    y0 = {"q": q0, "p": p0}
+    y0 = {"q": guard(q0), "p": p0}  # every result depends on the traced settings' check
     if want_cost:
         y0["c"] = jnp.zeros((), q0.dtype)
     if mode == "estimated":
@@ -628,6 +672,15 @@ class FixedStep(eqx.Module):
     (``cost``, ``loss`` = cost / t_final, ``peak``, ``peak0``, ``c_N``, ``final``) of one run; jit,
     grad and vmap it (the tuner's robust loss and the SAS sweep use it).  The schedule and
     the loop structures are built once here, from the concrete network.
+
+    The settings' numbers are traced: ``model(gains, q0, p0, comm=..., saturation=...,
+    noise=...)`` runs the same compiled program with other values of the same structure (mode,
+    lossy or not, seeds, saturation kind, noise present or not), inside the range the model was
+    built with.  A sweep builds the model with the whole range and vmaps over the values::
+
+        delays = jnp.linspace(0.02, 0.09, 8)
+        model = FixedStep(net, Comm("delayed", delay=delays), t_final)
+        losses = eqx.filter_vmap(lambda c: model(gains, q0, p0, comm=c)["loss"])(model.comm)
     """
 
     net: Network
@@ -648,10 +701,34 @@ class FixedStep(eqx.Module):
         self.noise = noise if noise is not None and noise.active else None
         self.rho = float(rho)
 
-    def __call__(self, gains, q0, p0):
-        r = rollout(
-            self.net, gains, q0, p0, self.comm, self.plan, self.loop, self.saturation, self.noise, self.rho, save=False
+    def __call__(self, gains, q0, p0, *, comm=None, saturation=None, noise=None):
+        comm = self.comm if comm is None else _same_structure("comm", comm, self.comm)
+        saturation = (
+            self.saturation if saturation is None else _same_structure("saturation", saturation, self.saturation)
         )
+        noise = self.noise if noise is None else _same_structure("noise", noise, self.noise)
+        r = rollout(self.net, gains, q0, p0, comm, self.plan, self.loop, saturation, noise, self.rho, save=False)
         r["loss"] = r["cost"] / self.plan.t_final
         r["c_N"] = r["peak"] / r["peak0"]
         return r
+
+
+def _same_structure(name, new, old):
+    """``new`` if it only changes the numbers of ``old`` (the compiled program's structure stays)."""
+    cls = type(old) if old is not None else None
+    if old is None or not isinstance(new, cls):
+        want = "None" if old is None else f"a {cls.__name__}"
+        raise ValueError(
+            f"`{name}` must be {want} like the model's own (build another FixedStep to change it), got {new!r}"
+        )
+    static = {
+        "comm": lambda c: (c.mode, c.lossy, c.seed),
+        "saturation": lambda s: (s.kind,),
+        "noise": lambda z: (z.active, z.seed),
+    }[name]
+    if static(new) != static(old):
+        raise ValueError(
+            f"`{name}` changes the run's structure ({static(old)} -> {static(new)}: mode, lossy, seed, kind); "
+            "only its numbers can change in a built FixedStep"
+        )
+    return new

@@ -114,7 +114,7 @@ def link_response(gains: Gains, comm: Comm | None = None, w=None, M=None, predic
         raise ValueError(f"`comm` must be a formation_jax Comm, got {type(comm).__name__}")
     if predictor not in (0, 1, 2) or (predictor and comm.mode != "delayed"):
         raise ValueError(f"`predictor` must be 0, or 1 or 2 with comm.mode='delayed', got {predictor!r}")
-    if comm.drop_prob > 0:
+    if comm.lossy:
         raise ValueError(
             f"`comm.drop_prob` is {comm.drop_prob}: a lossy link is not time-invariant, so it has no transfer "
             "function; link_response covers the lossless settings"

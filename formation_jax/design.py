@@ -99,7 +99,7 @@ def design_report(
     margin, eps = fj.contractivity_margin(gains)
     report = {"hurwitz_abscissa": fj.spectral_abscissa(gains), "contractivity_margin": margin}
     depth = _depth(sc.graph)
-    if gains.per_agent or comm.drop_prob > 0:
+    if gains.per_agent or comm.lossy:
         why = "per-agent gains" if gains.per_agent else "packet drops (a lossy link is not time-invariant)"
         report["link"] = {"note": f"no single link response with {why}", "depth": depth}
     else:

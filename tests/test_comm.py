@@ -1,5 +1,6 @@
 """Non-ideal communication, saturation and noise: cases with known answers."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -301,3 +302,36 @@ def test_estimated_link_gain_exceeds_one_for_every_gain(k, r, tau, w):
     lead = 2 * (tau / k) * (r / k + tau) * w**4
     assert excess > 0
     np.testing.assert_allclose(excess, lead, rtol=0.1)
+
+
+def test_a_sweep_of_delays_compiles_once_and_matches_separate_runs():
+    """Settings are array leaves: 8 delays vmapped through one FixedStep trace (and compile)
+    one program and give the numbers of 8 separately built runs on the same step."""
+    sc = scenario(MESH, "nonlinear")
+    q0, p0 = (jnp.asarray(x) for x in sc.initial_state(1))
+    delays = np.linspace(0.02, 0.09, 8)
+    model = fj.FixedStep(sc.network, fj.Comm("delayed", delay=jnp.asarray(delays)), 1.0, dt=0.005)
+    traces = []
+
+    @eqx.filter_jit
+    def sweep(model, comm):
+        traces.append(1)
+        return eqx.filter_vmap(lambda c: model(sc.gains, q0, p0, comm=c)["loss"])(comm)
+
+    got = np.asarray(sweep(model, model.comm))
+    got2 = np.asarray(sweep(model, fj.Comm("delayed", delay=jnp.asarray(delays[::-1]))))  # new values, same program
+    assert len(traces) == 1
+    want = [
+        float(fj.FixedStep(sc.network, fj.Comm("delayed", delay=float(h)), 1.0, dt=0.005)(sc.gains, q0, p0)["loss"])
+        for h in delays
+    ]
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    np.testing.assert_allclose(got2, want[::-1], rtol=1e-12)
+    assert np.ptp(got) > 1e-3 * got.mean()  # the delays matter
+    # Outside the range the model was built for: a one-line error, concrete or traced.
+    with pytest.raises(ValueError, match=r"`delay` 0.2 is outside \[0.02, 0.095\) h"):
+        model(sc.gains, q0, p0, comm=fj.Comm("delayed", delay=0.2))
+    with pytest.raises(ValueError, match="changes the run's structure"):
+        model(sc.gains, q0, p0, comm=fj.Comm("delayed", delay=0.05, drop_prob=0.1))
+    with pytest.raises(Exception, match="`delay` is outside the range"):
+        jax.block_until_ready(sweep(model, fj.Comm("delayed", delay=jnp.full(8, 0.01))))

@@ -111,7 +111,7 @@ class TuneConfig:
                 raise ValueError(f"{name} must be a positive number, got {g!r}")
             if self.gains_kind != "shared":
                 raise ValueError(f"{name} needs shared gains: one link's gain is defined for identical agents")
-            if comm.drop_prob > 0:
+            if comm.lossy:
                 raise ValueError(f"{name}: a lossy link (drop_prob > 0) is not time-invariant and has no link gain")
             if g < 1:
                 raise ValueError(
