@@ -384,6 +384,13 @@ def rollout(
         f = _mv(K, mq) - _mv(F, vstar)
         return f if ma is None else f + ma
 
+    def received_from_nodes(sq, sp, sa):
+        """`received` from the senders' (q, p or v, pdot or a) per node, no drops.  With shared gains
+        and mass the mean commutes with K, F and M: one neighbour mean instead of three."""
+        if not gains.per_agent and not net.hetero_mass:
+            return net.neighbour_mean(_mv(K, sq) - _mv(F, _mv(model.M_inv, sp)) + sa)
+        return received(net.neighbour_mean(sq), net.neighbour_mean(sp), from_v(net.neighbour_mean(sa)))
+
     def arrivals(k):
         return jax.random.bernoulli(jax.random.fold_in(key_drop, k), 1.0 - comm.drop_prob, (E,))
 
@@ -396,19 +403,34 @@ def rollout(
             return q, p
         return q + d["nu"][:, :n], p + d["nu"][:, n:]
 
-    def delayed(hist, s):
+    def window(hist, t):
+        """The 5 buffer rows a step from ``t`` reads (delayed reads in [t - H, t + dt - H]), with the
+        index of the first.  Gathered once per step, so the RK4 stages never hold the whole buffer
+        (XLA then copied it twice per step to update it in place: 12.6 MB per step at 128x128)."""
+        if hist is None:
+            return None
+        base = jnp.floor((t - comm.delay) / dt + 1e-9).astype(jnp.int32) - 1
+        idx = jnp.mod(base + jnp.arange(5), plan.slots)
+        return base, tuple(h[idx] for h in hist)
+
+    def delayed(win, s):
+        base, rows = win
         u = s / dt
         j0 = jnp.floor(u + 1e-9)  # a read on the step grid takes that node, however u rounds
         w = _lagrange(u - j0)
-        idx = jnp.mod(j0.astype(jnp.int32) + jnp.arange(-1, 3), plan.slots)
-        return tuple(jnp.tensordot(w, h[idx], axes=1) for h in hist)
+        start = j0.astype(jnp.int32) - base - 1  # 0 or 1: the 4 nodes are consecutive rows
+        out = []
+        for h in rows:  # a weighted sum of 4 slices, elementwise (a gather and a dot cost 2x)
+            blk = jax.lax.dynamic_slice_in_dim(h, start, 4, axis=0)
+            out.append(w[0] * blk[0] + w[1] * blk[1] + w[2] * blk[2] + w[3] * blk[3])
+        return tuple(out)
 
     def leader_forcing(qr, vr, ar):
         q_lead = qr[None, :] + net.formation
         v_lead = jnp.broadcast_to(vr[None, :], (N, n))
         return _mv(K, q_lead) - _mv(F, v_lead) + _mv(Mm, jnp.broadcast_to(ar[None, :], (N, n)))
 
-    def evaluate(t, y, d, hist):
+    def evaluate(t, y, d, win):
         """Right-hand side and what the ticks need, at one instant."""
         q, p = y["q"], y["p"]
         qm, pm = measured(q, p, d)
@@ -420,18 +442,18 @@ def rollout(
             a, u, recv = _ideal(t, q, p, qm, pm, vm, qr, vr, ar, d)
         else:
             if per_edge:
-                f = _received_per_edge(y, d, hist, t, qm, pm, out)
+                f = _received_per_edge(y, d, win, t, qm, pm, out)
                 if mode == "estimated":
                     dw = out.pop("dw")
             elif mode == "delayed":
-                (f,) = delayed(hist, t - comm.delay)
+                (f,) = delayed(win, t - comm.delay)
             elif mode == "sampled":
                 f = d["f"]
             else:  # estimated
                 sp = to_v(pm)
                 est = (sp - y["w"]) / comm.filter_tau
                 dw = est
-                f = received(net.neighbour_mean(qm), net.neighbour_mean(sp), from_v(net.neighbour_mean(est)))
+                f = received_from_nodes(qm, sp, est)
             f = jnp.where(lead, leader_forcing(qr, vr, ar), f + _mv(K, net.mean_offsets))
             lin = f - _mv(K, qm) + _mv(F, vm)
             if cancel:
@@ -455,7 +477,7 @@ def rollout(
             out["recv"] = recv
         return dy, out
 
-    def _received_per_edge(y, d, hist, t, qm, pm, out):
+    def _received_per_edge(y, d, win, t, qm, pm, out):
         """Packet drops in the delayed, sampled and estimated modes: per-edge held values."""
         live = d["live"][:, None]
         held = d["held"]  # (E, 3n)
@@ -463,7 +485,7 @@ def rollout(
             rq, rp, ra = held[:, :n], held[:, n : 2 * n], held[:, 2 * n :]
         else:
             if mode == "delayed":
-                sq, sp, sa = delayed(hist, t - comm.delay)
+                sq, sp, sa = delayed(win, t - comm.delay)
             else:
                 sq, sp, sa = qm, to_v(pm), None
             rq = jnp.where(live, sq[src], held[:, :n])
@@ -527,20 +549,20 @@ def rollout(
             recv = jnp.concatenate([rq, rp, jnp.where(live, alpha[src], held[:, 2 * n :])], axis=1)
         return a, a - drift, recv
 
-    def rk4(t, h, y, d, hist):
+    def rk4(t, h, y, d, win):
         """One classical RK4 step; returns (y(t + h), the first stage's aux).
 
         The stages run as a 4-iteration loop rather than unrolled: each evaluation's result is
         then materialised once.  Unrolled, XLA on CPU fuses the cheap elementwise vector field
         into every later stage and the final combination, recomputing it (7x slower at N = 16384).
         """
-        k1, aux = evaluate(t, y, d, hist)
+        k1, aux = evaluate(t, y, d, win)
         tree = jax.tree_util.tree_map
 
         def stage(carry, coef):
             acc, k = carry
             c_in, w = coef[0], coef[1]
-            k, _ = evaluate(t + c_in * h, tree(lambda a, b: a + (c_in * h) * b, y, k), d, hist)
+            k, _ = evaluate(t + c_in * h, tree(lambda a, b: a + (c_in * h) * b, y, k), d, win)
             return (tree(lambda a, b: a + w * b, acc, k), k), None
 
         coefs = jnp.asarray([[0.5, 2.0], [0.5, 2.0], [1.0, 1.0]], dtype=jnp.result_type(h))
@@ -551,8 +573,7 @@ def rollout(
         """What the delay buffer and the samples hold without drops: the received forcing of
         every follower from its neighbours' sent (q, p, pdot) (linear, so it commutes with the
         interpolation in time)."""
-        sv, sa = to_v(pm), to_v(a)
-        return received(net.neighbour_mean(qm), net.neighbour_mean(sv), from_v(net.neighbour_mean(sa)))
+        return received_from_nodes(qm, to_v(pm), to_v(a))
 
     def on_tick(d, out, k):
         d = dict(d)
@@ -603,6 +624,7 @@ def rollout(
     def step(carry, _):
         y, d, hist, k, ti, peak = carry
         t = k * dt
+        win = window(hist, t)
         if ticks:
             # Where the next packet falls in this step, in steps.  A packet within 1e-9 steps of the
             # step's end is taken at that end (so a save there reports the control after it),
@@ -613,18 +635,18 @@ def rollout(
             frac = ti * (tick / dt) - k
             inside = frac <= 1.0 + 1e-9
             h1 = jnp.where(frac >= 1.0 - 1e-9, dt, jnp.clip(frac, 0.0, 1.0) * dt)
-            y1, aux = rk4(t, h1, y, d, hist)
+            y1, aux = rk4(t, h1, y, d, win)
 
             def packet(args):
                 y1, d, ti = args
-                _, out = evaluate(t + h1, y1, d, hist)
+                _, out = evaluate(t + h1, y1, d, win)
                 d = on_tick(d, out, ti)
-                y2 = jax.lax.cond(h1 < dt, lambda: rk4(t + h1, dt - h1, y1, d, hist)[0], lambda: y1)
+                y2 = jax.lax.cond(h1 < dt, lambda: rk4(t + h1, dt - h1, y1, d, win)[0], lambda: y1)
                 return y2, d, ti + 1
 
             y2, d, ti = jax.lax.cond(inside, packet, lambda args: args, (y1, d, ti))
         else:
-            y2, aux = rk4(t, dt, y, d, hist)
+            y2, aux = rk4(t, dt, y, d, win)
         if hist is not None:
             slot = jnp.mod(k, plan.slots)
             if per_edge:
@@ -642,13 +664,13 @@ def rollout(
 
         def block(carry, _):
             y, d, hist, k = carry[:4]
-            _, out = evaluate(k * dt, y, d, hist)
+            _, out = evaluate(k * dt, y, d, window(hist, k * dt))
             carry, _ = jax.lax.scan(step, carry, None, length=plan.stride)
             return carry, (y["q"], y["p"], out["u"])
 
         carry, (qs, ps, us) = jax.lax.scan(block, carry, None, length=plan.num_saves - 1)
         y, d, hist = carry[0], carry[1], carry[2]
-        _, out = evaluate(carry[3] * dt, y, d, hist)
+        _, out = evaluate(carry[3] * dt, y, d, window(hist, carry[3] * dt))
         result.update(
             q=jnp.concatenate([qs, y["q"][None]]),
             p=jnp.concatenate([ps, y["p"][None]]),
