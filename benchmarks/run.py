@@ -1,11 +1,14 @@
-"""Side-by-side benchmarks: ``python -m benchmarks.run [--quick]``.
+"""Side-by-side benchmarks: ``python -m benchmarks.run [--quick] [--only fixed]``.
 
 formation_jax against the NumPy/SciPy peer of `benchmarks.peer`, measured
 in the same run on the same machine: the paper's network on square meshes, one
 orbit, rtol = atol = 1e-6.  Each measurement runs in its own subprocess, so
 compile time, run time and peak memory (max RSS) are those of that job alone.
 Writes ``benchmarks/RESULTS.md`` (or ``--out``).  Timings are never asserted
-in tests; ``--quick`` is a small subset that finishes in about a minute.
+in tests; ``--quick`` is a small subset that finishes in about a minute.  The off-ideal
+section (every non-ideal setting of the fixed-step simulator against
+`benchmarks.peer.PeerFixedStep` at 128x128, about 20 minutes) is part of a full run, and
+``--only fixed`` reruns it alone and replaces it in the file.
 """
 
 from __future__ import annotations
@@ -266,11 +269,45 @@ between processes, more in slow spells. With the defaults (1001 saves at rtol 1e
 `formation_jax.simulate --mesh 128x128` takes 9-10 s cold and warm alike, so there the compile is a
 small part.
 
-Not in the benchmark yet: the non-ideal settings on the fixed-step simulator. Measured outside it on
-this machine at N = 16384 (128x128, paper gains, one orbit, 201 saves): `--comm delayed --delay 0.05`
-took 70 s for the whole process (59 s compiled solve, 2400 RK4 steps) against 61 s for a vectorised
-NumPy fixed-step RK4 with a history array on the same dt; `--gain-spread 0.2` (per-agent gains, explicit
-loop) took 151 s whole process (10.5 s compiled solve) against 28 s for a SciPy version.
+## The fixed-step simulator (off the ideal network)
+
+Before its own section (above), measured by hand at N = 16384 (128x128, paper gains, one orbit, 201
+saves): `--comm delayed --delay 0.05` took 70 s for the whole process (59 s compiled solve, 2400 RK4
+steps) against 61 s for a vectorised NumPy fixed-step RK4 on the same dt; `--gain-spread 0.2` (per-agent
+gains, explicit loop) took 151 s whole process (10.5 s compiled solve) against 28 s for a SciPy
+version. On 2026-12-16, with the old and new code alternated in one process (FixedStep's loss, 1.2 h,
+128x128), and the pieces of one evaluation timed alone:
+
+* One evaluation of the estimated mode cost 1.1 ms: `feedback()`'s five (N, 3) x (3, 3) dots 0.62 ms,
+  the drift 0.23 ms (two dots and grad U), three neighbour means 0.16 ms, u_ff 0.10 ms. An (N, 3) x
+  (3, 3) dot costs 0.065 ms, the same product as three column updates 0.033 ms (a copy's time); five
+  products in one expression 0.71 against 0.076 ms.
+* Column updates alone made the step 7x slower (4.35 -> 29.8 ms/step): XLA fused the now cheap
+  elementwise vector field into every later RK4 stage and the final combination, recomputing it.
+  `lax.optimization_barrier` on each stage's output: no change. The stages as a 3-iteration
+  `lax.scan` (each computed once): 2.33 ms/step, compile 1.9 -> 1.0 s. Dots inside the stage loop:
+  6.7 ms/step. Kept: column updates and the stage loop.
+* The received forcing stored in the delay buffer once per step (delayed 5.47 -> 1.90 ms/step with the
+  above) and with each sample (sampled 6.81 -> 2.49 ms/step); the symbolic cancellation of grad U with
+  an exact model.
+* Packets under `lax.cond` instead of always evaluating a packet and a second RK4 sub-step: sampled
+  (201 saves, one orbit) 6.46 -> 3.65 s, drops 51.4 -> 45.9 s.
+* The delay buffer: the RK4 stage loop held the whole (slots, N, 3) buffer, so XLA copied it twice per
+  step to update it in place (jax.profiler trace, 2 x 6.3 MB per step at 128x128). Now each step
+  gathers the 5 rows its reads can touch; the 4-point interpolation as 4 dynamic slices (elementwise)
+  instead of a gather and a (4,) x (4, 3N) dot: 1.74 -> 1.38 ms/step, one process. A buffer holding
+  every row twice (so that the window is one dynamic slice, two writes per step): 1.95 -> 2.74 ms/step,
+  not kept.
+* With shared gains and mass, one neighbour mean of K q - F M^-1 p + pdot instead of three.
+* Left slow: the ideal links with drops (the masked loop by topological levels, 255 sequential levels
+  with gathers at 128x128, at every evaluation) and with saturation (the nonlinear forward substitution,
+  the same structure). Not tried yet: the masked loop as the mesh's wavefront solve with per-packet
+  weights (0.75 ms per solve, about 4x fewer than the levels' gathers).
+* 2026-12-16 19:05 UTC, `python -m benchmarks.run --only fixed` (the section above, first run): the
+  compiled solve 18.3x the peer delayed, 19.5x sampled, 12.2x estimated, 3.3x drops, 6.6x saturation,
+  8.7x delayed + saturation + noise; the whole process 3.0x to 7.1x. The estimated mode's main fused
+  evaluation is 0.22 ms of its 0.5 ms per stage (profile); drops and saturation are the sequential
+  loops above.
 """
 
 
@@ -406,7 +443,130 @@ def worker_fd_peer(mesh, nparams):
     return dict(loss_s=one, fd_s=fd_s, nparams=nparams, loss=float(base), N=net.N, peak_mb=_peak_mb())
 
 
+#: The off-ideal settings of the fixed-step section: name -> command-line flags (the same for
+#: ``formation_jax.simulate`` and ``benchmarks.peer``).
+SETTINGS = {
+    "delayed": ["--comm", "delayed", "--delay", "0.05"],
+    "sampled": ["--comm", "sampled", "--sample-period", "0.05"],
+    "estimated": ["--comm", "estimated", "--filter-tau", "0.05"],
+    "drops": ["--comm", "ideal", "--drop-prob", "0.1"],
+    "saturation": ["--comm", "ideal", "--umax", "3"],
+    "delayed + saturation + noise": ["--comm", "delayed", "--delay", "0.05", "--umax", "3", "--noise-q", "0.001"],
+}
+
+
+def _setting_kwargs(name):
+    """SETTINGS[name] as keyword arguments of `benchmarks.peer.PeerFixedStep`."""
+    flags = SETTINGS[name]
+    keys = {
+        "--comm": "mode",
+        "--delay": "delay",
+        "--sample-period": "sample_period",
+        "--filter-tau": "filter_tau",
+        "--drop-prob": "drop_prob",
+        "--umax": "umax",
+        "--noise-q": "q_std",
+    }
+    return {keys[f]: (v if f == "--comm" else float(v)) for f, v in zip(flags[::2], flags[1::2])}
+
+
+def worker_fixed_jax(mesh, setting, repeats):
+    """The compiled fixed-step solve of ``fj.simulate`` (201 saves, one orbit) in one setting."""
+    import jax
+    import jax.numpy as jnp
+
+    import formation_jax as fj
+    from formation_jax import _discrete
+
+    sc = fj.paper_sff(_shape(mesh))
+    kw = _setting_kwargs(setting.replace("_", " "))
+    mode = kw.pop("mode")
+    sat = fj.Saturation(kw.pop("umax")) if "umax" in kw else None
+    noise = fj.Noise(q_std=kw.pop("q_std")) if "q_std" in kw else None
+    comm = fj.Comm(mode, **kw)
+    q0, p0 = (jnp.asarray(a) for a in sc.initial_state(0))
+    plan = _discrete.make_plan(comm, sc.t_final, 201, None, noise)
+    loop = _discrete.make_loop(sc.network, comm, sat)
+
+    def run(q0, p0):
+        r = _discrete.rollout(sc.network, sc.gains, q0, p0, comm, plan, loop, sat, noise, save=True)
+        return r["q"][-1]
+
+    t = time.perf_counter()
+    compiled = jax.jit(run).lower(q0, p0).compile()
+    compile_s = time.perf_counter() - t
+    times = []
+    for _ in range(int(repeats)):
+        t = time.perf_counter()
+        qf = jax.block_until_ready(compiled(q0, p0))
+        times.append(time.perf_counter() - t)
+    return dict(
+        compile_s=compile_s,
+        run_s=min(times),
+        steps=plan.num_steps,
+        N=sc.graph.num_agents,
+        final=np.asarray(qf[-1]).tolist(),
+        peak_mb=_peak_mb(),
+    )
+
+
+def worker_fixed_peer(mesh, setting):
+    from benchmarks.peer import N0, PeerFixedStep, PeerNetwork
+
+    net = PeerNetwork(_shape(mesh))
+    q0, p0 = net.initial_state(0)
+    fixed = PeerFixedStep(net, 2 * np.pi / N0, 201, **_setting_kwargs(setting.replace("_", " ")))
+    t = time.perf_counter()
+    q, _, _ = fixed.run(q0, p0)
+    run_s = time.perf_counter() - t
+    return dict(run_s=run_s, steps=200 * fixed.stride, N=net.N, final=q[-1][-1].tolist(), peak_mb=_peak_mb())
+
+
+def _fixed_step(lines, mesh, whole=True):
+    """The off-ideal section: every setting, ours and the peer side by side."""
+    lines += [
+        f"## Off the ideal network: fixed-step RK4 ({mesh}, one orbit, 201 saves)\n",
+        "`formation_jax.simulate` with a non-ideal setting (the compiled solve: second call, best of 2) "
+        "against `benchmarks.peer.PeerFixedStep`, a NumPy RK4 of the same semantics on the same grid "
+        "(dt = 0.005 h or less, steps split at packets; drops and noise from NumPy's generator). Whole "
+        "process: `python -m formation_jax.simulate --mesh M FLAGS --num-saves 201 --out F` (cold "
+        "compilation cache) against `python -m benchmarks.peer --mesh M FLAGS`.\n",
+        "| setting | flags | steps | compile s | solve s | peer s | solve vs peer | agent-steps/s | peak MB "
+        "| peer peak MB | whole s | peer whole s | whole vs peer |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, flags in SETTINGS.items():
+            key = name.replace(" ", "_")
+            ours = _spawn("fixed-jax", mesh, key, 2)
+            peer = _spawn("fixed-peer", mesh, key)
+            print("fixed", name, ours, peer, flush=True)
+            if "error" in ours or "error" in peer:
+                lines.append(f"| {name} | error: {ours.get('error', '')} {peer.get('error', '')} |")
+                continue
+            w = wp = float("nan")
+            if whole:
+                sim = [sys.executable, "-m", "formation_jax.simulate", "--mesh", mesh, *flags, "--num-saves", "201"]
+                sim += ["--out", os.path.join(tmp, "out.npz")]
+                w, rc, _ = _wall(sim, env={CACHE_ENV: os.path.join(tmp, "xla-" + key)})
+                wp, rcp, _ = _wall([sys.executable, "-m", "benchmarks.peer", "--mesh", mesh, *flags])
+                if rc or rcp:
+                    w = wp = float("nan")
+            rate = ours["N"] * ours["steps"] / ours["run_s"]
+            lines.append(
+                f"| {name} | `{' '.join(flags)}` | {ours['steps']} | {ours['compile_s']:.1f} | {ours['run_s']:.2f} | "
+                f"{peer['run_s']:.1f} | {peer['run_s'] / ours['run_s']:.1f}x | {rate:.3g} | {ours['peak_mb']:.0f} | "
+                f"{peer['peak_mb']:.0f} | {w:.1f} | {wp:.1f} | {wp / w:.1f}x |"
+            )
+            out[name] = (ours, peer, w, wp)
+    lines.append("")
+    return out
+
+
 WORKERS = {
+    "fixed-jax": worker_fixed_jax,
+    "fixed-peer": worker_fixed_peer,
     "forward-jax": worker_forward_jax,
     "forward-peer": worker_forward_peer,
     "grad-jax": worker_grad_jax,
@@ -593,15 +753,45 @@ def _targets(fwd, slope, g, fd, whole, big1, g64):
     ]
 
 
+def _replace_section(path, section):
+    """Put ``section`` (lines starting with its "## " heading) into the file at ``path`` in place of
+    the section with the same heading, or before the notes on what was tried."""
+    text = open(path).read() if os.path.exists(path) else ""
+    head = section[0].split("(")[0]
+    lines = text.splitlines()
+    start = next((i for i, line in enumerate(lines) if line.startswith(head)), None)
+    if start is None:
+        start = next((i for i, line in enumerate(lines) if line.startswith("## What was tried")), len(lines))
+        end = start
+    else:
+        end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")), len(lines))
+    new = lines[:start] + "\n".join(section).splitlines() + [""] + lines[end:]
+    with open(path, "w") as fh:
+        fh.write("\n".join(new) + "\n")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m benchmarks.run")
     ap.add_argument("--quick", action="store_true", help="small subset, about a minute")
     ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "RESULTS.md"))
+    ap.add_argument(
+        "--only",
+        choices=["fixed"],
+        help="run one section and replace it in --out (fixed: the off-ideal fixed-step settings at 128x128)",
+    )
     ap.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.worker:
         kind, *rest = args.worker
-        print(json.dumps(WORKERS[kind](rest[0], *map(int, rest[1:]))))
+        conv = [int(a) if a.lstrip("-").isdigit() else a for a in rest[1:]]
+        print(json.dumps(WORKERS[kind](rest[0], *conv)))
+        return 0
+
+    if args.only == "fixed":
+        section = []
+        _fixed_step(section, "32x32" if args.quick else "128x128")
+        _replace_section(args.out, section)
+        print(f"wrote {args.out}")
         return 0
 
     meshes = ["8x8", "32x32"] if args.quick else ["8x8", "32x32", "128x128", "512x512"]
@@ -694,6 +884,7 @@ def main(argv=None):
     else:
         lines.append(f"error: {g.get('error', '')} {fd.get('error', '')}\n")
 
+    _fixed_step(lines, "32x32" if args.quick else "128x128", whole=not args.quick)
     if not args.quick:
         whole = _whole_processes(lines)
         big1 = _spawn("forward-jax", "1000x1000", 1)
