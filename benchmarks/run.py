@@ -5,7 +5,7 @@ in the same run on the same machine: the paper's network on square meshes, one
 orbit, rtol = atol = 1e-6.  Each measurement runs in its own subprocess, so
 compile time, run time and peak memory (max RSS) are those of that job alone.
 Writes ``benchmarks/RESULTS.md`` (or ``--out``).  Timings are never asserted
-in tests; ``--quick`` is a small subset that finishes in about a minute.  The off-ideal
+in tests; ``--quick`` is a small subset that finishes in about two minutes.  The off-ideal
 section (every non-ideal setting of the fixed-step simulator against
 `benchmarks.peer.PeerFixedStep` at 128x128, about 20 minutes) is part of a full run, and
 ``--only fixed`` reruns it alone and replaces it in the file.
@@ -530,7 +530,8 @@ def _fixed_step(lines, mesh, whole=True):
         "against `benchmarks.peer.PeerFixedStep`, a NumPy RK4 of the same semantics on the same grid "
         "(dt = 0.005 h or less, steps split at packets; drops and noise from NumPy's generator). Whole "
         "process: `python -m formation_jax.simulate --mesh M FLAGS --num-saves 201 --out F` (cold "
-        "compilation cache) against `python -m benchmarks.peer --mesh M FLAGS`.\n",
+        "compilation cache) against `python -m benchmarks.peer --mesh M FLAGS`. Measured "
+        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.\n",
         "| setting | flags | steps | compile s | solve s | peer s | solve vs peer | agent-steps/s | peak MB "
         "| peer peak MB | whole s | peer whole s | whole vs peer |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -772,7 +773,7 @@ def _replace_section(path, section):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m benchmarks.run")
-    ap.add_argument("--quick", action="store_true", help="small subset, about a minute")
+    ap.add_argument("--quick", action="store_true", help="small subset, about two minutes")
     ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "RESULTS.md"))
     ap.add_argument(
         "--only",
