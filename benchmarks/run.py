@@ -299,6 +299,11 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   every row twice (so that the window is one dynamic slice, two writes per step): 1.95 -> 2.74 ms/step,
   not kept.
 * With shared gains and mass, one neighbour mean of K q - F M^-1 p + pdot instead of three.
+* The RK4 stage loop unrolled (`lax.scan(..., unroll=3)`) for small problems: value+grad of the
+  robust loss at 8x8, batch 4, 2 h, estimated links: 1.28 s against 0.138 s with the loop (delayed
+  1.54 against 0.201 s). The loop is kept at every size. The robust tuner's 0.9 s per optimiser step
+  (one orbit, batch 4) is about 350 us per RK4 step forward and backward on 256 agents: per-step
+  overhead, not arithmetic.
 * Left slow: the ideal links with drops (the masked loop by topological levels, 255 sequential levels
   with gathers at 128x128, at every evaluation) and with saturation (the nonlinear forward substitution,
   the same structure). Not tried yet: the masked loop as the mesh's wavefront solve with per-packet
