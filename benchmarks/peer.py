@@ -205,7 +205,6 @@ class PeerFixedStep:
         idx = np.stack(np.unravel_index(np.arange(net.N), net.shape), axis=1)
         self.has = (idx > 0).T.astype(float)[:, :, None]  # (D, N, 1): the edge along axis k exists
         self.strides = [int(np.prod(net.shape[k + 1 :])) for k in range(D)]
-        self.ff = None
         if umax is not None and mode == "ideal":  # wavefronts for the saturated loop
             s = idx.sum(axis=1)
             self.fronts = [np.nonzero(s == w)[0] for w in range(int(s.max()) + 1)]

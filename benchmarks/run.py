@@ -482,13 +482,12 @@ def worker_fixed_jax(mesh, setting, repeats):
 
     import formation_jax as fj
     from formation_jax import _discrete
+    from formation_jax import cli as _cli
 
     sc = fj.paper_sff(_shape(mesh))
-    kw = _setting_kwargs(setting.replace("_", " "))
-    mode = kw.pop("mode")
-    sat = fj.Saturation(kw.pop("umax")) if "umax" in kw else None
-    noise = fj.Noise(q_std=kw.pop("q_std")) if "q_std" in kw else None
-    comm = fj.Comm(mode, **kw)
+    ap = argparse.ArgumentParser()
+    _cli.add_setting_args(ap)  # the settings as simulate builds them from the same flags
+    comm, sat, noise = _cli.setting_from_args(ap.parse_args(SETTINGS[setting.replace("_", " ")]))
     q0, p0 = (jnp.asarray(a) for a in sc.initial_state(0))
     plan = _discrete.make_plan(comm, sc.t_final, 201, None, noise)
     loop = _discrete.make_loop(sc.network, comm, sat)

@@ -70,6 +70,11 @@ def horizon(net: Network, t_final=None) -> float:
     return value
 
 
+def _has_packets(comm: Comm, noise: Noise | None) -> bool:
+    """Packets fall on a schedule (sampling, drops or noise), so steps are split at them."""
+    return comm.mode == "sampled" or comm.lossy or (noise is not None and noise.active)
+
+
 def _bound(name, value, pick):
     """The smallest or largest concrete value of a setting (``pick`` is min or max)."""
     v = _values(value)
@@ -96,7 +101,7 @@ def make_plan(
     cap = float(dt_max)
     if comm.mode == "delayed":
         cap = min(cap, _bound("delay", comm.delay, np.min) / 4.0)
-    if comm.mode == "sampled" or comm.lossy or (noise is not None and noise.active):
+    if _has_packets(comm, noise):
         cap = min(cap, _bound("packet period", comm.tick, np.min))
     interval = float(t_final) / (int(num_saves) - 1)
     stride = max(1, math.ceil(interval / cap - 1e-9))
@@ -113,7 +118,7 @@ def check_settings(comm: Comm, plan: Plan, noise: Noise | None = None):
     if comm.mode == "delayed":
         hi = (plan.slots - 5) * plan.dt
         checks.append(("delay", comm.delay, 4.0 * plan.dt * (1 - 1e-9), hi, "the step and delay buffer"))
-    if comm.mode == "sampled" or comm.lossy or (noise is not None and noise.active):
+    if _has_packets(comm, noise):
         name = "sample_period" if comm.mode == "sampled" else "packet_period"
         checks.append((name, comm.tick, plan.dt * (1 - 1e-9), math.inf, "the step (one packet per step)"))
     traced = []
@@ -342,7 +347,7 @@ def rollout(
     per_edge = comm.lossy
     noisy = noise is not None and noise.active
     guard = check_settings(comm, plan, noise)
-    ticks = mode == "sampled" or per_edge or noisy
+    ticks = _has_packets(comm, noise)
     tick = comm.tick
     E = int(net.dst.shape[0])
     lead = net.leaders[:, None]
@@ -379,10 +384,9 @@ def rollout(
     def received(mq, sp_mean, ma):
         """Followers' received forcing ``K (q* + offsets) - F v* + M a*`` from neighbour means
         of sent positions, sent momenta (velocities with per-agent masses) and accelerations
-        (``ma`` already in momentum-rate units, or None), offsets excluded."""
+        (``ma`` already in momentum-rate units), offsets excluded."""
         vstar = sp_mean if net.hetero_mass else _mv(model.M_inv, sp_mean)
-        f = _mv(K, mq) - _mv(F, vstar)
-        return f if ma is None else f + ma
+        return _mv(K, mq) - _mv(F, vstar) + ma
 
     def received_from_nodes(sq, sp, sa):
         """`received` from the senders' (q, p or v, pdot or a) per node, no drops.  With shared gains
@@ -477,20 +481,23 @@ def rollout(
             out["recv"] = recv
         return dy, out
 
+    def over_edges(d, sq, sp, sa=None):
+        """What each edge's receiver holds: the sender's value where the packet arrived, else the
+        held one; (rq, rp, ra), ``ra`` None without ``sa``."""
+        live, held = d["live"][:, None], d["held"]  # held (E, 3n)
+        rq = jnp.where(live, sq[src], held[:, :n])
+        rp = jnp.where(live, sp[src], held[:, n : 2 * n])
+        return rq, rp, (None if sa is None else jnp.where(live, sa[src], held[:, 2 * n :]))
+
     def _received_per_edge(y, d, win, t, qm, pm, out):
         """Packet drops in the delayed, sampled and estimated modes: per-edge held values."""
-        live = d["live"][:, None]
-        held = d["held"]  # (E, 3n)
         if mode == "sampled":
+            held = d["held"]
             rq, rp, ra = held[:, :n], held[:, n : 2 * n], held[:, 2 * n :]
+        elif mode == "delayed":
+            rq, rp, ra = over_edges(d, *delayed(win, t - comm.delay))
         else:
-            if mode == "delayed":
-                sq, sp, sa = delayed(win, t - comm.delay)
-            else:
-                sq, sp, sa = qm, to_v(pm), None
-            rq = jnp.where(live, sq[src], held[:, :n])
-            rp = jnp.where(live, sp[src], held[:, n : 2 * n])
-            ra = None if sa is None else jnp.where(live, sa[src], held[:, 2 * n :])
+            rq, rp, ra = over_edges(d, qm, to_v(pm))
         if mode == "estimated":
             est = (rp - y["w"]) / comm.filter_tau
             out["dw"] = est
@@ -499,13 +506,12 @@ def rollout(
         return received(edge_mean(rq), edge_mean(rp), from_v(edge_mean(ra)))
 
     def _ideal(t, q, p, qm, pm, vm, qr, vr, ar, d):
-        """Ideal links: the acceleration loop solved exactly.  Returns (pdot, u, received accelerations)."""
+        """Ideal links: the acceleration loop solved exactly.  Returns (pdot, u, and with drops what
+        each edge now holds (E, 3n), else None)."""
         recv = None
         if per_edge:
-            live = d["live"][:, None]
-            held = d["held"]
-            rq = jnp.where(live, qm[src], held[:, :n])
-            rp = jnp.where(live, to_v(pm)[src], held[:, n : 2 * n])
+            live, held = d["live"][:, None], d["held"]
+            rq, rp, _ = over_edges(d, qm, to_v(pm))
             mq, mp = edge_mean(rq), from_v(edge_mean(rp))
         else:
             mq, mp = net.neighbour_mean(qm), from_v(net.neighbour_mean(to_v(pm)))
@@ -552,7 +558,7 @@ def rollout(
     def rk4(t, h, y, d, win):
         """One classical RK4 step; returns (y(t + h), the first stage's aux).
 
-        The stages run as a 4-iteration loop rather than unrolled: each evaluation's result is
+        The three later stages run as a loop rather than unrolled: each evaluation's result is
         then materialised once.  Unrolled, XLA on CPU fuses the cheap elementwise vector field
         into every later stage and the final combination, recomputing it (7x slower at N = 16384).
         """
