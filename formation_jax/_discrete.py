@@ -32,12 +32,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _budget, _progress
 from .agents import N0, orbit_period
 from .comm import Comm, Noise, Saturation, _values
 from .control import Gains
 from .network import Network
 
-__all__ = ["Plan", "make_plan", "rollout", "edge_levels", "FixedStep"]
+__all__ = ["Plan", "make_plan", "rollout", "edge_levels", "FixedStep", "estimate"]
 
 
 class Plan(eqx.Module):
@@ -108,6 +109,59 @@ def make_plan(
     dt = interval / stride
     slots = int(math.floor(_bound("delay", comm.delay, np.max) / dt)) + 6 if comm.mode == "delayed" else 0
     return Plan(dt=dt, num_saves=int(num_saves), stride=stride, slots=slots)
+
+
+def _step_cause(comm: Comm, noise: Noise | None, dt_max: float | None) -> str:
+    """The setting that fixes the step of `make_plan` (named when a run has too many steps)."""
+    caps = [(0.005 if dt_max is None else float(dt_max), "`dt`")]
+    if comm.mode == "delayed":
+        caps.append((_bound("delay", comm.delay, np.min) / 4.0, "`delay`"))
+    if _has_packets(comm, noise):
+        caps.append(
+            (
+                _bound("packet period", comm.tick, np.min),
+                "`sample_period`" if comm.mode == "sampled" else "`packet_period`",
+            )
+        )
+    return min(caps, key=lambda c: c[0])[1]
+
+
+def estimate(
+    num_agents: int,
+    n: int,
+    plan: Plan,
+    comm: Comm,
+    noise: Noise | None = None,
+    *,
+    dt_max: float | None = None,
+    edges: int | None = None,
+    save: bool = True,
+    gradient: bool = False,
+    network: bool = True,
+) -> _budget.Estimate:
+    """`formation_jax._budget.Estimate` of one fixed-step run of ``plan``: the network, the RK4
+    working set, what each edge holds under drops, the delay buffer, the saved trajectory
+    (``save``) and, for reverse mode (``gradient``), the carry kept at every step."""
+    N, f = int(num_agents), 8
+    E = int(edges) if edges is not None else N * 3
+    est = _budget.Estimate(steps=plan.num_steps, steps_arg=_step_cause(comm, noise, dt_max))
+    state = 2 * N * n * f
+    if network:
+        est.add("network", _budget.NETWORK_BYTES_PER_AGENT * N, "`net`")
+    est.add("state", _budget.STATE_COPIES * state, "`net`")
+    carry = state
+    if comm.lossy:
+        est.add("edges", 8 * E * 3 * n * f, "`net`")
+        carry += E * 3 * n * f
+    if plan.slots:
+        buf = plan.slots * N * n * f * (3 if comm.lossy else 1)
+        est.add("delay buffer", 2 * buf, "`delay` / `dt`")  # the scan's carry in and out
+        carry += buf
+    if save:
+        est.add("saves", _budget.SAVED_ARRAYS * plan.num_saves * N * n * f, "`num_saves`")
+    if gradient:
+        est.add("gradient checkpoints", plan.num_steps * carry, "`dt`")
+    return est
 
 
 def check_settings(comm: Comm, plan: Plan, noise: Noise | None = None):
@@ -318,6 +372,7 @@ def rollout(
     noise: Noise | None = None,
     rho: float = 1e-2,
     save: bool = True,
+    progress: bool = False,
 ):
     """One fixed-step run (pure; jit/grad/vmap it).
 
@@ -325,7 +380,8 @@ def rollout(
     (max_i |qt_i(t_final)|), ``cost`` (the integral over [0, t_final] of
     (1/N) sum_i |qt_i|^2 + rho |u_i - u_i^ff|^2; only without ``save``), ``peak`` (sup over
     the step grid of max_i |(qt_i, pt_i)|), ``peak0`` (max_i |(qt_i, pt_i)(0)|); and when
-    ``save``: ``q``, ``p``, ``u`` on the save grid (T, N, n).
+    ``save``: ``q``, ``p``, ``u`` on the save grid (T, N, n).  ``progress`` (with ``save``) feeds
+    `formation_jax._progress.report` at every save point (a host callback; not under vmap).
 
     How a follower's control is formed (docs/model.md, "Controller"): with
     ``q*, v*, a*`` the means of what it received (positions, velocities, accelerations),
@@ -670,6 +726,8 @@ def rollout(
 
         def block(carry, _):
             y, d, hist, k = carry[:4]
+            if progress:
+                jax.debug.callback(_progress.report, k / plan.num_steps)
             _, out = evaluate(k * dt, y, d, window(hist, k * dt))
             carry, _ = jax.lax.scan(step, carry, None, length=plan.stride)
             return carry, (y["q"], y["p"], out["u"])

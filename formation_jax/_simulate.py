@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _discrete
+from . import _budget, _discrete, _progress
 from ._checks import concrete, device_array
 from ._solvers import AffineTsit5, FusedTsit5, RowAffineTerm, pid_controller
 from .comm import Comm, Noise, Saturation
@@ -18,6 +18,10 @@ from .control import Gains
 from .network import Network
 
 __all__ = ["Trajectory", "SimulationError", "simulate", "solve", "save_trajectory", "astype"]
+
+
+#: Default step budget of the adaptive solver (`simulate`'s ``max_steps``).
+ADAPTIVE_MAX_STEPS = 100_000
 
 
 class SimulationError(RuntimeError):
@@ -128,6 +132,7 @@ def solve(
     max_steps=100_000,
     adjoint=None,
     throw=False,
+    progress=False,
 ):
     """The pure diffrax solve: returns ``(q, p, result, num_steps)`` on the grid ``ts``.
 
@@ -151,6 +156,13 @@ def solve(
     # interpolation coefficients every step builds for SaveAt(ts) (measured 14 % of a Tsit5 step
     # at 128x128).  The saved values are the same states (t1's is y1 itself, not interpolated).
     saveat = diffrax.SaveAt(t0=True, t1=True) if np.shape(ts)[0] == 2 else diffrax.SaveAt(ts=ts)
+    if progress:  # formation_jax._progress.report at every save point: a progress bar
+
+        def tell(t, y, args):
+            jax.debug.callback(_progress.report, (t - ts[0]) / (ts[-1] - ts[0]))
+            return y
+
+        saveat = diffrax.SaveAt(ts=ts, fn=tell)
     sol = diffrax.diffeqsolve(
         term,
         solver,
@@ -169,7 +181,7 @@ def solve(
 
 
 @eqx.filter_jit
-def _run(net, gains, q0, p0, ts, solver, controller, dt0, max_steps, save_controls):
+def _run(net, gains, q0, p0, ts, solver, controller, dt0, max_steps, save_controls, progress=False):
     q, p, result, steps = solve(
         net,
         gains,
@@ -180,6 +192,7 @@ def _run(net, gains, q0, p0, ts, solver, controller, dt0, max_steps, save_contro
         stepsize_controller=controller,
         dt0=dt0,
         max_steps=max_steps,
+        progress=progress,
     )
     q_ref, p_ref = jax.vmap(net.reference)(ts)
     u = jax.vmap(lambda t, qq, pp: net.control(t, qq, pp, gains))(ts, q, p) if save_controls else None
@@ -222,13 +235,15 @@ def simulate(
     atol: float = 1e-8,
     stepsize_controller=None,
     dt0=None,
-    max_steps: int = 100_000,
+    max_steps: int | None = None,
     save_controls: bool = True,
     comm: Comm | None = None,
     saturation: Saturation | None = None,
     noise: Noise | None = None,
     dt: float | None = None,
     dtype=None,
+    memory_limit=None,
+    progress=False,
 ) -> Trajectory:
     """Simulate the closed-loop network from ``x0 = (q0, p0)`` (absolute values, (N, n) each).
 
@@ -245,7 +260,9 @@ def simulate(
         rtol: relative tolerance of the default ``PIDController``.
         atol: absolute tolerance of the default ``PIDController``.
         stepsize_controller: any diffrax step controller (overrides rtol/atol).
-        max_steps: solver step budget.
+        max_steps: step budget: of the adaptive solver (default 100000; reaching it raises
+            `SimulationError`), or of a fixed-step run, which is refused before it starts when
+            its steps exceed it (default 1000000).
         save_controls: also evaluate u on the grid (memory T x N x n).
         comm: a `formation_jax.Comm` (default ideal: the paper).
         saturation: a `formation_jax.Saturation` of the controls (default none).
@@ -254,6 +271,12 @@ def simulate(
         dtype: ``jnp.float32`` runs the whole solve in single precision (network, gains,
             state; about 7 significant digits: loosen rtol/atol to >= 1e-5).  Default: float64,
             which every check of the project uses.
+        memory_limit: the memory the run may take, GiB (``8``) or a size (``"500MiB"``); default the
+            memory available now.  A run whose estimate (saves, solver state, delay buffers; see
+            `formation_jax._budget`) exceeds it is refused with a ``ValueError`` before it starts.
+        progress: ``True`` shows a progress bar with the time left on stderr while the run
+            computes (a host callback at every save point; runs under ``jit``/``vmap`` of this
+            function are not supported then).
 
     Any non-ideal ``comm``, a ``saturation`` or active ``noise`` runs the fixed-step RK4
     simulator of `formation_jax._discrete` on the save grid from 0 to ``t_final``
@@ -283,13 +306,29 @@ def simulate(
         if val is not None and not isinstance(val, cls):
             raise ValueError(f"`{name}` must be a formation_jax {cls.__name__}, got {type(val).__name__}")
     noise = noise if noise is not None and noise.active else None  # zero noise is no noise (one compile)
+    if max_steps is not None and not (isinstance(max_steps, (int, np.integer)) and max_steps > 0):
+        raise ValueError(f"`max_steps` must be a positive integer, got {max_steps!r}")
     if needs_discrete(comm, saturation, noise):
         if ts is not None:
             raise ValueError(
                 "`ts` is not supported with non-ideal `comm`, `saturation` or `noise`; give "
                 "`t_final` and `num_saves` (the fixed-step grid must contain the save grid)"
             )
-        return _simulate_discrete(net, gains, q0, p0, comm or Comm(), saturation, noise, t_final, num_saves, dt)
+        return _simulate_discrete(
+            net,
+            gains,
+            q0,
+            p0,
+            comm or Comm(),
+            saturation,
+            noise,
+            t_final,
+            num_saves,
+            dt,
+            max_steps,
+            memory_limit,
+            progress,
+        )
     if dt is not None:
         raise ValueError("`dt` is the step of the non-ideal simulator; with ideal communication use `dt0`")
     if ts is None:
@@ -302,11 +341,25 @@ def simulate(
         ts = jnp.asarray(ts, dtype=q0.dtype)
         if ts.ndim != 1 or ts.size < 2 or (grid is not None and not np.all(np.diff(grid) > 0)):
             raise ValueError("`ts` must be a strictly increasing 1-D grid with at least 2 points")
+    max_steps = ADAPTIVE_MAX_STEPS if max_steps is None else max_steps
+    _budget.check(estimate(net.num_agents, net.n, int(ts.shape[0]), save_controls, network=False), memory_limit)
     if stepsize_controller is None:
         stepsize_controller = pid_controller(rtol, atol)
-    q, p, u, q_ref, p_ref, result, steps, ok = _run(
-        net, gains, q0, p0, ts, solver, stepsize_controller, dt0, int(max_steps), bool(save_controls)
-    )
+    with _progress_bar(progress, "simulate "):
+        q, p, u, q_ref, p_ref, result, steps, ok = _run(
+            net,
+            gains,
+            q0,
+            p0,
+            ts,
+            solver,
+            stepsize_controller,
+            dt0,
+            int(max_steps),
+            bool(save_controls),
+            bool(progress),
+        )
+        q = jax.block_until_ready(q)
     if isinstance(q, jax.core.Tracer):
         q = eqx.error_if(q, ~ok, "formation_jax.simulate: solve failed")
     else:
@@ -333,15 +386,45 @@ def needs_discrete(comm, saturation, noise) -> bool:
 
 
 @eqx.filter_jit
-def _run_discrete(net, gains, q0, p0, comm, plan, loop, saturation, noise):
-    return _discrete.rollout(net, gains, q0, p0, comm, plan, loop, saturation, noise, save=True)
+def _run_discrete(net, gains, q0, p0, comm, plan, loop, saturation, noise, progress=False):
+    return _discrete.rollout(net, gains, q0, p0, comm, plan, loop, saturation, noise, save=True, progress=progress)
 
 
-def _simulate_discrete(net, gains, q0, p0, comm, saturation, noise, t_final, num_saves, dt):
+def estimate(num_agents: int, n: int, num_saves: int, save_controls: bool = True, *, network: bool = True):
+    """`formation_jax._budget.Estimate` of an adaptive run: the network, the solver's working set,
+    the saved trajectory (its steps are bounded by the solver's own ``max_steps``)."""
+    N, f = int(num_agents), 8
+    est = _budget.Estimate()
+    if network:
+        est.add("network", _budget.NETWORK_BYTES_PER_AGENT * N, "`net`")
+    est.add("state", _budget.STATE_COPIES * 2 * N * n * f, "`net`")
+    saved = _budget.SAVED_ARRAYS - (0 if save_controls else 1)
+    est.add("saves", saved * int(num_saves) * N * n * f, "`num_saves`")
+    return est
+
+
+def _progress_bar(progress, what):
+    """The context of a run's progress: a new `Progress` for ``progress=True``, the given one,
+    or nothing."""
+    import contextlib
+
+    if not progress:
+        return contextlib.nullcontext()
+    bar = progress if isinstance(progress, _progress.Progress) else _progress.Progress(1.0, what, enabled=True)
+    return bar
+
+
+def _simulate_discrete(
+    net, gains, q0, p0, comm, saturation, noise, t_final, num_saves, dt, max_steps, memory_limit, progress
+):
     t_final = _discrete.horizon(net, t_final)
     plan = _discrete.make_plan(comm, t_final, num_saves, dt, noise)
+    est = _discrete.estimate(net.num_agents, net.n, plan, comm, noise, dt_max=dt, edges=net.dst.shape[0], network=False)
+    _budget.check(est, memory_limit, max_steps)
     loop = _discrete.make_loop(net, comm, saturation)
-    res = _run_discrete(net, gains, q0, p0, comm, plan, loop, saturation, noise)
+    with _progress_bar(progress, "simulate "):
+        res = _run_discrete(net, gains, q0, p0, comm, plan, loop, saturation, noise, bool(progress))
+        res = jax.block_until_ready(res)
     ts = jnp.linspace(0.0, float(t_final), int(num_saves))
     q, p = res["q"], res["p"]
     finite = np.all(np.isfinite(np.asarray(q)), axis=(1, 2)) & np.all(np.isfinite(np.asarray(p)), axis=(1, 2))

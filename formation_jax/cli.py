@@ -27,6 +27,9 @@ __all__ = [
     "setting_to_json",
     "enable_compilation_cache",
     "atomic_write",
+    "add_resource_args",
+    "check_fits",
+    "progress_bar",
 ]
 
 
@@ -100,9 +103,52 @@ def _flag(msg: str) -> str:
         ("`q_std`", "--noise-q"),
         ("`p_std`", "--noise-p"),
         ("mode=", "--comm "),
+        ("`num_saves`", "--num-saves"),
+        ("`net`", "--mesh"),
+        ("`dt`", "--dt"),
+        ("`max_steps`", "--max-steps"),
+        ("`memory_limit`", "--memory-limit"),
     ):
         msg = msg.replace(py, cli)
     return msg
+
+
+def add_resource_args(ap: argparse.ArgumentParser):
+    """``--memory-limit`` and ``--progress/--no-progress`` (every long-running command)."""
+    g = ap.add_argument_group("resources")
+    g.add_argument(
+        "--memory-limit",
+        default=None,
+        help="memory the run may take: 8 (GiB), 8GiB, 500MiB (default: the memory available now)",
+    )
+    g.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="show progress with the time left on stderr (default: when stderr is a terminal)",
+    )
+
+
+def progress_bar(args, total, what=""):
+    """The `formation_jax._progress.Progress` a command shows: with ``--progress`` from the start,
+    by default (stderr a terminal) once the run has taken two seconds; None with ``--no-progress``
+    or when stderr is not a terminal."""
+    from ._progress import Progress
+
+    if args.progress is False or (args.progress is None and not sys.stderr.isatty()):
+        return None
+    return Progress(total, what, enabled=True, after=0.0 if args.progress else 2.0)
+
+
+def check_fits(est, args, max_steps=None):
+    """`formation_jax._budget.check` of a command's estimate, the error naming the flags; returns
+    the memory limit in bytes."""
+    from ._budget import check
+
+    try:
+        return check(est, args.memory_limit, max_steps)
+    except ValueError as exc:
+        raise ValueError(_flag(str(exc))) from None
 
 
 def setting_from_args(args):
@@ -185,14 +231,17 @@ def atomic_write(path: str, writer):
     d = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(d):
         raise ValueError(f"output directory {d!r} does not exist")
-    fd, tmp = tempfile.mkstemp(dir=d, suffix=os.path.splitext(path)[1])
-    os.close(fd)
-    try:
-        writer(tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600 files
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    from ._progress import writing
+
+    with writing():  # Ctrl-C waits for the file to be complete (formation_jax._progress)
+        fd, tmp = tempfile.mkstemp(dir=d, suffix=os.path.splitext(path)[1])
+        os.close(fd)
+        try:
+            writer(tmp)
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600 files
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.remove(tmp)

@@ -17,6 +17,7 @@ the same step grid for every mode.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import json
 import os
@@ -27,7 +28,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
-from . import _discrete, distributed
+from . import _discrete, _progress, distributed
 from . import cli as _cli
 from .comm import Comm, Noise, Saturation
 from .control import Gains, load_gains
@@ -84,6 +85,9 @@ def sweep(
     dt: float | None = None,
     plant: dict | None = None,
     progress=None,
+    max_steps: int | None = None,
+    memory_limit=None,
+    bar=None,
 ) -> list[dict]:
     """c_N for every graph kind, size and communication setting; one dict per run (FIELDS).
 
@@ -100,6 +104,12 @@ def sweep(
         dt: largest fixed step, hours.
         plant: keywords of `formation_jax.paper_sff` (model, truth, spreads).
         progress: called with each row this process computes.
+        max_steps: step budget of each run (default `formation_jax._budget.FIXED_MAX_STEPS`).
+        memory_limit: the memory a run may take (GiB or a size; default the memory available).
+        bar: a `formation_jax._progress.Progress` (total 1) advanced by each run's agent-steps.
+
+    Every run is sized before the first starts: one that would not fit in memory or exceeds the
+    step budget is refused with a ``ValueError`` naming the argument.
 
     In a run of several processes (`formation_jax.distributed`) the runs are dealt out round
     robin, run k on process k mod P, each on that process's own devices, and every process
@@ -109,6 +119,8 @@ def sweep(
         raise ValueError(f"`alpha` must be > 0 (the bound of the initial errors), got {alpha!r}")
     comms = [mode_comm(m) for m in DEFAULT_MODES] if comms is None else list(comms)
     me, count = jax.process_index(), jax.process_count()
+    work = size_up(graphs, sizes, comms, t_final, saturation, noise, dt, max_steps, memory_limit)
+    done = 0.0
     rows = []
     for graph in graphs:
         for N in sizes:
@@ -145,6 +157,9 @@ def sweep(
                 rows.append(row)
                 if progress is not None and mine:
                     progress(row)
+                done += row["N"] * row["steps"]
+                if bar is not None:
+                    bar.update(done / work)
     if count > 1:
         from jax.experimental import multihost_utils
 
@@ -154,6 +169,25 @@ def sweep(
             r["peak"], r["peak0"], r["final"], r["seconds"] = (float(v) for v in every[k % count, k])
             r["c_N"] = r["peak"] / r["peak0"] if np.isfinite(r["peak"]) else float("inf")
     return rows
+
+
+def size_up(graphs, sizes, comms, t_final, saturation, noise, dt, max_steps=None, memory_limit=None) -> float:
+    """Refuse a sweep with a run that cannot fit or finish (`formation_jax._budget.check`); returns
+    the sweep's agent-steps (its work, for the progress bar)."""
+    from . import _budget
+    from .agents import N0, orbit_period
+
+    T = orbit_period(N0) if t_final is None else float(t_final)
+    work = 0.0
+    for graph in graphs:
+        for N in sizes:
+            shape = mesh_shape(graph, N)
+            for comm in comms:
+                plan = _discrete.make_plan(comm, T, 2, dt, noise)
+                est = _discrete.estimate(N, 3, plan, comm, noise, dt_max=dt, edges=len(shape) * N, save=False)
+                _budget.check(est, memory_limit, max_steps)
+                work += N * plan.num_steps
+    return work
 
 
 def plot_sweep(rows, path, title=None):
@@ -205,7 +239,9 @@ def build_parser():
     ap.add_argument("--t-final", type=float, default=None, help="hours (default one orbit)")
     ap.add_argument("--dt", type=float, default=None, help="largest RK4 step, hours (default 0.005)")
     ap.add_argument("--gains", default=None, help="gains.json (default the paper's)")
+    ap.add_argument("--max-steps", type=int, default=None, help="step budget of each run (1000000)")
     _cli.add_plant_args(ap)
+    _cli.add_resource_args(ap)
     distributed.add_args(ap)
     return ap
 
@@ -255,20 +291,36 @@ def run(argv=None) -> int:
         plant = _cli.plant_kwargs(args)
         if not (np.isfinite(args.alpha) and args.alpha > 0):
             raise ValueError(f"--alpha must be > 0, got {args.alpha}")
+        if args.max_steps is not None and args.max_steps < 1:
+            raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
+        try:
+            size_up(graphs, sizes, comms, args.t_final, saturation, noise, args.dt, args.max_steps, args.memory_limit)
+        except ValueError as exc:
+            raise ValueError(_cli._flag(str(exc).replace("`net`", "--sizes"))) from None
         if distributed.is_main():
             os.makedirs(args.out, exist_ok=True)
     except (ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
 
-    def progress(r):
-        print(
-            f"{r['graph']:5s} N={r['N']:6d} {r['setting']:28s} c_N={r['c_N']:.4f}  final={r['final']:.3g}  "
-            f"{r['seconds']:.1f} s",
-            flush=True,
-        )
+    bar = _cli.progress_bar(args, 1.0, "sweep ") if distributed.is_main() else None
 
-    rows = sweep(
+    def progress(r):
+        line = (
+            f"{r['graph']:5s} N={r['N']:6d} {r['setting']:28s} c_N={r['c_N']:.4f}  final={r['final']:.3g}  "
+            f"{r['seconds']:.1f} s"
+        )
+        bar.print(line) if bar is not None else print(line, flush=True)
+
+    with bar or contextlib.nullcontext():
+        rows = _sweep_rows(args, graphs, sizes, comms, gains, saturation, noise, plant, progress, bar)
+    if not distributed.is_main():  # process 0 writes the outputs
+        return 0
+    return _write(args, rows, plant)
+
+
+def _sweep_rows(args, graphs, sizes, comms, gains, saturation, noise, plant, progress, bar):
+    return sweep(
         graphs,
         sizes,
         comms,
@@ -281,10 +333,13 @@ def run(argv=None) -> int:
         dt=args.dt,
         plant=plant,
         progress=progress,
+        max_steps=args.max_steps,
+        memory_limit=args.memory_limit,
+        bar=bar,
     )
-    if not distributed.is_main():  # process 0 writes the outputs
-        return 0
 
+
+def _write(args, rows, plant) -> int:
     def write_csv(path):
         with open(path, "w", newline="") as fh:
             w = csv.DictWriter(fh, fieldnames=FIELDS)
@@ -313,7 +368,9 @@ def run(argv=None) -> int:
 
 def main():
     _cli.enable_compilation_cache()
-    distributed.exit(distributed.guard(run))
+    with _progress.stop_on_signals():
+        status = distributed.guard(run)
+    distributed.exit(status)
 
 
 if __name__ == "__main__":

@@ -21,18 +21,34 @@ Q_SPREAD = 1.0
 P_SPREAD = 0.5
 
 
-def perturbed_states(q_ref0, p_ref0, seed: int, batch: int | None = None):
+def perturbed_states(q_ref0, p_ref0, seed: int, batch: int | None = None, *, start: int = 0, count: int | None = None):
     """Seeded initial states of docs/model.md: reference plus independent uniform draws.
 
     ``rng = numpy.random.default_rng(seed)``; first the position draws
     ``U[-1, 1]`` of shape ([batch,] N, n), then the momentum draws ``U[-0.5, 0.5]``
     of the same shape.  Returns (q0, p0), absolute Hill-frame values.
+
+    ``start`` and ``count`` draw only the samples ``[start, start + count)`` of the batch,
+    the same numbers as slicing the whole batch (PCG64 is advanced past the others: each
+    uniform draw takes one 64-bit output), so a large Monte Carlo batch is drawn chunk by chunk.
     """
-    rng = np.random.default_rng(int(seed))
-    shape = tuple(np.shape(q_ref0)) if batch is None else (int(batch),) + tuple(np.shape(q_ref0))
-    dq = rng.uniform(-Q_SPREAD, Q_SPREAD, size=shape)
-    dp = rng.uniform(-P_SPREAD, P_SPREAD, size=shape)
-    return np.asarray(q_ref0) + dq, np.asarray(p_ref0) + dp
+    one = tuple(np.shape(q_ref0))
+    if batch is None:
+        rng = np.random.default_rng(int(seed))
+        dq = rng.uniform(-Q_SPREAD, Q_SPREAD, size=one)
+        dp = rng.uniform(-P_SPREAD, P_SPREAD, size=one)
+        return np.asarray(q_ref0) + dq, np.asarray(p_ref0) + dp
+    batch = int(batch)
+    count = batch - int(start) if count is None else int(count)
+    if not (0 <= start and count >= 0 and start + count <= batch):
+        raise ValueError(f"`start`, `count` must select samples of the batch of {batch}, got {start}, {count}")
+    per = int(np.prod(one))
+    out = []
+    for spread, skip in ((Q_SPREAD, 0), (P_SPREAD, batch * per)):
+        bits = np.random.PCG64(int(seed))
+        bits.advance(skip + int(start) * per)
+        out.append(np.random.Generator(bits).uniform(-spread, spread, size=(count,) + one))
+    return np.asarray(q_ref0) + out[0], np.asarray(p_ref0) + out[1]
 
 
 @eqx.filter_jit
@@ -61,9 +77,10 @@ class Scenario:
         """docs/model.md's seeded perturbation of the reference at t = 0: (q0, p0)."""
         return perturbed_states(*self.reference_state(0.0), seed)
 
-    def initial_states(self, seed: int, batch: int):
-        """A Monte Carlo batch: (q0, p0) each (batch, N, n)."""
-        return perturbed_states(*self.reference_state(0.0), seed, batch)
+    def initial_states(self, seed: int, batch: int, *, start: int = 0, count: int | None = None):
+        """A Monte Carlo batch: (q0, p0) each (batch, N, n); ``start``/``count`` draw only the
+        samples [start, start + count) of it (the same numbers)."""
+        return perturbed_states(*self.reference_state(0.0), seed, batch, start=start, count=count)
 
 
 def paper_sff(

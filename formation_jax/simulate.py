@@ -15,6 +15,7 @@ import warnings
 import numpy as np
 
 import formation_jax as fj
+from formation_jax import _progress
 from formation_jax import cli as _cli
 
 
@@ -89,12 +90,18 @@ def build_parser():
     ap.add_argument("--seed", type=int, default=0, help="seed of the default initial perturbation")
     ap.add_argument("--rtol", type=float, default=1e-8)
     ap.add_argument("--atol", type=float, default=1e-8)
-    ap.add_argument("--max-steps", type=int, default=100_000)
+    ap.add_argument(
+        "--max-steps",
+        type=int,
+        default=None,
+        help="step budget: of the adaptive solver (100000), or of a fixed-step run, refused beforehand (1000000)",
+    )
     ap.add_argument("--out", default=None, help="write the trajectory (docs/model.md out.npz)")
     ap.add_argument("--plot", default=None, help="write the paper's figures (PNG)")
     ap.add_argument("--animate", default=None, metavar="FILE", help="write an animation (.gif, or .mp4 with ffmpeg)")
     ap.add_argument("--frames", type=int, default=120, help="frames of the --animate animation (120)")
     _cli.add_setting_args(ap)
+    _cli.add_resource_args(ap)
     return ap
 
 
@@ -106,6 +113,24 @@ def _check_animation_path(path: str):
     d = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(d):
         raise ValueError(f"--animate: output directory {d!r} does not exist")
+
+
+def size_up(args, comm, noise, discrete):
+    """Refuse a run that cannot fit in memory or finish in its step budget (one line naming the
+    flag), from the flags alone: nothing is built yet."""
+    from formation_jax import _discrete
+    from formation_jax._simulate import estimate
+
+    shape = fj.graphs.parse_mesh(args.mesh)
+    N = int(np.prod(shape))
+    saving = bool(args.out or args.plot)
+    if discrete:
+        T = args.t_final or fj.orbit_period(fj.N0)
+        plan = _discrete.make_plan(comm, T, args.num_saves, args.dt, noise)
+        est = _discrete.estimate(N, 3, plan, comm, noise, dt_max=args.dt, edges=len(shape) * N)
+    else:
+        est = estimate(N, 3, args.num_saves, saving)
+    _cli.check_fits(est, args, args.max_steps if discrete else None)
 
 
 class _ArgError(Exception):
@@ -143,14 +168,17 @@ def run(argv=None) -> int:
         elif args.frames != 120:
             raise ValueError("--frames sets the frames of --animate; add --animate FILE")
         comm, saturation, noise = _cli.setting_from_args(args)
+        if args.max_steps is not None and args.max_steps < 1:
+            raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
+        discrete = fj.needs_discrete(comm, saturation, noise)
+        size_up(args, comm, noise, discrete)  # before anything is built or compiled
         sc, gains = scenario_from_args(args)
         x0 = sc.initial_state(args.seed) if args.x0 is None else load_state(args.x0, sc.graph.num_agents, 3)
         absc = fj.spectral_abscissa(gains)
         margin, eps = fj.contractivity_margin(gains)
-        discrete = fj.needs_discrete(comm, saturation, noise)
-        if discrete and (args.rtol != 1e-8 or args.atol != 1e-8 or args.max_steps != 100_000):
+        if discrete and (args.rtol != 1e-8 or args.atol != 1e-8):
             raise ValueError(
-                "--rtol/--atol/--max-steps set the adaptive solver of the ideal network; "
+                "--rtol/--atol set the adaptive solver of the ideal network; "
                 "this setting runs fixed-step RK4 (use --dt)"
             )
         if args.dt is not None and not discrete:
@@ -183,6 +211,8 @@ def run(argv=None) -> int:
             noise=noise,
             dt=args.dt,
             save_controls=bool(args.out or args.plot),  # u is only written (out.npz, the figure)
+            memory_limit=args.memory_limit,
+            progress=_cli.progress_bar(args, 1.0, "simulate ") or False,
         )
         c_n = fj.amplification(traj)
         if args.out:
@@ -199,7 +229,7 @@ def run(argv=None) -> int:
     except (ValueError, OSError, fj.SimulationError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    qe = np.asarray(traj.q) - np.asarray(traj.q_ref)
+    qe = np.asarray(traj.q)[[0, -1]] - np.asarray(traj.q_ref)[[0, -1]]  # (2, N, n): no copy of the run
     t_end = float(np.asarray(traj.t)[-1])
     print(
         f"mesh {args.mesh} (N={sc.graph.num_agents}), {args.model}"
@@ -216,7 +246,9 @@ def run(argv=None) -> int:
 def main():
     _cli.enable_compilation_cache()
     warnings.formatwarning = lambda message, *args, **kwargs: f"warning: {message}\n"  # one line each
-    sys.exit(run())
+    with _progress.stop_on_signals():
+        status = run()
+    sys.exit(status)
 
 
 class _CallableModule(type(sys)):

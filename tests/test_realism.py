@@ -81,7 +81,7 @@ def test_simulate_cli_realism_options(tmp_path, capsys):
         (["--noise-q", "-1"], "--noise-q must be a number >= 0"),
         (["--umax", "0"], "--umax must be a positive number"),
         (["--gain-spread", "2"], "--gain-spread must be in [0, 1)"),
-        (["--comm", "delayed", "--delay", "0.1", "--rtol", "1e-6"], "--rtol/--atol/--max-steps set the adaptive"),
+        (["--comm", "delayed", "--delay", "0.1", "--rtol", "1e-6"], "--rtol/--atol set the adaptive"),
     ]:
         assert run(["--out", str(tmp_path / "never.npz"), *bad]) == 2
         err = capsys.readouterr().err.strip()

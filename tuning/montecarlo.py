@@ -13,6 +13,7 @@ DIR/montecarlo.png.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -24,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import formation_jax as fj
+from formation_jax import _budget, _progress
 from tuning.objective import _solve
 from tuning.sharding import batch_sharding, pad_batch, shard_batch
 
@@ -65,31 +67,49 @@ def rollouts(
     rtol: float = 1e-6,
     atol: float = 1e-6,
     max_steps: int = 8192,
-    chunk: int | None = 256,
+    chunk: int | str | None = "auto",
     fixed_step: fj.FixedStep | None = None,
+    *,
+    draw=None,
+    num_samples: int | None = None,
+    memory_limit=None,
+    progress=None,
 ):
     """Per-sample loss, c_N, final max |q error| and solver steps for a batch (B, N, n).
 
     Args:
         net: the formation.
         gains: the gains.
-        q0: initial positions (B, N, n), km.
-        p0: initial momenta (B, N, n).
+        q0: initial positions (B, N, n), km (None with ``draw``).
+        p0: initial momenta (B, N, n) (None with ``draw``).
         t_final: horizon, hours.
         rho: control weight of the loss.
         num_saves: grid on which c_N's sup is taken.
         rtol: relative tolerance of the adaptive solve.
         atol: absolute tolerance of the adaptive solve.
         max_steps: step budget of the adaptive solve.
-        chunk: how many samples are integrated at once (memory; 256 was faster than 1024 at 64
-            agents, 31 s against 35 s for the 1024-sample CLI run); None integrates all at once.
-            Each chunk is sharded over the devices, padded to a multiple of their number.
+        chunk: how many samples are integrated at once; ``"auto"`` (default): 256 (faster than
+            1024 at 64 agents, 31 s against 35 s for the 1024-sample CLI run), or fewer when
+            that many do not fit in ``memory_limit`` (`estimate`); None integrates all at once.
+            Each chunk is sharded over the devices, padded to a multiple of their number.  The
+            results do not depend on it.
         fixed_step: integrate with this `formation_jax.FixedStep` instead (RK4 on a fixed grid;
             any communication / saturation / noise setting; c_N's sup is then over the step grid
             and ``num_saves``, ``rtol``, ``atol``, ``max_steps`` do not apply).
+        draw: ``draw(start, count) -> (q0, p0)``, the samples [start, start + count) of a batch of
+            ``num_samples`` (e.g. ``Scenario.initial_states(seed, B, start=, count=)``): each chunk
+            is drawn when it is integrated, so the batch never sits in memory whole.
+        memory_limit: the memory the run may take (GiB, or a size such as ``"8GiB"``; default
+            the memory available now): a chunk that does not fit is refused (``ValueError``).
+        progress: a `formation_jax._progress.Progress` over the samples, updated after each chunk.
     """
-    B = int(np.shape(q0)[0])
-    chunk = B if chunk is None else int(chunk)
+    if draw is None:
+        B = int(np.shape(q0)[0])
+        draw = lambda s, c: (q0[s : s + c], p0[s : s + c])  # noqa: E731
+    else:
+        B = int(num_samples)
+    est = estimate(net.num_agents, net.n, num_saves, fixed_step, network=False)
+    chunk = pick_chunk(est, B, chunk, memory_limit)
     key = (id(net), net.num_agents, float(t_final), float(rho), int(num_saves), float(rtol), float(atol), max_steps)
     key = key + (id(fixed_step),)
     fn = _cache.get(key)
@@ -123,11 +143,79 @@ def rollouts(
     for s in range(0, B, chunk):
         # A chunk that does not divide over the devices is padded with copies of its last sample,
         # and the padding is dropped from every result: the batch is always split over them all.
-        q, count = pad_batch(q0[s : s + chunk])
-        p, _ = pad_batch(p0[s : s + chunk])
+        qc, pc = draw(s, min(chunk, B - s))
+        q, count = pad_batch(qc)
+        p, _ = pad_batch(pc)
         out = fj.distributed.gather(fn(gains, shard_batch(q), shard_batch(p)))
         outs.append({k: v[:count] for k, v in out.items()})
+        if progress is not None:
+            progress.update(s + count)
     return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+
+
+def estimate(
+    num_agents: int, n: int, num_saves: int, fixed_step=None, *, network: bool = True, sample_arg: str = "`chunk`"
+):
+    """`formation_jax._budget.Estimate` of a Monte Carlo run, its ``per_sample`` parts given for one
+    sample: the solver's working set and the sample's initial state (for a fixed-step run, what
+    `formation_jax._discrete.estimate` counts without saves), its saved scalars.  ``sample_arg``
+    is the argument a refusal names for the per-sample parts."""
+    from formation_jax import _discrete
+
+    N, f = int(num_agents), 8
+    if fixed_step is not None:
+        one = _discrete.estimate(
+            N, n, fixed_step.plan, fixed_step.comm, fixed_step.noise, edges=fixed_step.net.dst.shape[0], save=False
+        )
+        est = _budget.Estimate()
+        for part, (b, arg) in one.parts.items():
+            if part == "network":
+                if network:
+                    est.add(part, b, arg)
+            elif part != "runtime":
+                est.add("batch " + part, b, sample_arg)
+        est.per_sample = tuple(k for k in est.parts if k.startswith("batch "))
+    else:
+        est = _budget.Estimate()
+        if network:
+            est.add("network", _budget.NETWORK_BYTES_PER_AGENT * N, "`net`")
+        est.add("batch state", _budget.STATE_COPIES * 2 * N * n * f, sample_arg)
+        est.add("batch saves", 3 * int(num_saves) * f, sample_arg)
+        est.per_sample = ("batch state", "batch saves")
+    est.add("batch states", 2 * 2 * N * n * f, sample_arg)  # drawn, then laid on the devices
+    est.per_sample = est.per_sample + ("batch states",)
+    return est
+
+
+#: The largest chunk "auto" takes (256 was faster than 1024 at 64 agents).
+AUTO_CHUNK = 256
+
+
+def pick_chunk(est, batch: int, chunk="auto", memory_limit=None) -> int:
+    """The chunk of a batch: ``"auto"`` the largest up to `AUTO_CHUNK` that fits in the memory
+    limit, an int as given (refused when it does not fit), None the whole batch."""
+
+    limit = _budget.available_memory() if memory_limit is None else _budget.parse_memory(memory_limit)
+    where = "available" if memory_limit is None else "of `memory_limit`"
+    if chunk == "auto":
+        fit = est.chunk_that_fits(min(batch, AUTO_CHUNK), limit)
+        if fit < 1:
+            raise ValueError(
+                f"`net`: one sample of this Monte Carlo run does not fit in the {_budget.format_bytes(limit)} "
+                f"{where} ({est.describe()} per sample); make `net` smaller"
+            )
+        return int(fit)
+    chunk = batch if chunk is None else chunk
+    if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
+        raise ValueError(f"`chunk` must be a positive integer, 'auto' or None, got {chunk!r}")
+    chunk = min(int(chunk), batch)
+    if est.chunk_that_fits(chunk, limit) < chunk:
+        fit = est.chunk_that_fits(chunk, limit)
+        raise ValueError(
+            f"`chunk`: {chunk} samples at once need more than the {_budget.format_bytes(limit)} {where} "
+            f"({est.describe()} per sample); use a chunk of at most {fit}, or 'auto'"
+        )
+    return chunk
 
 
 def summarize(res: dict) -> dict:
@@ -183,9 +271,12 @@ def run(argv=None) -> int:
     ap.add_argument("--num-saves", type=int, default=201, help="grid on which c_N's sup is taken")
     ap.add_argument("--rtol", type=float, default=1e-6)
     ap.add_argument("--atol", type=float, default=1e-6)
-    ap.add_argument("--chunk", type=int, default=256, help="samples integrated at once (256)")
+    ap.add_argument(
+        "--chunk", default="auto", help="samples integrated at once (auto: 256, or fewer when they do not fit)"
+    )
     ap.add_argument("--out", default=None, help="output directory (default runs/mc-<timestamp>)")
     fj.cli.add_setting_args(ap)
+    fj.cli.add_resource_args(ap)
     fj.distributed.add_args(ap)
     try:
         args = ap.parse_args(argv)
@@ -198,6 +289,14 @@ def run(argv=None) -> int:
             raise ValueError(f"--samples must be >= 2, got {args.samples}")
         shape = fj.graphs.parse_mesh(args.mesh) if args.mesh else most_square_mesh(args.agents)
         comm, saturation, noise = fj.cli.setting_from_args(args)
+        chunk = _parse_chunk(args.chunk)
+        if args.memory_limit is not None:
+            _budget.parse_memory(args.memory_limit, "--memory-limit")
+        # The network's own memory, before it is built (the batch is sized below, chunk by chunk).
+        try:
+            fj.cli.check_fits(estimate(int(np.prod(shape)), 3, args.num_saves, sample_arg="`net`"), args)
+        except ValueError as exc:
+            raise ValueError(str(exc) if args.mesh else str(exc).replace("--mesh", "--agents")) from None
         sc = fj.paper_sff(shape, model=args.model, truth=args.truth)
         gains = sc.gains if args.gains is None else fj.load_gains(args.gains)
         fixed = None
@@ -210,20 +309,30 @@ def run(argv=None) -> int:
         main = fj.distributed.is_main()  # process 0 writes; the others only compute their shards
         if main:
             os.makedirs(out, exist_ok=True)
-        q0, p0 = sc.initial_states(args.seed, args.samples)
-        res = rollouts(
-            sc.network,
-            gains,
-            q0,
-            p0,
-            T,
-            args.rho,
-            args.num_saves,
-            args.rtol,
-            args.atol,
-            chunk=args.chunk,
-            fixed_step=fixed,
-        )
+        est = estimate(sc.graph.num_agents, 3, args.num_saves, fixed, network=False)
+        try:
+            chunk = pick_chunk(est, args.samples, chunk, args.memory_limit)
+        except ValueError as exc:
+            raise ValueError(fj.cli._flag(str(exc)).replace("`chunk`", "--chunk")) from None
+        bar = fj.cli.progress_bar(args, args.samples, "samples ") if main else None
+        with bar or contextlib.nullcontext():
+            res = rollouts(
+                sc.network,
+                gains,
+                None,
+                None,
+                T,
+                args.rho,
+                args.num_saves,
+                args.rtol,
+                args.atol,
+                chunk=chunk,
+                fixed_step=fixed,
+                draw=lambda s, c: sc.initial_states(args.seed, args.samples, start=s, count=c),
+                num_samples=args.samples,
+                memory_limit=args.memory_limit,
+                progress=bar,
+            )
     except (ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -236,6 +345,7 @@ def run(argv=None) -> int:
         devices=len(jax.devices()),
         processes=jax.process_count(),
         seconds=time.perf_counter() - t0,
+        chunk=chunk,
         gains=args.gains or "paper",
         truth=args.truth or args.model,
         setting=fj.cli.setting_to_json(comm, saturation, noise),
@@ -259,9 +369,23 @@ def run(argv=None) -> int:
     return 0
 
 
+def _parse_chunk(text):
+    if str(text) == "auto":
+        return "auto"
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise ValueError(f"--chunk must be a positive integer or 'auto', got {text!r}")
+    return value
+
+
 def main():
     fj.cli.enable_compilation_cache()
-    fj.distributed.exit(fj.distributed.guard(run))
+    with _progress.stop_on_signals():
+        status = fj.distributed.guard(run)
+    fj.distributed.exit(status)
 
 
 if __name__ == "__main__":

@@ -13,13 +13,13 @@ import argparse
 import json
 import os
 import shlex
-import signal
 import sys
 import time
 
 import numpy as np
 
 import formation_jax as fj
+from formation_jax import _progress
 from tuning._tune import VALIDATION_SEED_OFFSET, TuneConfig, most_square_mesh, tune
 from tuning.sharding import batch_sharding
 
@@ -56,28 +56,39 @@ def build_parser():
     ap.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR")
     ap.add_argument("--no-plot", action="store_true", help="skip tuning.png")
     fj.cli.add_setting_args(ap)
+    ap.add_argument(
+        "--max-steps", type=int, default=None, help="step budget of a fixed-step loss, refused beforehand (1000000)"
+    )
+    fj.cli.add_resource_args(ap)
     fj.distributed.add_args(ap)
     return ap
 
 
 class Progress:
-    """A one-line progress bar on stderr: step, loss, margin, step time."""
+    """A one-line progress bar on stderr: step, loss, margin, step time, time left."""
 
     def __init__(self, total, stream=sys.stderr, width=24):
         self.total, self.stream, self.width = max(total, 1), stream, width
         self.t0 = time.perf_counter()
+        self.first = None  # (time, step) after the first step of this call (compiled by then)
 
     def __call__(self, k, total, row):
         frac = k / self.total
         bar = "#" * int(frac * self.width)
         acc = "" if row["accepted"] else " (rejected)"
+        now = time.perf_counter()
+        if self.first is None:
+            self.first = (now, k)
+        t1, k1 = self.first
+        left = f"{(now - t1) / (k - k1) * (total - k):.0f} s left" if k > k1 else "? s left"
         self.stream.write(
             f"\rstep {k:4d}/{total} [{bar:<{self.width}}] loss {row['loss']:.5g} "
             f"margin {row['margin']:.4g} {row['step_time']:.2f} s/step "
-            f"{time.perf_counter() - self.t0:.0f} s{acc}   "
+            f"{now - self.t0:.0f} s, {left}{acc}   "
         )
         if k == total:
             self.stream.write("\n")
+        _progress.line_open(k != total)
         self.stream.flush()
 
 
@@ -167,6 +178,20 @@ def write_outputs(out_dir, result, plot=True):
     fj.cli.atomic_write(os.path.join(out_dir, "gains.json"), lambda path: fj.save_gains(path, g, **meta))
 
 
+def size_up(cfg, args):
+    """Refuse a run that cannot fit in memory or finish its fixed-step loss (one line naming the
+    flag; `formation_jax._budget`)."""
+    from tuning._tune import estimate
+
+    if args.max_steps is not None and args.max_steps < 1:
+        raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
+    try:
+        fj.cli.check_fits(estimate(cfg), args, args.max_steps)
+    except ValueError as exc:
+        mesh = "--mesh" if args.mesh else "--agents"
+        raise ValueError(str(exc).replace("`batch`", "--batch / --val-batch").replace("--mesh", mesh)) from None
+
+
 def run(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     ap = build_parser()
@@ -185,9 +210,11 @@ def run(argv=None) -> int:
             with open(cfg_path) as fh:
                 stored = json.load(fh)
             cfg = TuneConfig.from_json(stored["config"])
+            size_up(cfg, args)
             start = stored.get("start")
         else:
             cfg = _config_from_args(args, argv)
+            size_up(cfg, args)  # before anything is written
             # Batches must divide over the devices (refused here, before anything is written).
             batch_sharding(cfg.batch, "batch (--batch)")
             batch_sharding(cfg.val_batch, "val_batch (--val-batch)")
@@ -198,6 +225,7 @@ def run(argv=None) -> int:
                 with open(os.path.join(out_dir, "config.json"), "w") as fh:
                     json.dump({"config": cfg.to_json(), "start": start}, fh, indent=2)
         start_gains = fj.load_gains(start) if start else None
+        _progress.on_interrupt(f"interrupted; continue with: python -m tuning.optimize --resume {out_dir}")
         comm, saturation, noise = cfg.setting()
         where = comm.describe() + ("" if saturation is None else f", umax {saturation.umax}")
         where += "" if noise is None else f", noise q {noise.q_std} p {noise.p_std}"
@@ -234,14 +262,13 @@ def run(argv=None) -> int:
     return 0
 
 
-def _terminate(signum, frame):
-    raise KeyboardInterrupt
-
-
 def main():
-    signal.signal(signal.SIGTERM, _terminate)
     fj.cli.enable_compilation_cache()
-    fj.distributed.exit(fj.distributed.guard(run))
+    # Ctrl-C or SIGTERM ends the run at once, even inside a compiled step (the checkpoint being
+    # written is completed first); --resume continues from the last one.
+    with _progress.stop_on_signals():
+        status = fj.distributed.guard(run)
+    fj.distributed.exit(status)
 
 
 class _CallableModule(type(sys)):
