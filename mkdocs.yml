@@ -78,6 +78,7 @@ nav:
   - How it computes: computation.md
   - Guides:
       - Command line: guides/cli.md
+      - Sizing, progress and Ctrl-C: guides/resources.md
       - Communication, actuators, sensors: guides/communication.md
       - Tuning the gains: guides/tuning.md
       - Monte Carlo: guides/monte-carlo.md

@@ -514,6 +514,61 @@ def worker_fixed_jax(mesh, setting, repeats):
     )
 
 
+def worker_progress(mesh, setting, repeats):
+    """``fj.simulate`` with and without its progress bar (a host callback per save), compiled
+    solves timed alternately in one process, best of ``repeats`` each."""
+    import io
+
+    import jax
+
+    import formation_jax as fj
+    from formation_jax import _progress
+    from formation_jax import cli as _cli
+
+    sc = fj.paper_sff(_shape(mesh))
+    ap = argparse.ArgumentParser()
+    _cli.add_setting_args(ap)
+    comm, sat, noise = _cli.setting_from_args(ap.parse_args(SETTINGS.get(setting.replace("_", " "), [])))
+    x0 = sc.initial_state(0)
+    saves = 1001 if comm.is_ideal and sat is None and noise is None else 201
+    kw = dict(num_saves=saves, comm=comm, saturation=sat, noise=noise, save_controls=True)
+
+    def run(show):
+        bar = _progress.Progress(1.0, "", stream=io.StringIO(), enabled=True, after=0.0) if show else False
+        t = time.perf_counter()
+        traj = fj.simulate(sc.network, x0, sc.gains, progress=bar, **kw)
+        jax.block_until_ready(traj.q)
+        return time.perf_counter() - t
+
+    run(False), run(True)  # compile both
+    off, on = [], []
+    for _ in range(int(repeats)):
+        off.append(run(False))
+        on.append(run(True))
+    return dict(off_s=min(off), on_s=min(on), saves=saves, N=sc.graph.num_agents)
+
+
+def _progress_section(lines, mesh):
+    """The cost of the progress bar: compiled solves with and without it."""
+    lines += [
+        f"## The progress bar's cost ({mesh}, one orbit)\n",
+        "`fj.simulate(..., progress=bar)` (a host callback at about 50 of the save points) against the same call "
+        "without it, compiled, alternated in one process, best of 5 each (`python -m benchmarks.run "
+        f"--only progress`). Measured {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.\n",
+        "| setting | saves | without s | with s | cost |",
+        "|---|---|---|---|---|",
+    ]
+    for name in ("ideal", "delayed", "sampled"):
+        r = _spawn("progress", mesh, name, 5)
+        print("progress", name, r, flush=True)
+        if "error" in r:
+            lines.append(f"| {name} | error: {r['error']} |")
+            continue
+        cost = 100 * (r["on_s"] / r["off_s"] - 1)
+        lines.append(f"| {name} | {r['saves']} | {r['off_s']:.3f} | {r['on_s']:.3f} | {cost:+.1f} % |")
+    lines.append("")
+
+
 def worker_fixed_peer(mesh, setting):
     from benchmarks.peer import N0, PeerFixedStep, PeerNetwork
 
@@ -570,6 +625,7 @@ def _fixed_step(lines, mesh, whole=True):
 
 
 WORKERS = {
+    "progress": worker_progress,
     "fixed-jax": worker_fixed_jax,
     "fixed-peer": worker_fixed_peer,
     "forward-jax": worker_forward_jax,
@@ -781,8 +837,9 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "RESULTS.md"))
     ap.add_argument(
         "--only",
-        choices=["fixed"],
-        help="run one section and replace it in --out (fixed: the off-ideal fixed-step settings at 128x128)",
+        choices=["fixed", "progress"],
+        help="run one section and replace it in --out (fixed: the off-ideal fixed-step settings at 128x128; "
+        "progress: the progress bar's cost)",
     )
     ap.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -790,6 +847,13 @@ def main(argv=None):
         kind, *rest = args.worker
         conv = [int(a) if a.lstrip("-").isdigit() else a for a in rest[1:]]
         print(json.dumps(WORKERS[kind](rest[0], *conv)))
+        return 0
+
+    if args.only == "progress":
+        section = []
+        _progress_section(section, "32x32" if args.quick else "128x128")
+        _replace_section(args.out, section)
+        print(f"wrote {args.out}")
         return 0
 
     if args.only == "fixed":

@@ -381,7 +381,7 @@ def rollout(
     (1/N) sum_i |qt_i|^2 + rho |u_i - u_i^ff|^2; only without ``save``), ``peak`` (sup over
     the step grid of max_i |(qt_i, pt_i)|), ``peak0`` (max_i |(qt_i, pt_i)(0)|); and when
     ``save``: ``q``, ``p``, ``u`` on the save grid (T, N, n).  ``progress`` (with ``save``) feeds
-    `formation_jax._progress.report` at every save point (a host callback; not under vmap).
+    `formation_jax._progress.report` at about 50 save points (a host callback; not under vmap).
 
     How a follower's control is formed (docs/model.md, "Controller"): with
     ``q*, v*, a*`` the means of what it received (positions, velocities, accelerations),
@@ -727,7 +727,7 @@ def rollout(
         def block(carry, _):
             y, d, hist, k = carry[:4]
             if progress:
-                jax.debug.callback(_progress.report, k / plan.num_steps)
+                _progress.report_at(k // plan.stride, plan.num_saves, k / plan.num_steps)
             _, out = evaluate(k * dt, y, d, window(hist, k * dt))
             carry, _ = jax.lax.scan(step, carry, None, length=plan.stride)
             return carry, (y["q"], y["p"], out["u"])

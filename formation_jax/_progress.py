@@ -5,8 +5,8 @@ Python's signal handlers only run between bytecodes), and it says nothing until 
 
 * `Progress` is a one-line bar on stderr (done / total, elapsed, time left), fed between the
   blocks of a run computed in blocks (Monte Carlo chunks, sweep runs, tuner steps) and, inside
-  one compiled simulation, by a host callback at every save point (`report`; one callback per
-  save, measured below 1 % of a run: benchmarks/RESULTS.md).
+  one compiled simulation, by a host callback at about 50 of its save points (`report_at`; each
+  callback costs 0.3-0.5 ms: benchmarks/RESULTS.md measures the bar's cost).
 * `stop_on_signals` makes SIGINT (Ctrl-C) and SIGTERM end the process within milliseconds, even
   while XLA computes: the signal's byte reaches a watcher thread through
   ``signal.set_wakeup_fd`` (written by CPython's C-level handler, whatever the main thread is
@@ -24,7 +24,7 @@ import sys
 import threading
 import time
 
-__all__ = ["Progress", "stop_on_signals", "on_interrupt", "writing", "report"]
+__all__ = ["Progress", "stop_on_signals", "on_interrupt", "writing", "report", "report_at"]
 
 _writing = threading.RLock()
 _active = None  # the Progress fed by `report` (the callback of a compiled run)
@@ -128,6 +128,20 @@ def report(fraction):
     bar = _active
     if bar is not None:
         bar.update(float(fraction) * bar.total)
+
+
+#: Reports per compiled run: a host callback costs 0.3-0.5 ms (the computation waits for it), so
+#: a run with 1001 saves reports at every 20th.
+REPORTS = 50
+
+
+def report_at(index, count: int, fraction):
+    """Inside a compiled run: `report` ``fraction`` when save ``index`` of ``count`` is one of
+    about `REPORTS` evenly spaced ones (under ``lax.cond``, so the others cost nothing)."""
+    import jax
+
+    every = max(1, (int(count) - 1) // REPORTS)
+    jax.lax.cond(index % every == 0, lambda f: jax.debug.callback(report, f), lambda f: None, fraction)
 
 
 def on_interrupt(message: str):

@@ -156,10 +156,12 @@ def solve(
     # interpolation coefficients every step builds for SaveAt(ts) (measured 14 % of a Tsit5 step
     # at 128x128).  The saved values are the same states (t1's is y1 itself, not interpolated).
     saveat = diffrax.SaveAt(t0=True, t1=True) if np.shape(ts)[0] == 2 else diffrax.SaveAt(ts=ts)
-    if progress:  # formation_jax._progress.report at every save point: a progress bar
+    if progress:  # formation_jax._progress.report at about 50 save points: a progress bar
 
         def tell(t, y, args):
-            jax.debug.callback(_progress.report, (t - ts[0]) / (ts[-1] - ts[0]))
+            frac = (t - ts[0]) / (ts[-1] - ts[0])
+            count = np.shape(ts)[0]
+            _progress.report_at(jnp.round(frac * (count - 1)).astype(int), count, frac)
             return y
 
         saveat = diffrax.SaveAt(ts=ts, fn=tell)

@@ -165,9 +165,33 @@ def test_a_monte_carlo_that_does_not_fit_chunks_itself_and_gives_the_same_number
 
 
 def test_the_monte_carlo_cli_refuses_a_chunk_that_does_not_fit(tmp_path, capsys):
+    from tuning.montecarlo import rollouts
     from tuning.montecarlo import run as mc_run
 
     out = tmp_path / "mc"
+    rc = mc_run(["--agents", "16", "--samples", "8", "--comm", "delayed", "--delay", "1e-9", "--out", str(out)])
+    _one_line_error(capsys, rc, "--delay", "step budget", "--max-steps")
+    rc = mc_run(
+        [
+            "--agents",
+            "16",
+            "--samples",
+            "8",
+            "--drop-prob",
+            "0.1",
+            "--dt",
+            "1e-5",
+            "--max-steps",
+            "100",
+            "--out",
+            str(out),
+        ]
+    )
+    _one_line_error(capsys, rc, "--dt", "step budget of 100")
+    sc = fj.paper_sff((4, 4))
+    model = fj.FixedStep(sc.network, fj.Comm("delayed", delay=1e-9))
+    with pytest.raises(ValueError, match="^`delay`: this fixed-step run takes"):
+        rollouts(sc.network, sc.gains, *sc.initial_states(0, 2), 1.0, fixed_step=model)
     rc = mc_run(["--agents", "16", "--samples", "8", "--chunk", "0", "--out", str(out)])
     _one_line_error(capsys, rc, "--chunk", "'0'")
     rc = mc_run(["--agents", "65536", "--samples", "8", "--memory-limit", "400MiB", "--out", str(out)])
@@ -262,14 +286,21 @@ def test_ctrl_c_stops_a_monte_carlo_a_sweep_and_a_tuner(tmp_path):
     assert _last_line(err) == "interrupted: stopped before the end, nothing written"
     assert not any(p.name.startswith("scalability") for p in sw.iterdir())
     tu = tmp_path / "tune"
-    proc = _start("tuning.optimize", "--agents", "64", "--steps", "200", "--out", str(tu), "--no-plot")
+    proc = _start("tuning.optimize", "--agents", "64", "--steps", "40", "--out", str(tu), "--no-plot")
     rc, waited, err = _interrupt_when(proc, b"step    3/")
     assert rc == 130 and waited < 3.0, (rc, waited, err)
     assert _last_line(err) == f"interrupted; continue with: python -m tuning.optimize --resume {tu}"
     assert (tu / "checkpoint.npz").exists() and not (tu / "gains.json").exists()
     assert not [p for p in os.listdir(tu) if "tmp" in p]
     with open(tu / "config.json") as fh:
-        assert json.load(fh)["config"]["steps"] == 200
+        assert json.load(fh)["config"]["steps"] == 40
+    # and it resumes as a run stopped any other way
+    res = subprocess.run(
+        [sys.executable, "-m", "tuning.optimize", "--resume", str(tu)], capture_output=True, text=True, cwd=ROOT
+    )
+    assert res.returncode == 0, res.stderr
+    with open(tu / "history.csv") as fh:
+        assert fh.read().strip().splitlines()[-1].startswith("40,")
 
 
 @pytest.mark.slow

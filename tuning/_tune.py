@@ -318,6 +318,8 @@ def tune(
     start_gains: fj.Gains | None = None,
     progress: Callable | None = None,
     stop_after: int | None = None,
+    memory_limit=None,
+    max_steps: int | None = None,
 ) -> TuneResult:
     """Run the guarded optimiser; returns the best feasible iterate by validation loss.
 
@@ -328,7 +330,14 @@ def tune(
         start_gains: starting gains (default the paper's).
         progress: ``progress(step, total, row)``, called after every step.
         stop_after: stop (as if interrupted) after this many steps of this call.
+        memory_limit: the memory the run may take (GiB or a size; default the memory available).
+        max_steps: step budget of a fixed-step (robust) loss (default 1000000).
+
+    The run is sized first (`estimate`): one that cannot fit or finish raises ``ValueError``.
     """
+    from formation_jax import _budget
+
+    _budget.check(estimate(cfg), memory_limit, max_steps)
     prob = _problem(cfg) if start_gains is None else Problem(cfg, start_gains)
     ckpt = os.path.join(out_dir, "checkpoint.npz") if out_dir else None
     writes = ckpt is not None and fj.distributed.is_main()  # in a run of several processes, process 0 writes

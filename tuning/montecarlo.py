@@ -74,6 +74,7 @@ def rollouts(
     num_samples: int | None = None,
     memory_limit=None,
     progress=None,
+    step_budget: int | None = None,
 ):
     """Per-sample loss, c_N, final max |q error| and solver steps for a batch (B, N, n).
 
@@ -102,6 +103,8 @@ def rollouts(
         memory_limit: the memory the run may take (GiB, or a size such as ``"8GiB"``; default
             the memory available now): a chunk that does not fit is refused (``ValueError``).
         progress: a `formation_jax._progress.Progress` over the samples, updated after each chunk.
+        step_budget: the most steps a ``fixed_step`` run may take (default
+            `formation_jax._budget.FIXED_MAX_STEPS`); more is refused (``ValueError``) before it starts.
     """
     if draw is None:
         B = int(np.shape(q0)[0])
@@ -109,6 +112,7 @@ def rollouts(
     else:
         B = int(num_samples)
     est = estimate(net.num_agents, net.n, num_saves, fixed_step, network=False)
+    _budget.check(_budget.Estimate(parts={}, steps=est.steps, steps_arg=est.steps_arg), 2**62, step_budget)
     chunk = pick_chunk(est, B, chunk, memory_limit)
     key = (id(net), net.num_agents, float(t_final), float(rho), int(num_saves), float(rtol), float(atol), max_steps)
     key = key + (id(fixed_step),)
@@ -154,20 +158,35 @@ def rollouts(
 
 
 def estimate(
-    num_agents: int, n: int, num_saves: int, fixed_step=None, *, network: bool = True, sample_arg: str = "`chunk`"
+    num_agents: int,
+    n: int,
+    num_saves: int,
+    fixed_step=None,
+    *,
+    network: bool = True,
+    sample_arg: str = "`chunk`",
+    dt_max: float | None = None,
 ):
     """`formation_jax._budget.Estimate` of a Monte Carlo run, its ``per_sample`` parts given for one
     sample: the solver's working set and the sample's initial state (for a fixed-step run, what
     `formation_jax._discrete.estimate` counts without saves), its saved scalars.  ``sample_arg``
-    is the argument a refusal names for the per-sample parts."""
+    is the argument a refusal names for the per-sample parts; ``dt_max`` the fixed-step run's
+    largest step (to name what sets its steps)."""
     from formation_jax import _discrete
 
     N, f = int(num_agents), 8
     if fixed_step is not None:
         one = _discrete.estimate(
-            N, n, fixed_step.plan, fixed_step.comm, fixed_step.noise, edges=fixed_step.net.dst.shape[0], save=False
+            N,
+            n,
+            fixed_step.plan,
+            fixed_step.comm,
+            fixed_step.noise,
+            dt_max=dt_max,
+            edges=fixed_step.net.dst.shape[0],
+            save=False,
         )
-        est = _budget.Estimate()
+        est = _budget.Estimate(steps=one.steps, steps_arg=one.steps_arg)
         for part, (b, arg) in one.parts.items():
             if part == "network":
                 if network:
@@ -272,6 +291,9 @@ def run(argv=None) -> int:
     ap.add_argument("--rtol", type=float, default=1e-6)
     ap.add_argument("--atol", type=float, default=1e-6)
     ap.add_argument(
+        "--max-steps", type=int, default=None, help="step budget of a fixed-step run, refused beforehand (1000000)"
+    )
+    ap.add_argument(
         "--chunk", default="auto", help="samples integrated at once (auto: 256, or fewer when they do not fit)"
     )
     ap.add_argument("--out", default=None, help="output directory (default runs/mc-<timestamp>)")
@@ -290,6 +312,8 @@ def run(argv=None) -> int:
         shape = fj.graphs.parse_mesh(args.mesh) if args.mesh else most_square_mesh(args.agents)
         comm, saturation, noise = fj.cli.setting_from_args(args)
         chunk = _parse_chunk(args.chunk)
+        if args.max_steps is not None and args.max_steps < 1:
+            raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
         if args.memory_limit is not None:
             _budget.parse_memory(args.memory_limit, "--memory-limit")
         # The network's own memory, before it is built (the batch is sized below, chunk by chunk).
@@ -307,13 +331,16 @@ def run(argv=None) -> int:
             raise ValueError("--dt is the step of the fixed-step simulator: add --fixed-step or a non-ideal setting")
         out = args.out or os.path.join("runs", time.strftime("mc-%Y%m%d-%H%M%S"))
         main = fj.distributed.is_main()  # process 0 writes; the others only compute their shards
-        if main:
-            os.makedirs(out, exist_ok=True)
-        est = estimate(sc.graph.num_agents, 3, args.num_saves, fixed, network=False)
+        est = estimate(sc.graph.num_agents, 3, args.num_saves, fixed, network=False, dt_max=args.dt)
         try:
+            fj.cli.check_fits(
+                _budget.Estimate(parts={}, steps=est.steps, steps_arg=est.steps_arg), args, args.max_steps
+            )
             chunk = pick_chunk(est, args.samples, chunk, args.memory_limit)
         except ValueError as exc:
             raise ValueError(fj.cli._flag(str(exc)).replace("`chunk`", "--chunk")) from None
+        if main:  # once the run is sized: a refused run writes nothing
+            os.makedirs(out, exist_ok=True)
         bar = fj.cli.progress_bar(args, args.samples, "samples ") if main else None
         with bar or contextlib.nullcontext():
             res = rollouts(
@@ -332,6 +359,7 @@ def run(argv=None) -> int:
                 num_samples=args.samples,
                 memory_limit=args.memory_limit,
                 progress=bar,
+                step_budget=args.max_steps,
             )
     except (ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -240,7 +240,9 @@ def run(argv=None) -> int:
             out_dir=out_dir,
             resume=bool(args.resume),
             start_gains=start_gains,
-            progress=Progress(cfg.steps) if main else None,
+            progress=Progress(cfg.steps) if main and args.progress is not False else None,
+            memory_limit=args.memory_limit,
+            max_steps=args.max_steps,
         )
         if not main:
             return 0
