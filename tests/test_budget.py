@@ -333,3 +333,21 @@ def test_the_memory_estimates_bound_the_measured_peaks():
         assert res.returncode == 0, res.stderr
         est, peak = (int(v) for v in res.stdout.strip().splitlines()[-1].split())
         assert peak <= est <= 2 * peak, (flags, est, peak)
+
+
+@pytest.mark.slow
+def test_the_monte_carlo_cli_under_a_small_memory_limit_picks_a_chunk_and_the_same_numbers(tmp_path):
+    from tuning.montecarlo import estimate, pick_chunk
+    from tuning.montecarlo import run as mc_run
+
+    est = estimate(16, 3, 11, network=False)
+    per = sum(est.parts[k][0] for k in est.per_sample)
+    limit = f"{est.total - per + 5.5 * per:.0f}B"  # room for 5 samples
+    assert pick_chunk(est, 12, "auto", limit) == 5
+    common = ["--agents", "16", "--samples", "12", "--t-final", "1", "--num-saves", "11"]
+    assert mc_run([*common, "--memory-limit", limit, "--out", str(tmp_path / "a")]) == 0
+    assert mc_run([*common, "--chunk", "12", "--out", str(tmp_path / "b")]) == 0
+    a, b = (json.load(open(tmp_path / d / "summary.json")) for d in "ab")
+    assert (a["chunk"], b["chunk"]) == (5, 12)
+    for k in ("loss_mean", "loss_sem", "c_n_max", "steps_max"):
+        assert a[k] == pytest.approx(b[k], rel=1e-12, abs=0), k
