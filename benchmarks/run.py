@@ -849,16 +849,9 @@ def main(argv=None):
         print(json.dumps(WORKERS[kind](rest[0], *conv)))
         return 0
 
-    if args.only == "progress":
+    if args.only:
         section = []
-        _progress_section(section, "32x32" if args.quick else "128x128")
-        _replace_section(args.out, section)
-        print(f"wrote {args.out}")
-        return 0
-
-    if args.only == "fixed":
-        section = []
-        _fixed_step(section, "32x32" if args.quick else "128x128")
+        {"fixed": _fixed_step, "progress": _progress_section}[args.only](section, "32x32" if args.quick else "128x128")
         _replace_section(args.out, section)
         print(f"wrote {args.out}")
         return 0

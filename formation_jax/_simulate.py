@@ -277,8 +277,8 @@ def simulate(
             memory available now.  A run whose estimate (saves, solver state, delay buffers; see
             `formation_jax._budget`) exceeds it is refused with a ``ValueError`` before it starts.
         progress: ``True`` shows a progress bar with the time left on stderr while the run
-            computes (a host callback at every save point; runs under ``jit``/``vmap`` of this
-            function are not supported then).
+            computes (a host callback at about 50 save points; not under ``jit``/``vmap`` of this
+            function).
 
     Any non-ideal ``comm``, a ``saturation`` or active ``noise`` runs the fixed-step RK4
     simulator of `formation_jax._discrete` on the save grid from 0 to ``t_final``
@@ -361,7 +361,8 @@ def simulate(
             bool(save_controls),
             bool(progress),
         )
-        q = jax.block_until_ready(q)
+        if progress:  # the bar ends when the run does
+            q = jax.block_until_ready(q)
     if isinstance(q, jax.core.Tracer):
         q = eqx.error_if(q, ~ok, "formation_jax.simulate: solve failed")
     else:
@@ -426,7 +427,8 @@ def _simulate_discrete(
     loop = _discrete.make_loop(net, comm, saturation)
     with _progress_bar(progress, "simulate "):
         res = _run_discrete(net, gains, q0, p0, comm, plan, loop, saturation, noise, bool(progress))
-        res = jax.block_until_ready(res)
+        if progress:
+            res = jax.block_until_ready(res)
     ts = jnp.linspace(0.0, float(t_final), int(num_saves))
     q, p = res["q"], res["p"]
     finite = np.all(np.isfinite(np.asarray(q)), axis=(1, 2)) & np.all(np.isfinite(np.asarray(p)), axis=(1, 2))
