@@ -767,6 +767,10 @@ class FixedStep(eqx.Module):
         delays = jnp.linspace(0.02, 0.09, 8)
         model = FixedStep(net, Comm("delayed", delay=delays), t_final)
         losses = eqx.filter_vmap(lambda c: model(gains, q0, p0, comm=c)["loss"])(model.comm)
+
+    A model whose run takes more than ``max_steps`` steps (default 1000000) or whose forward run
+    does not fit in ``memory_limit`` (GiB or a size; default the memory available) is refused
+    with a ``ValueError`` (`formation_jax._budget`).
     """
 
     net: Network
@@ -777,11 +781,28 @@ class FixedStep(eqx.Module):
     noise: Noise | None = None
     rho: float = eqx.field(static=True, default=1e-2)
 
-    def __init__(self, net, comm=None, t_final=None, *, saturation=None, noise=None, dt=None, rho=1e-2):
+    def __init__(
+        self,
+        net,
+        comm=None,
+        t_final=None,
+        *,
+        saturation=None,
+        noise=None,
+        dt=None,
+        rho=1e-2,
+        max_steps=None,
+        memory_limit=None,
+    ):
         self.net = net
         self.comm = Comm() if comm is None else comm
         t_final = horizon(net, t_final)
         self.plan = make_plan(self.comm, t_final, 2, dt, noise)
+        # Sized before anything is built: a run over the step budget or the memory is refused.
+        est = estimate(
+            net.num_agents, net.n, self.plan, self.comm, noise, dt_max=dt, edges=net.dst.shape[0], save=False
+        )
+        _budget.check(est, memory_limit, max_steps)
         self.loop = make_loop(net, self.comm, saturation)
         self.saturation = saturation
         self.noise = noise if noise is not None and noise.active else None

@@ -133,7 +133,10 @@ def sweep(
             p0 = p_ref + alpha * (p0 - p_ref)
             T = sc.t_final if t_final is None else float(t_final)
             for comm in comms:
-                model = _discrete.FixedStep(sc.network, comm, T, saturation=saturation, noise=noise, dt=dt)
+                model = _discrete.FixedStep(
+                    sc.network, comm, T, saturation=saturation, noise=noise, dt=dt, max_steps=max_steps,
+                    memory_limit=memory_limit,
+                )  # fmt: skip
                 mine = len(rows) % count == me
                 start = time.perf_counter()
                 if mine:

@@ -189,9 +189,13 @@ def test_the_monte_carlo_cli_refuses_a_chunk_that_does_not_fit(tmp_path, capsys)
     )
     _one_line_error(capsys, rc, "--dt", "step budget of 100")
     sc = fj.paper_sff((4, 4))
-    model = fj.FixedStep(sc.network, fj.Comm("delayed", delay=1e-9))
+    with pytest.raises(ValueError, match="^`delay`: this fixed-step run takes"):
+        fj.FixedStep(sc.network, fj.Comm("delayed", delay=1e-9))
+    model = fj.FixedStep(sc.network, fj.Comm("delayed", delay=1e-9), max_steps=10**11)
     with pytest.raises(ValueError, match="^`delay`: this fixed-step run takes"):
         rollouts(sc.network, sc.gains, *sc.initial_states(0, 2), 1.0, fixed_step=model)
+    with pytest.raises(ValueError, match="^`delay` / `dt`: the run needs about"):
+        fj.FixedStep(sc.network, fj.Comm("delayed", delay=1.0), dt=1e-6, max_steps=10**8, memory_limit="400MiB")
     rc = mc_run(["--agents", "16", "--samples", "8", "--chunk", "0", "--out", str(out)])
     _one_line_error(capsys, rc, "--chunk", "'0'")
     rc = mc_run(["--agents", "65536", "--samples", "8", "--memory-limit", "400MiB", "--out", str(out)])
@@ -351,3 +355,16 @@ def test_the_monte_carlo_cli_under_a_small_memory_limit_picks_a_chunk_and_the_sa
     assert (a["chunk"], b["chunk"]) == (5, 12)
     for k in ("loss_mean", "loss_sem", "c_n_max", "steps_max"):
         assert a[k] == pytest.approx(b[k], rel=1e-12, abs=0), k
+
+
+def test_a_raised_step_budget_lets_the_sweep_run():
+    from formation_jax.scalability import sweep
+
+    comms = [fj.Comm("delayed", delay=0.05)]
+    kw = dict(t_final=0.5, dt=1e-4)  # 5000 steps
+    with pytest.raises(
+        ValueError, match=r"^`dt`: this fixed-step run takes 5e\+03 steps, more than the step budget of 1e\+03"
+    ):
+        sweep(("chain",), (4,), comms, max_steps=1000, **kw)
+    (row,) = sweep(("chain",), (4,), comms, max_steps=5000, **kw)
+    assert row["steps"] == 5000 and np.isfinite(row["c_N"])

@@ -6,6 +6,7 @@ import csv
 import dataclasses
 import json
 import os
+import sys
 import time
 from typing import Callable
 
@@ -180,7 +181,16 @@ class Problem:
         if cfg.robust:
             comm, saturation, noise = cfg.setting()
             self.objective = RobustObjective(
-                fj.FixedStep(sc.network, comm, t_final, saturation=saturation, noise=noise, dt=cfg.dt, rho=cfg.rho)
+                fj.FixedStep(
+                    sc.network,
+                    comm,
+                    t_final,
+                    saturation=saturation,
+                    noise=noise,
+                    dt=cfg.dt,
+                    rho=cfg.rho,
+                    max_steps=sys.maxsize,  # `tune` checked the run against its own budget
+                )
             )
         else:
             self.objective = Objective(

@@ -326,7 +326,20 @@ def run(argv=None) -> int:
         fixed = None
         T = args.t_final or sc.t_final
         if args.fixed_step or fj.needs_discrete(comm, saturation, noise):
-            fixed = fj.FixedStep(sc.network, comm, T, saturation=saturation, noise=noise, dt=args.dt, rho=args.rho)
+            try:
+                fixed = fj.FixedStep(
+                    sc.network,
+                    comm,
+                    T,
+                    saturation=saturation,
+                    noise=noise,
+                    dt=args.dt,
+                    rho=args.rho,
+                    max_steps=args.max_steps,
+                    memory_limit=args.memory_limit,
+                )
+            except ValueError as exc:
+                raise ValueError(fj.cli._flag(str(exc))) from None
         elif args.dt is not None:
             raise ValueError("--dt is the step of the fixed-step simulator: add --fixed-step or a non-ideal setting")
         out = args.out or os.path.join("runs", time.strftime("mc-%Y%m%d-%H%M%S"))
