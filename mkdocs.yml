@@ -96,6 +96,6 @@ nav:
       - Settings beyond the paper: api/settings.md
       - Solvers: api/solvers.md
       - PDE view, scalability, plots: api/analysis.md
-      - Devices and processes: api/devices.md
+      - Devices, processes and resources: api/devices.md
       - tuning: api/tuning.md
   - Benchmarks: benchmarks.md

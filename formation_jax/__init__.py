@@ -16,6 +16,7 @@ from . import cli as cli  # noqa: E402
 from . import distributed as distributed
 from . import graphs as graphs
 from . import pde as pde
+from . import resources as resources
 from ._discrete import FixedStep as FixedStep
 from ._link import LinkResponse as LinkResponse
 from ._link import link_response as link_response

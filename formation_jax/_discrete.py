@@ -139,7 +139,7 @@ def estimate(
     gradient: bool = False,
     network: bool = True,
 ) -> _budget.Estimate:
-    """`formation_jax._budget.Estimate` of one fixed-step run of ``plan``: the network, the RK4
+    """`formation_jax.resources.Estimate` of one fixed-step run of ``plan``: the network, the RK4
     working set, what each edge holds under drops, the delay buffer, the saved trajectory
     (``save``) and, for reverse mode (``gradient``), the carry kept at every step."""
     N, f = int(num_agents), 8
@@ -770,7 +770,7 @@ class FixedStep(eqx.Module):
 
     A model whose run takes more than ``max_steps`` steps (default 1000000) or whose forward run
     does not fit in ``memory_limit`` (GiB or a size; default the memory available) is refused
-    with a ``ValueError`` (`formation_jax._budget`).
+    with a ``ValueError`` (`formation_jax.resources`).
     """
 
     net: Network

@@ -30,6 +30,12 @@ _writing = threading.RLock()
 _active = None  # the Progress fed by `report` (the callback of a compiled run)
 _watchers: list = []  # the active stop_on_signals, innermost last
 _line_open = [False]  # a bar of another kind (the tuner's) left its line open on stderr
+_written: list = []  # the outputs completed by this process (`wrote`), named by an interrupt
+
+
+def wrote(path: str):
+    """Record a completed output file (`formation_jax.cli.atomic_write` calls it)."""
+    _written.append(path)
 
 
 def line_open(flag: bool):
@@ -151,13 +157,13 @@ def on_interrupt(message: str):
 
 
 class stop_on_signals:
-    """Context manager of a command's ``run``: SIGINT and SIGTERM print ``message`` (one line)
-    and end the process at once with status 130 (SIGINT) or 143 (SIGTERM), even while a
-    compiled computation runs; a file being written (`writing`) is finished first.  Outside the
-    main thread it does nothing."""
+    """Context manager of a command's ``run``: SIGINT and SIGTERM print ``message`` (one line;
+    by default which complete outputs were written, if any) and end the process at once with
+    status 130 (SIGINT) or 143 (SIGTERM), even while a compiled computation runs; a file being
+    written (`writing`) is finished first.  Outside the main thread it does nothing."""
 
-    def __init__(self, message: str = "interrupted: stopped before the end, nothing written"):
-        self.message = message
+    def __init__(self, message: str | None = None):
+        self.message = message  # None: say which complete outputs were written, if any
         self._on = False
 
     def __enter__(self):
@@ -188,7 +194,13 @@ class stop_on_signals:
                         if (bar is not None and bar.shown) or _line_open[0]:
                             sys.stderr.write("\n")
                         sys.stdout.flush()
-                        sys.stderr.write(self.message + "\n")
+                        line = self.message
+                        if line is None:
+                            done = ", ".join(_written)
+                            line = "interrupted: stopped before the end, " + (
+                                f"wrote only {done} (complete)" if done else "nothing written"
+                            )
+                        sys.stderr.write(line + "\n")
                         sys.stderr.flush()
                         os._exit(130 if b == signal.SIGINT else 143)
 

@@ -275,7 +275,7 @@ def simulate(
             which every check of the project uses.
         memory_limit: the memory the run may take, GiB (``8``) or a size (``"500MiB"``); default the
             memory available now.  A run whose estimate (saves, solver state, delay buffers; see
-            `formation_jax._budget`) exceeds it is refused with a ``ValueError`` before it starts.
+            `formation_jax.resources`) exceeds it is refused with a ``ValueError`` before it starts.
         progress: ``True`` shows a progress bar with the time left on stderr while the run
             computes (a host callback at about 50 save points; not under ``jit``/``vmap`` of this
             function).
@@ -394,7 +394,7 @@ def _run_discrete(net, gains, q0, p0, comm, plan, loop, saturation, noise, progr
 
 
 def estimate(num_agents: int, n: int, num_saves: int, save_controls: bool = True, *, network: bool = True):
-    """`formation_jax._budget.Estimate` of an adaptive run: the network, the solver's working set,
+    """`formation_jax.resources.Estimate` of an adaptive run: the network, the solver's working set,
     the saved trajectory (its steps are bounded by the solver's own ``max_steps``)."""
     N, f = int(num_agents), 8
     est = _budget.Estimate()

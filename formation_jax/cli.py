@@ -130,7 +130,7 @@ def add_resource_args(ap: argparse.ArgumentParser):
 
 
 def progress_bar(args, total, what=""):
-    """The `formation_jax._progress.Progress` a command shows: with ``--progress`` from the start,
+    """The `formation_jax.resources.Progress` a command shows: with ``--progress`` from the start,
     by default (stderr a terminal) once the run has taken two seconds; None with ``--no-progress``
     or when stderr is not a terminal."""
     from ._progress import Progress
@@ -141,7 +141,7 @@ def progress_bar(args, total, what=""):
 
 
 def check_fits(est, args, max_steps=None):
-    """`formation_jax._budget.check` of a command's estimate, the error naming the flags; returns
+    """`formation_jax.resources.check` of a command's estimate, the error naming the flags; returns
     the memory limit in bytes."""
     from ._budget import check
 
@@ -231,7 +231,7 @@ def atomic_write(path: str, writer):
     d = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(d):
         raise ValueError(f"output directory {d!r} does not exist")
-    from ._progress import writing
+    from ._progress import writing, wrote
 
     with writing():  # Ctrl-C waits for the file to be complete (formation_jax._progress)
         fd, tmp = tempfile.mkstemp(dir=d, suffix=os.path.splitext(path)[1])
@@ -242,6 +242,7 @@ def atomic_write(path: str, writer):
             os.umask(umask)
             os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600 files
             os.replace(tmp, path)
+            wrote(path)
         finally:
             if os.path.exists(tmp):
                 os.remove(tmp)

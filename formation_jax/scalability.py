@@ -104,9 +104,9 @@ def sweep(
         dt: largest fixed step, hours.
         plant: keywords of `formation_jax.paper_sff` (model, truth, spreads).
         progress: called with each row this process computes.
-        max_steps: step budget of each run (default `formation_jax._budget.FIXED_MAX_STEPS`).
+        max_steps: step budget of each run (default `formation_jax.resources.FIXED_MAX_STEPS`).
         memory_limit: the memory a run may take (GiB or a size; default the memory available).
-        bar: a `formation_jax._progress.Progress` (total 1) advanced by each run's agent-steps.
+        bar: a `formation_jax.resources.Progress` (total 1) advanced by each run's agent-steps.
 
     Every run is sized before the first starts: one that would not fit in memory or exceeds the
     step budget is refused with a ``ValueError`` naming the argument.
@@ -175,7 +175,7 @@ def sweep(
 
 
 def size_up(graphs, sizes, comms, t_final, saturation, noise, dt, max_steps=None, memory_limit=None) -> float:
-    """Refuse a sweep with a run that cannot fit or finish (`formation_jax._budget.check`); returns
+    """Refuse a sweep with a run that cannot fit or finish (`formation_jax.resources.check`); returns
     the sweep's agent-steps (its work, for the progress bar)."""
     from . import _budget
     from .agents import N0, orbit_period

@@ -368,3 +368,23 @@ def test_a_raised_step_budget_lets_the_sweep_run():
         sweep(("chain",), (4,), comms, max_steps=1000, **kw)
     (row,) = sweep(("chain",), (4,), comms, max_steps=5000, **kw)
     assert row["steps"] == 5000 and np.isfinite(row["c_N"])
+
+
+def test_an_interrupt_names_the_outputs_already_complete(tmp_path):
+    out = tmp_path / "first.txt"
+    script = (
+        "import sys, time\n"
+        "from formation_jax import cli, resources\n"
+        "with resources.stop_on_signals():\n"
+        f"    cli.atomic_write({str(out)!r}, lambda p: open(p, 'w').write('done'))\n"
+        "    print('written', flush=True)\n"
+        "    time.sleep(60)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT)
+    assert proc.stdout.readline().strip() == b"written"
+    proc.send_signal(signal.SIGINT)
+    rc = proc.wait(timeout=30)
+    err = proc.stderr.read().decode()
+    assert rc == 130, err
+    assert err.strip() == f"interrupted: stopped before the end, wrote only {out} (complete)"
+    assert out.read_text() == "done" and os.listdir(tmp_path) == ["first.txt"]

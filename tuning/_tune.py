@@ -15,7 +15,6 @@ import jax.numpy as jnp
 import numpy as np
 
 import formation_jax as fj
-from formation_jax._progress import writing
 
 from . import params as params_mod
 from .objective import Objective, RobustObjective
@@ -244,23 +243,22 @@ _PROBLEMS: dict = {}
 
 
 def estimate(cfg: TuneConfig):
-    """`formation_jax._budget.Estimate` of one tuning run: the network, and for the training batch
+    """`formation_jax.resources.Estimate` of one tuning run: the network, and for the training batch
     the forward working set and what reverse mode keeps (for a fixed-step loss its carry at every
     step, `formation_jax._discrete.estimate`; for the adaptive loss up to 1024 checkpoints of eight
     state copies, at most ``Objective.memory_budget``, 1 GiB).  Its ``steps`` are the fixed-step
     loss's (None for the adaptive loss, bounded by ``max_steps``)."""
-    from formation_jax import _budget, _discrete
-
+    res = fj.resources
     N, n, f = int(np.prod(cfg.mesh)), 3, 8
     B = max(cfg.batch, cfg.val_batch)
     if cfg.robust:
         comm, _, noise = cfg.setting()
         T = fj.orbit_period(fj.N0) if cfg.horizon is None else float(cfg.horizon)
-        plan = _discrete.make_plan(comm, T, 2, cfg.dt, noise)
-        one = _discrete.estimate(
+        plan = res.fixed_step_plan(comm, T, 2, cfg.dt, noise)
+        one = res.estimate_fixed_step(
             N, n, plan, comm, noise, dt_max=cfg.dt, edges=len(cfg.mesh) * N, save=False, gradient=True
         )
-        est = _budget.Estimate(steps=one.steps, steps_arg=one.steps_arg)
+        est = res.Estimate(steps=one.steps, steps_arg=one.steps_arg)
         for part, (b, arg) in one.parts.items():
             if part == "network":
                 est.add(part, b, arg)
@@ -268,9 +266,9 @@ def estimate(cfg: TuneConfig):
                 est.add("batch " + part, B * b, "`batch`")
         return est
     state = (2 * N * n + 1) * f
-    est = _budget.Estimate()
-    est.add("network", _budget.NETWORK_BYTES_PER_AGENT * N, "`net`")
-    est.add("batch state", B * _budget.STATE_COPIES * state, "`batch`")
+    est = res.Estimate()
+    est.add("network", res.NETWORK_BYTES_PER_AGENT * N, "`net`")
+    est.add("batch state", B * res.STATE_COPIES * state, "`batch`")
     est.add("batch checkpoints", min(2**30, cfg.batch * min(1024, cfg.max_steps) * 8 * state), "`batch`")
     return est
 
@@ -294,7 +292,7 @@ def _save_checkpoint(path, state: TunerState, extra: dict):
     arrays["best_theta"] = np.asarray(extra.pop("best_theta"))
     arrays["extra"] = np.frombuffer(json.dumps(extra).encode(), dtype=np.uint8)
     tmp = path + ".tmp.npz"
-    with writing():  # an interrupt waits for the checkpoint to be complete
+    with fj.resources.writing():  # an interrupt waits for the checkpoint to be complete
         np.savez(tmp, **arrays)
         os.replace(tmp, path)
 
@@ -345,9 +343,7 @@ def tune(
 
     The run is sized first (`estimate`): one that cannot fit or finish raises ``ValueError``.
     """
-    from formation_jax import _budget
-
-    _budget.check(estimate(cfg), memory_limit, max_steps)
+    fj.resources.check(estimate(cfg), memory_limit, max_steps)
     prob = _problem(cfg) if start_gains is None else Problem(cfg, start_gains)
     ckpt = os.path.join(out_dir, "checkpoint.npz") if out_dir else None
     writes = ckpt is not None and fj.distributed.is_main()  # in a run of several processes, process 0 writes

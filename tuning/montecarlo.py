@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import formation_jax as fj
-from formation_jax import _budget, _progress
+from formation_jax import resources as _res
 from tuning.objective import _solve
 from tuning.sharding import batch_sharding, pad_batch, shard_batch
 
@@ -102,9 +102,9 @@ def rollouts(
             is drawn when it is integrated, so the batch never sits in memory whole.
         memory_limit: the memory the run may take (GiB, or a size such as ``"8GiB"``; default
             the memory available now): a chunk that does not fit is refused (``ValueError``).
-        progress: a `formation_jax._progress.Progress` over the samples, updated after each chunk.
+        progress: a `formation_jax.resources.Progress` over the samples, updated after each chunk.
         step_budget: the most steps a ``fixed_step`` run may take (default
-            `formation_jax._budget.FIXED_MAX_STEPS`); more is refused (``ValueError``) before it starts.
+            `formation_jax.resources.FIXED_MAX_STEPS`); more is refused (``ValueError``) before it starts.
     """
     if draw is None:
         B = int(np.shape(q0)[0])
@@ -112,7 +112,7 @@ def rollouts(
     else:
         B = int(num_samples)
     est = estimate(net.num_agents, net.n, num_saves, fixed_step, network=False)
-    _budget.check(_budget.Estimate(parts={}, steps=est.steps, steps_arg=est.steps_arg), 2**62, step_budget)
+    _res.check(_res.Estimate(parts={}, steps=est.steps, steps_arg=est.steps_arg), 2**62, step_budget)
     chunk = pick_chunk(est, B, chunk, memory_limit)
     key = (id(net), net.num_agents, float(t_final), float(rho), int(num_saves), float(rtol), float(atol), max_steps)
     key = key + (id(fixed_step),)
@@ -167,16 +167,14 @@ def estimate(
     sample_arg: str = "`chunk`",
     dt_max: float | None = None,
 ):
-    """`formation_jax._budget.Estimate` of a Monte Carlo run, its ``per_sample`` parts given for one
+    """`formation_jax.resources.Estimate` of a Monte Carlo run, its ``per_sample`` parts given for one
     sample: the solver's working set and the sample's initial state (for a fixed-step run, what
     `formation_jax._discrete.estimate` counts without saves), its saved scalars.  ``sample_arg``
     is the argument a refusal names for the per-sample parts; ``dt_max`` the fixed-step run's
     largest step (to name what sets its steps)."""
-    from formation_jax import _discrete
-
     N, f = int(num_agents), 8
     if fixed_step is not None:
-        one = _discrete.estimate(
+        one = _res.estimate_fixed_step(
             N,
             n,
             fixed_step.plan,
@@ -186,7 +184,7 @@ def estimate(
             edges=fixed_step.net.dst.shape[0],
             save=False,
         )
-        est = _budget.Estimate(steps=one.steps, steps_arg=one.steps_arg)
+        est = _res.Estimate(steps=one.steps, steps_arg=one.steps_arg)
         for part, (b, arg) in one.parts.items():
             if part == "network":
                 if network:
@@ -195,10 +193,10 @@ def estimate(
                 est.add("batch " + part, b, sample_arg)
         est.per_sample = tuple(k for k in est.parts if k.startswith("batch "))
     else:
-        est = _budget.Estimate()
+        est = _res.Estimate()
         if network:
-            est.add("network", _budget.NETWORK_BYTES_PER_AGENT * N, "`net`")
-        est.add("batch state", _budget.STATE_COPIES * 2 * N * n * f, sample_arg)
+            est.add("network", _res.NETWORK_BYTES_PER_AGENT * N, "`net`")
+        est.add("batch state", _res.STATE_COPIES * 2 * N * n * f, sample_arg)
         est.add("batch saves", 3 * int(num_saves) * f, sample_arg)
         est.per_sample = ("batch state", "batch saves")
     est.add("batch states", 2 * 2 * N * n * f, sample_arg)  # drawn, then laid on the devices
@@ -214,13 +212,13 @@ def pick_chunk(est, batch: int, chunk="auto", memory_limit=None) -> int:
     """The chunk of a batch: ``"auto"`` the largest up to `AUTO_CHUNK` that fits in the memory
     limit, an int as given (refused when it does not fit), None the whole batch."""
 
-    limit = _budget.available_memory() if memory_limit is None else _budget.parse_memory(memory_limit)
+    limit = _res.available_memory() if memory_limit is None else _res.parse_memory(memory_limit)
     where = "available" if memory_limit is None else "of `memory_limit`"
     if chunk == "auto":
         fit = est.chunk_that_fits(min(batch, AUTO_CHUNK), limit)
         if fit < 1:
             raise ValueError(
-                f"`net`: one sample of this Monte Carlo run does not fit in the {_budget.format_bytes(limit)} "
+                f"`net`: one sample of this Monte Carlo run does not fit in the {_res.format_bytes(limit)} "
                 f"{where} ({est.describe()} per sample); make `net` smaller"
             )
         return int(fit)
@@ -231,7 +229,7 @@ def pick_chunk(est, batch: int, chunk="auto", memory_limit=None) -> int:
     if est.chunk_that_fits(chunk, limit) < chunk:
         fit = est.chunk_that_fits(chunk, limit)
         raise ValueError(
-            f"`chunk`: {chunk} samples at once need more than the {_budget.format_bytes(limit)} {where} "
+            f"`chunk`: {chunk} samples at once need more than the {_res.format_bytes(limit)} {where} "
             f"({est.describe()} per sample); use a chunk of at most {fit}, or 'auto'"
         )
     return chunk
@@ -315,7 +313,7 @@ def run(argv=None) -> int:
         if args.max_steps is not None and args.max_steps < 1:
             raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
         if args.memory_limit is not None:
-            _budget.parse_memory(args.memory_limit, "--memory-limit")
+            _res.parse_memory(args.memory_limit, "--memory-limit")
         # The network's own memory, before it is built (the batch is sized below, chunk by chunk).
         try:
             fj.cli.check_fits(estimate(int(np.prod(shape)), 3, args.num_saves, sample_arg="`net`"), args)
@@ -346,9 +344,7 @@ def run(argv=None) -> int:
         main = fj.distributed.is_main()  # process 0 writes; the others only compute their shards
         est = estimate(sc.graph.num_agents, 3, args.num_saves, fixed, network=False, dt_max=args.dt)
         try:
-            fj.cli.check_fits(
-                _budget.Estimate(parts={}, steps=est.steps, steps_arg=est.steps_arg), args, args.max_steps
-            )
+            fj.cli.check_fits(_res.Estimate(parts={}, steps=est.steps, steps_arg=est.steps_arg), args, args.max_steps)
             chunk = pick_chunk(est, args.samples, chunk, args.memory_limit)
         except ValueError as exc:
             raise ValueError(fj.cli._flag(str(exc)).replace("`chunk`", "--chunk")) from None
@@ -424,7 +420,7 @@ def _parse_chunk(text):
 
 def main():
     fj.cli.enable_compilation_cache()
-    with _progress.stop_on_signals():
+    with _res.stop_on_signals():
         status = fj.distributed.guard(run)
     fj.distributed.exit(status)
 

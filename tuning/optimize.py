@@ -19,7 +19,6 @@ import time
 import numpy as np
 
 import formation_jax as fj
-from formation_jax import _progress
 from tuning._tune import VALIDATION_SEED_OFFSET, TuneConfig, most_square_mesh, tune
 from tuning.sharding import batch_sharding
 
@@ -88,7 +87,7 @@ class Progress:
         )
         if k == total:
             self.stream.write("\n")
-        _progress.line_open(k != total)
+        fj.resources.line_open(k != total)
         self.stream.flush()
 
 
@@ -180,7 +179,7 @@ def write_outputs(out_dir, result, plot=True):
 
 def size_up(cfg, args):
     """Refuse a run that cannot fit in memory or finish its fixed-step loss (one line naming the
-    flag; `formation_jax._budget`)."""
+    flag; `formation_jax.resources`)."""
     from tuning._tune import estimate
 
     if args.max_steps is not None and args.max_steps < 1:
@@ -225,7 +224,7 @@ def run(argv=None) -> int:
                 with open(os.path.join(out_dir, "config.json"), "w") as fh:
                     json.dump({"config": cfg.to_json(), "start": start}, fh, indent=2)
         start_gains = fj.load_gains(start) if start else None
-        _progress.on_interrupt(f"interrupted; continue with: python -m tuning.optimize --resume {out_dir}")
+        fj.resources.on_interrupt(f"interrupted; continue with: python -m tuning.optimize --resume {out_dir}")
         comm, saturation, noise = cfg.setting()
         where = comm.describe() + ("" if saturation is None else f", umax {saturation.umax}")
         where += "" if noise is None else f", noise q {noise.q_std} p {noise.p_std}"
@@ -268,7 +267,7 @@ def main():
     fj.cli.enable_compilation_cache()
     # Ctrl-C or SIGTERM ends the run at once, even inside a compiled step (the checkpoint being
     # written is completed first); --resume continues from the last one.
-    with _progress.stop_on_signals():
+    with fj.resources.stop_on_signals():
         status = fj.distributed.guard(run)
     fj.distributed.exit(status)
 
