@@ -62,11 +62,20 @@ def _flags(port, k, n=2):
 
 def test_monte_carlo_on_two_processes_equals_one(tmp_path):
     # 9 samples in chunks of 4: the last chunk (1 sample) is padded to the 2 devices and cut back.
-    common = ["tuning.montecarlo", "--mesh", "2x2", "--samples", "9", "--chunk", "4", "--t-final", "2"]
-    common += ["--num-saves", "11"]
+    # The two processes pick their chunk from memory limits that allow 4 and 6 samples: they must
+    # agree on the smaller (each integrates the same chunks, or the collectives would not match).
+    from tuning.montecarlo import estimate
+
+    common = ["tuning.montecarlo", "--mesh", "2x2", "--samples", "9", "--t-final", "2", "--num-saves", "11"]
+    est = estimate(4, 3, 11, network=False)
+    per = sum(est.parts[k][0] for k in est.per_sample)
+    limits = {1: f"{est.total - per + 4.5 * per:.0f}B", 0: f"{est.total - per + 6.5 * per:.0f}B"}
     port = _free_port()
-    procs = [_start([*common, "--out", str(tmp_path / f"two{k}"), *_flags(port, k)]) for k in (1, 0)]
-    one = _start([*common, "--out", str(tmp_path / "one")])
+    procs = [
+        _start([*common, "--memory-limit", limits[k], "--out", str(tmp_path / f"two{k}"), *_flags(port, k)])
+        for k in (1, 0)
+    ]
+    one = _start([*common, "--chunk", "4", "--out", str(tmp_path / "one")])
     (rc1, _, err1), (rc0, out0, err0), (rc, _, err) = _wait([*procs, one])
     assert rc == 0, err
     assert rc0 == 0 and rc1 == 0, err0 + err1
@@ -75,6 +84,7 @@ def test_monte_carlo_on_two_processes_equals_one(tmp_path):
     double = json.loads((tmp_path / "two0" / "summary.json").read_text())
     assert single["devices"] == 1 and double["devices"] == 2 and double["processes"] == 2
     assert double["samples"] == single["samples"] == 9 and double["failed"] == 0
+    assert double["chunk"] == single["chunk"] == 4
     assert double["loss_mean"] == pytest.approx(single["loss_mean"], rel=1e-9)
     assert double["loss_sem"] == pytest.approx(single["loss_sem"], rel=1e-9)
     assert double["c_n_max"] == pytest.approx(single["c_n_max"], rel=1e-9)

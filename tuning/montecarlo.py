@@ -210,12 +210,17 @@ AUTO_CHUNK = 256
 
 def pick_chunk(est, batch: int, chunk="auto", memory_limit=None) -> int:
     """The chunk of a batch: ``"auto"`` the largest up to `AUTO_CHUNK` that fits in the memory
-    limit, an int as given (refused when it does not fit), None the whole batch."""
+    limit (in a run of several processes, the smallest of theirs), an int as given (refused when
+    it does not fit), None the whole batch."""
 
     limit = _res.available_memory() if memory_limit is None else _res.parse_memory(memory_limit)
     where = "available" if memory_limit is None else "of `memory_limit`"
     if chunk == "auto":
         fit = est.chunk_that_fits(min(batch, AUTO_CHUNK), limit)
+        if jax.process_count() > 1:  # every process integrates the same chunks: the smallest fits all
+            from jax.experimental import multihost_utils
+
+            fit = int(np.min(multihost_utils.process_allgather(np.asarray(fit, np.int64))))
         if fit < 1:
             raise ValueError(
                 f"`net`: one sample of this Monte Carlo run does not fit in the {_res.format_bytes(limit)} "
