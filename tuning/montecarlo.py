@@ -318,7 +318,10 @@ def run(argv=None) -> int:
         if args.max_steps is not None and args.max_steps < 1:
             raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
         if args.memory_limit is not None:
-            _res.parse_memory(args.memory_limit, "--memory-limit")
+            try:
+                _res.parse_memory(args.memory_limit)
+            except ValueError as exc:
+                raise ValueError(fj.cli._flag(str(exc))) from None
         # The network's own memory, before it is built (the batch is sized below, chunk by chunk).
         try:
             fj.cli.check_fits(estimate(int(np.prod(shape)), 3, args.num_saves, sample_arg="`net`"), args)
