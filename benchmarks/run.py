@@ -534,7 +534,7 @@ def worker_progress(mesh, setting, repeats):
     kw = dict(num_saves=saves, comm=comm, saturation=sat, noise=noise, save_controls=True)
 
     def run(show):
-        bar = _progress.Progress(1.0, "", stream=io.StringIO(), enabled=True, after=0.0) if show else False
+        bar = _progress.Progress(1.0, "", stream=io.StringIO(), after=0.0) if show else False
         t = time.perf_counter()
         traj = fj.simulate(sc.network, x0, sc.gains, progress=bar, **kw)
         jax.block_until_ready(traj.q)

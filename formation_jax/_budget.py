@@ -27,6 +27,8 @@ __all__ = [
     "parse_memory",
     "format_bytes",
     "check",
+    "check_steps",
+    "memory_limit_of",
     "FIXED_MAX_STEPS",
 ]
 
@@ -136,6 +138,20 @@ class Estimate:
         self.parts[part] = (int(old + nbytes), argument)
         return self
 
+    def batched(self, count: int, argument: str, *, network: bool = True) -> "Estimate":
+        """This estimate of one sample for ``count`` of them: each part but the network and the
+        runtime becomes "batch <part>", ``count`` times over, named by ``argument`` and marked
+        ``per_sample``; the network is kept once (or dropped, ``network=False``)."""
+        est = Estimate(steps=self.steps, steps_arg=self.steps_arg)
+        for part, (b, arg) in self.parts.items():
+            if part == "network":
+                if network:
+                    est.add(part, b, arg)
+            elif part != "runtime":
+                est.add("batch " + part, count * b, argument)
+        est.per_sample = tuple(k for k in est.parts if k.startswith("batch "))
+        return est
+
     def describe(self) -> str:
         big = sorted(self.parts.items(), key=lambda kv: -kv[1][0])
         return ", ".join(f"{k} {format_bytes(b)}" for k, (b, _) in big if b > 0)
@@ -159,32 +175,38 @@ class Estimate:
         return int(max(0, min(batch, (limit - fixed) // each)))
 
 
-def check(
-    est: Estimate,
-    memory_limit=None,
-    max_steps: int | None = None,
-    *,
-    limit_name: str = "`memory_limit`",
-    steps_name: str = "`max_steps`",
-):
+def check_steps(est: Estimate, max_steps: int | None = None):
+    """Refuse a fixed-step run of more than ``max_steps`` steps (default `FIXED_MAX_STEPS`)."""
+    if est.steps is None:
+        return
+    budget = FIXED_MAX_STEPS if max_steps is None else int(max_steps)
+    if est.steps > budget:
+        raise ValueError(
+            f"{est.steps_arg}: this fixed-step run takes {est.steps:.3g} steps, more than the step "
+            f"budget of {budget:.3g}; change {est.steps_arg}, or raise `max_steps` to run it anyway"
+        )
+
+
+def memory_limit_of(memory_limit=None) -> tuple[int, str]:
+    """``(bytes, where)``: the limit (GiB or a size; default the memory available now) and how a
+    refusal names it."""
+    if memory_limit is None:
+        return available_memory(), "available"
+    return parse_memory(memory_limit), "of `memory_limit`"
+
+
+def check(est: Estimate, memory_limit=None, max_steps: int | None = None) -> int:
     """Refuse a run that does not fit: one ``ValueError`` naming the argument, the estimate and
     the limit.  ``memory_limit`` (GiB, or a size for `parse_memory`; default: the memory
     available now); ``max_steps`` (default `FIXED_MAX_STEPS`) bounds ``est.steps``.  Returns the
     limit in bytes."""
-    if est.steps is not None:
-        budget = FIXED_MAX_STEPS if max_steps is None else int(max_steps)
-        if est.steps > budget:
-            raise ValueError(
-                f"{est.steps_arg}: this fixed-step run takes {est.steps:.3g} steps, more than the step "
-                f"budget of {budget:.3g}; change {est.steps_arg}, or raise {steps_name} to run it anyway"
-            )
-    limit = available_memory() if memory_limit is None else parse_memory(memory_limit, limit_name.strip("`-"))
-    where = "available" if memory_limit is None else f"of {limit_name}"
+    check_steps(est, max_steps)
+    limit, where = memory_limit_of(memory_limit)
     if est.total > limit:
         arg = est.culprit(limit)
         raise ValueError(
             f"{arg}: the run needs about {format_bytes(est.total)} ({est.describe()}), more than "
             f"the {format_bytes(limit)} {where}; make {arg} smaller"
-            + (f", or set {limit_name} if more memory can be used" if memory_limit is None else "")
+            + (", or set `memory_limit` if more memory can be used" if memory_limit is None else "")
         )
     return limit

@@ -48,6 +48,7 @@ class Plan(eqx.Module):
     num_saves: int = eqx.field(static=True)  # save points including t = 0
     stride: int = eqx.field(static=True)  # steps between saves
     slots: int = eqx.field(static=True)  # delay-buffer slots (0: no delay)
+    limited_by: str = eqx.field(static=True, default="`dt`")  # the setting that caps the step
 
     @property
     def num_steps(self) -> int:
@@ -99,31 +100,18 @@ def make_plan(
         raise ValueError(f"`dt` must be a positive number of hours, got {dt_max!r}")
     if int(num_saves) < 2:
         raise ValueError(f"`num_saves` must be >= 2, got {num_saves!r}")
-    cap = float(dt_max)
+    caps = [(float(dt_max), "`dt`")]
     if comm.mode == "delayed":
-        cap = min(cap, _bound("delay", comm.delay, np.min) / 4.0)
+        caps.append((_bound("delay", comm.delay, np.min) / 4.0, "`delay`"))
     if _has_packets(comm, noise):
-        cap = min(cap, _bound("packet period", comm.tick, np.min))
+        tick = "`sample_period`" if comm.mode == "sampled" else "`packet_period`"
+        caps.append((_bound("packet period", comm.tick, np.min), tick))
+    cap, limited_by = min(caps, key=lambda c: c[0])
     interval = float(t_final) / (int(num_saves) - 1)
     stride = max(1, math.ceil(interval / cap - 1e-9))
     dt = interval / stride
     slots = int(math.floor(_bound("delay", comm.delay, np.max) / dt)) + 6 if comm.mode == "delayed" else 0
-    return Plan(dt=dt, num_saves=int(num_saves), stride=stride, slots=slots)
-
-
-def _step_cause(comm: Comm, noise: Noise | None, dt_max: float | None) -> str:
-    """The setting that fixes the step of `make_plan` (named when a run has too many steps)."""
-    caps = [(0.005 if dt_max is None else float(dt_max), "`dt`")]
-    if comm.mode == "delayed":
-        caps.append((_bound("delay", comm.delay, np.min) / 4.0, "`delay`"))
-    if _has_packets(comm, noise):
-        caps.append(
-            (
-                _bound("packet period", comm.tick, np.min),
-                "`sample_period`" if comm.mode == "sampled" else "`packet_period`",
-            )
-        )
-    return min(caps, key=lambda c: c[0])[1]
+    return Plan(dt=dt, num_saves=int(num_saves), stride=stride, slots=slots, limited_by=limited_by)
 
 
 def estimate(
@@ -133,7 +121,6 @@ def estimate(
     comm: Comm,
     noise: Noise | None = None,
     *,
-    dt_max: float | None = None,
     edges: int | None = None,
     save: bool = True,
     gradient: bool = False,
@@ -144,7 +131,7 @@ def estimate(
     (``save``) and, for reverse mode (``gradient``), the carry kept at every step."""
     N, f = int(num_agents), 8
     E = int(edges) if edges is not None else N * 3
-    est = _budget.Estimate(steps=plan.num_steps, steps_arg=_step_cause(comm, noise, dt_max))
+    est = _budget.Estimate(steps=plan.num_steps, steps_arg=plan.limited_by)
     state = 2 * N * n * f
     if network:
         est.add("network", _budget.NETWORK_BYTES_PER_AGENT * N, "`net`")
@@ -799,9 +786,7 @@ class FixedStep(eqx.Module):
         t_final = horizon(net, t_final)
         self.plan = make_plan(self.comm, t_final, 2, dt, noise)
         # Sized before anything is built: a run over the step budget or the memory is refused.
-        est = estimate(
-            net.num_agents, net.n, self.plan, self.comm, noise, dt_max=dt, edges=net.dst.shape[0], save=False
-        )
+        est = estimate(net.num_agents, net.n, self.plan, self.comm, noise, edges=net.dst.shape[0], save=False)
         _budget.check(est, memory_limit, max_steps)
         self.loop = make_loop(net, self.comm, saturation)
         self.saturation = saturation

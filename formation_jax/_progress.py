@@ -56,19 +56,16 @@ def _fmt_time(s: float) -> str:
 
 
 class Progress:
-    """A one-line progress bar on stderr with the time left, shown once a run has taken ``after``
-    seconds (short runs print nothing); ``enabled`` None shows it when the stream is a terminal.
+    """A one-line progress bar on stderr (or ``stream``) with the time left, shown once a run has
+    taken ``after`` seconds (short runs print nothing).
 
     ``update(done)`` with ``done`` in [0, total]; the time left is extrapolated from the rate
     since the first update (which comes after compilation)."""
 
-    def __init__(self, total: float, what: str = "", *, stream=None, enabled: bool | None = None, after: float = 2.0):
+    def __init__(self, total: float, what: str = "", *, stream=None, after: float = 2.0):
         self.total = float(total) if total > 0 else 1.0
         self.what = what
         self.stream = sys.stderr if stream is None else stream
-        if enabled is None:
-            enabled = bool(getattr(self.stream, "isatty", lambda: False)())
-        self.enabled = enabled
         self.after = after
         self.t0 = time.perf_counter()
         self.first = None  # (time, done) of the first update
@@ -76,13 +73,13 @@ class Progress:
         self.shown = False
         self._last = 0.0
 
-    def update(self, done: float, note: str = ""):
+    def update(self, done: float):
         done = min(max(float(done), self.done), self.total)
         now = time.perf_counter()
         if self.first is None:
             self.first = (now, done)
         self.done = done
-        if not self.enabled or now - self.t0 < self.after or (now - self._last < 0.2 and done < self.total):
+        if now - self.t0 < self.after or (now - self._last < 0.2 and done < self.total):
             return
         self._last = now
         t1, d1 = self.first
@@ -92,7 +89,7 @@ class Progress:
         bar = "#" * int(frac * 20)
         eta = _fmt_time(left) if left == left else "?"
         self.stream.write(
-            f"\r{self.what}[{bar:<20}] {100 * frac:5.1f} % {_fmt_time(now - self.t0)} elapsed, {eta} left{note}   "
+            f"\r{self.what}[{bar:<20}] {100 * frac:5.1f} % {_fmt_time(now - self.t0)} elapsed, {eta} left   "
         )
         self.stream.flush()
         self.shown = True

@@ -413,8 +413,7 @@ def _progress_bar(progress, what):
 
     if not progress:
         return contextlib.nullcontext()
-    bar = progress if isinstance(progress, _progress.Progress) else _progress.Progress(1.0, what, enabled=True)
-    return bar
+    return progress if isinstance(progress, _progress.Progress) else _progress.Progress(1.0, what)
 
 
 def _simulate_discrete(
@@ -422,7 +421,7 @@ def _simulate_discrete(
 ):
     t_final = _discrete.horizon(net, t_final)
     plan = _discrete.make_plan(comm, t_final, num_saves, dt, noise)
-    est = _discrete.estimate(net.num_agents, net.n, plan, comm, noise, dt_max=dt, edges=net.dst.shape[0], network=False)
+    est = _discrete.estimate(net.num_agents, net.n, plan, comm, noise, edges=net.dst.shape[0], network=False)
     _budget.check(est, memory_limit, max_steps)
     loop = _discrete.make_loop(net, comm, saturation)
     with _progress_bar(progress, "simulate "):

@@ -137,7 +137,7 @@ def progress_bar(args, total, what=""):
 
     if args.progress is False or (args.progress is None and not sys.stderr.isatty()):
         return None
-    return Progress(total, what, enabled=True, after=0.0 if args.progress else 2.0)
+    return Progress(total, what, after=0.0 if args.progress else 2.0)
 
 
 def check_fits(est, args, max_steps=None):

@@ -15,7 +15,9 @@ from ._budget import STATE_COPIES as STATE_COPIES
 from ._budget import Estimate as Estimate
 from ._budget import available_memory as available_memory
 from ._budget import check as check
+from ._budget import check_steps as check_steps
 from ._budget import format_bytes as format_bytes
+from ._budget import memory_limit_of as memory_limit_of
 from ._budget import parse_memory as parse_memory
 from ._discrete import estimate as estimate_fixed_step
 from ._discrete import make_plan as fixed_step_plan
@@ -33,6 +35,8 @@ __all__ = [
     "Estimate",
     "available_memory",
     "check",
+    "check_steps",
+    "memory_limit_of",
     "format_bytes",
     "parse_memory",
     "estimate_fixed_step",

@@ -187,7 +187,7 @@ def size_up(graphs, sizes, comms, t_final, saturation, noise, dt, max_steps=None
             shape = mesh_shape(graph, N)
             for comm in comms:
                 plan = _discrete.make_plan(comm, T, 2, dt, noise)
-                est = _discrete.estimate(N, 3, plan, comm, noise, dt_max=dt, edges=len(shape) * N, save=False)
+                est = _discrete.estimate(N, 3, plan, comm, noise, edges=len(shape) * N, save=False)
                 _budget.check(est, memory_limit, max_steps)
                 work += N * plan.num_steps
     return work

@@ -32,12 +32,10 @@ def perturbed_states(q_ref0, p_ref0, seed: int, batch: int | None = None, *, sta
     the same numbers as slicing the whole batch (PCG64 is advanced past the others: each
     uniform draw takes one 64-bit output), so a large Monte Carlo batch is drawn chunk by chunk.
     """
+    if batch is None:  # the same draws as a batch of one
+        q0, p0 = perturbed_states(q_ref0, p_ref0, seed, 1)
+        return q0[0], p0[0]
     one = tuple(np.shape(q_ref0))
-    if batch is None:
-        rng = np.random.default_rng(int(seed))
-        dq = rng.uniform(-Q_SPREAD, Q_SPREAD, size=one)
-        dp = rng.uniform(-P_SPREAD, P_SPREAD, size=one)
-        return np.asarray(q_ref0) + dq, np.asarray(p_ref0) + dp
     batch = int(batch)
     count = batch - int(start) if count is None else int(count)
     if not (0 <= start and count >= 0 and start + count <= batch):

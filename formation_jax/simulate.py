@@ -127,7 +127,7 @@ def size_up(args, comm, noise, discrete):
     if discrete:
         T = args.t_final or fj.orbit_period(fj.N0)
         plan = _discrete.make_plan(comm, T, args.num_saves, args.dt, noise)
-        est = _discrete.estimate(N, 3, plan, comm, noise, dt_max=args.dt, edges=len(shape) * N)
+        est = _discrete.estimate(N, 3, plan, comm, noise, edges=len(shape) * N)
     else:
         est = estimate(N, 3, args.num_saves, saving)
     _cli.check_fits(est, args, args.max_steps if discrete else None)

@@ -255,16 +255,8 @@ def estimate(cfg: TuneConfig):
         comm, _, noise = cfg.setting()
         T = fj.orbit_period(fj.N0) if cfg.horizon is None else float(cfg.horizon)
         plan = res.fixed_step_plan(comm, T, 2, cfg.dt, noise)
-        one = res.estimate_fixed_step(
-            N, n, plan, comm, noise, dt_max=cfg.dt, edges=len(cfg.mesh) * N, save=False, gradient=True
-        )
-        est = res.Estimate(steps=one.steps, steps_arg=one.steps_arg)
-        for part, (b, arg) in one.parts.items():
-            if part == "network":
-                est.add(part, b, arg)
-            elif part != "runtime":
-                est.add("batch " + part, B * b, "`batch`")
-        return est
+        one = res.estimate_fixed_step(N, n, plan, comm, noise, edges=len(cfg.mesh) * N, save=False, gradient=True)
+        return one.batched(B, "`batch`")
     state = (2 * N * n + 1) * f
     est = res.Estimate()
     est.add("network", res.NETWORK_BYTES_PER_AGENT * N, "`net`")

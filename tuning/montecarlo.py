@@ -112,7 +112,7 @@ def rollouts(
     else:
         B = int(num_samples)
     est = estimate(net.num_agents, net.n, num_saves, fixed_step, network=False)
-    _res.check(_res.Estimate(parts={}, steps=est.steps, steps_arg=est.steps_arg), 2**62, step_budget)
+    _res.check_steps(est, step_budget)
     chunk = pick_chunk(est, B, chunk, memory_limit)
     key = (id(net), net.num_agents, float(t_final), float(rho), int(num_saves), float(rtol), float(atol), max_steps)
     key = key + (id(fixed_step),)
@@ -165,13 +165,11 @@ def estimate(
     *,
     network: bool = True,
     sample_arg: str = "`chunk`",
-    dt_max: float | None = None,
 ):
     """`formation_jax.resources.Estimate` of a Monte Carlo run, its ``per_sample`` parts given for one
     sample: the solver's working set and the sample's initial state (for a fixed-step run, what
     `formation_jax._discrete.estimate` counts without saves), its saved scalars.  ``sample_arg``
-    is the argument a refusal names for the per-sample parts; ``dt_max`` the fixed-step run's
-    largest step (to name what sets its steps)."""
+    is the argument a refusal names for the per-sample parts."""
     N, f = int(num_agents), 8
     if fixed_step is not None:
         one = _res.estimate_fixed_step(
@@ -180,18 +178,10 @@ def estimate(
             fixed_step.plan,
             fixed_step.comm,
             fixed_step.noise,
-            dt_max=dt_max,
             edges=fixed_step.net.dst.shape[0],
             save=False,
         )
-        est = _res.Estimate(steps=one.steps, steps_arg=one.steps_arg)
-        for part, (b, arg) in one.parts.items():
-            if part == "network":
-                if network:
-                    est.add(part, b, arg)
-            elif part != "runtime":
-                est.add("batch " + part, b, sample_arg)
-        est.per_sample = tuple(k for k in est.parts if k.startswith("batch "))
+        est = one.batched(1, sample_arg, network=network)
     else:
         est = _res.Estimate()
         if network:
@@ -213,8 +203,7 @@ def pick_chunk(est, batch: int, chunk="auto", memory_limit=None) -> int:
     limit (in a run of several processes, the smallest of theirs), an int as given (refused when
     it does not fit), None the whole batch."""
 
-    limit = _res.available_memory() if memory_limit is None else _res.parse_memory(memory_limit)
-    where = "available" if memory_limit is None else "of `memory_limit`"
+    limit, where = _res.memory_limit_of(memory_limit)
     if chunk == "auto":
         fit = est.chunk_that_fits(min(batch, AUTO_CHUNK), limit)
         if jax.process_count() > 1:  # every process integrates the same chunks: the smallest fits all
@@ -350,9 +339,8 @@ def run(argv=None) -> int:
             raise ValueError("--dt is the step of the fixed-step simulator: add --fixed-step or a non-ideal setting")
         out = args.out or os.path.join("runs", time.strftime("mc-%Y%m%d-%H%M%S"))
         main = fj.distributed.is_main()  # process 0 writes; the others only compute their shards
-        est = estimate(sc.graph.num_agents, 3, args.num_saves, fixed, network=False, dt_max=args.dt)
+        est = estimate(sc.graph.num_agents, 3, args.num_saves, fixed, network=False)
         try:
-            fj.cli.check_fits(_res.Estimate(parts={}, steps=est.steps, steps_arg=est.steps_arg), args, args.max_steps)
             chunk = pick_chunk(est, args.samples, chunk, args.memory_limit)
         except ValueError as exc:
             raise ValueError(fj.cli._flag(str(exc)).replace("`chunk`", "--chunk")) from None
