@@ -793,7 +793,10 @@ class FixedStep(eqx.Module):
         self.noise = noise if noise is not None and noise.active else None
         self.rho = float(rho)
 
+    @eqx.filter_jit
     def __call__(self, gains, q0, p0, *, comm=None, saturation=None, noise=None):
+        # Jitted, so calling a model again (or an equal one) runs its compiled program instead of
+        # tracing the rollout's scan again; inside a caller's jit this is inlined.
         comm = self.comm if comm is None else _same_structure("comm", comm, self.comm)
         saturation = (
             self.saturation if saturation is None else _same_structure("saturation", saturation, self.saturation)

@@ -9,6 +9,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.tree_util import Partial
 
 from . import _budget, _discrete, _progress
 from ._checks import concrete, device_array
@@ -83,7 +84,7 @@ def _vector_field(net, t, y, gains):
 
 
 @eqx.filter_jit
-def _row_linear(net, e, gains):
+def _row_linear_t(net, t, e, gains):
     return net._row_linear(e, gains)
 
 
@@ -104,13 +105,16 @@ def _term(net: Network, gains: Gains):
     # grad); as one jitted call, later traces reuse its jaxpr and its batched and differentiated
     # forms.  XLA inlines the call, so the compiled program is the same.  Measured: tracing the
     # tuner's value_and_grad on 8x8 15.7 s -> 5.4 s.
+    # The network enters the term as a pytree (`jax.tree_util.Partial`), not in closures: a
+    # closure is a new static object at every call, so each eager `solve` compiled its program
+    # afresh; the same functions over a network leaf find the compiled program again.
     net = net.with_mass_inverse()  # M0^-1 once per solve, not at every evaluation
-    vf = lambda t, y, g: _vector_field(net, t, y, g)  # noqa: E731
+    vf = Partial(_vector_field, net)
     if net._closed_form(gains):
         return RowAffineTerm(
             vf,
-            linear=lambda t, e, g: _row_linear(net, e, g),
-            forcing=lambda t, g: _row_forcing(net, t, g),
+            linear=Partial(_row_linear_t, net),
+            forcing=Partial(_row_forcing, net),
             offset=(net.loop_target, None),
             weight=net.reach,
         )

@@ -10,9 +10,20 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 
 import formation_jax  # noqa: E402,F401  (enables x64 too)
 
-# The command-line tools run in subprocesses keep their compiled programs in a cache that starts
-# empty with each test session (so a run's results never depend on an earlier session, and the
-# user's ~/.cache is not written); repeated shapes across tests then skip their compiles.
-_CACHE = tempfile.mkdtemp(prefix="formation_jax_test_xla_")
-atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+# One compilation cache per test session, shared by every process of it: the pytest workers, the
+# notebook kernels and the command-line tools run in subprocesses.  It starts empty with each
+# session (a run's results never depend on an earlier session, and the user's ~/.cache is not
+# written) and a program compiled by one process is read by the others instead of compiled again.
+# The first process (pytest-xdist's controller, or a serial pytest) creates and removes it; the
+# workers and subprocesses inherit it through the environment.
+_SESSION = "FORMATION_JAX_TEST_SESSION_CACHE"
+_CACHE = os.environ.get(_SESSION)
+if not _CACHE:
+    _CACHE = tempfile.mkdtemp(prefix="formation_jax_test_xla_")
+    os.environ[_SESSION] = _CACHE
+    atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
 os.environ["FORMATION_JAX_CACHE_DIR"] = _CACHE
+os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+jax.config.update("jax_compilation_cache_dir", _CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)

@@ -1,7 +1,10 @@
 """Shared, cached objects so the suite compiles few shapes."""
 
+import contextlib
 import functools
+import logging
 
+import jax
 import numpy as np
 import scipy.linalg
 
@@ -11,6 +14,25 @@ import formation_jax as fj
 @functools.lru_cache(maxsize=None)
 def scenario(shape, model):
     return fj.paper_sff(shape, model=model)
+
+
+@contextlib.contextmanager
+def compilations():
+    """Collects the names of the programs JAX compiles inside the block (`jax.log_compiles`)."""
+    names = []
+
+    class Catch(logging.Handler):
+        def emit(self, record):
+            if "Compiling" in record.getMessage():
+                names.append(record.getMessage().split(" ")[1])
+
+    handler, log = Catch(logging.WARNING), logging.getLogger("jax")
+    log.addHandler(handler)
+    try:
+        with jax.log_compiles(True):
+            yield names
+    finally:
+        log.removeHandler(handler)
 
 
 def error_oracle(gains, t, x0_err, M=None):

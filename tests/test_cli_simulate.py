@@ -1,3 +1,4 @@
+import functools
 import json
 import os
 import subprocess
@@ -13,7 +14,8 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def _cli(*args, **environ):
     """Run the CLI; keyword arguments set environment variables (None removes one)."""
-    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""), **environ)
+    env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env.update(environ)
     env = {k: v for k, v in env.items() if v is not None}
     return subprocess.run(
         [sys.executable, "-m", "formation_jax.simulate", *args],
@@ -23,6 +25,9 @@ def _cli(*args, **environ):
         cwd=ROOT,
         timeout=600,
     )
+
+
+_cli_own_cache = _cli
 
 
 def test_cli_paper_example_writes_outputs(tmp_path):
@@ -58,6 +63,8 @@ def test_cli_compilation_cache(tmp_path):
     compiles nothing new and prints the same numbers, and "off" writes nothing anywhere."""
     args = ("--mesh", "4x2", "--t-final", "2", "--num-saves", "3")
     cache = tmp_path / "xla"
+    # JAX's own variable (the test session's shared cache) would take precedence: unset it.
+    _cli = functools.partial(_cli_own_cache, JAX_COMPILATION_CACHE_DIR=None)
     first = _cli(*args, FORMATION_JAX_CACHE_DIR=str(cache))
     assert first.returncode == 0, first.stderr
     entries = sorted(os.listdir(cache))

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 import formation_jax as fj
 from formation_jax import _discrete
 
-from .helpers import scenario
+from .helpers import compilations, scenario
 
 CHAIN = (8,)
 MESH = (4, 3)
@@ -325,6 +325,10 @@ def test_a_sweep_of_delays_compiles_once_and_matches_separate_runs():
         float(fj.FixedStep(sc.network, fj.Comm("delayed", delay=float(h)), 1.0, dt=0.005)(sc.gains, q0, p0)["loss"])
         for h in delays
     ]
+    with compilations() as compiled:  # a model built again with the same settings is not compiled again
+        again = fj.FixedStep(sc.network, fj.Comm("delayed", delay=float(delays[3])), 1.0, dt=0.005)
+        assert float(again(sc.gains, q0, p0)["loss"]) == want[3]
+    assert compiled == []
     np.testing.assert_allclose(got, want, rtol=1e-12)
     np.testing.assert_allclose(got2, want[::-1], rtol=1e-12)
     assert np.ptp(got) > 1e-3 * got.mean()  # the delays matter

@@ -9,7 +9,7 @@ import pytest
 import formation_jax as fj
 from formation_jax._simulate import _term
 
-from .helpers import scenario
+from .helpers import compilations, scenario
 
 
 def _solve(term, solver, y0, args, t0, t1, ts=None, rtol=1e-9):
@@ -82,6 +82,13 @@ def test_network_default_solver_is_affine_in_closed_form_and_fused_otherwise():
     q0, p0 = (jnp.asarray(a) for a in sc.initial_state(seed=4))
     ts = jnp.linspace(0.0, 2.0, 6)
     default = fj.solve(net, gains, q0, p0, ts)
+    with compilations() as compiled:  # the same solve again runs the compiled program
+        again = fj.solve(net, gains, q0, p0, ts, solver=fj.AffineTsit5())
+        np.testing.assert_array_equal(again[0], default[0])
+    assert compiled == []
+    with compilations() as compiled:  # (the capture sees a new program)
+        jax.jit(lambda x: 3.0 * x + 1.0)(ts)
+    assert len(compiled) == 1
     affine = fj.solve(net, gains, q0, p0, ts, solver=fj.AffineTsit5())
     fused = fj.solve(net, gains, q0, p0, ts, solver=fj.FusedTsit5())
     assert int(default[3]) == int(affine[3]) == int(fused[3])
