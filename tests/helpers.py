@@ -79,15 +79,22 @@ def numpy_rhs(graph, gains, n0, mu, d=5.0, controller="nonlinear"):
     N = graph.num_agents
     preds = [graph.predecessors(i) for i in range(N)]
     offs = [graph.formation[i] - graph.formation[preds[i]] for i in range(N)]
+    off_mean = [o.mean(axis=0) if len(o) else None for o in offs]
+    weights = [1.0 / len(j) if len(j) else None for j in preds]
 
-    def grad_u(q):
+    def grad_u(q):  # rows of q: one agent each
         r = q + np.array([r0, 0, 0])
-        return mu * r / np.linalg.norm(r) ** 3 - np.array([mu / r0**2, 0, 0]) - n0**2 * np.array([q[0], q[1], 0])
+        return (
+            mu * r / np.linalg.norm(r, axis=-1, keepdims=True) ** 3
+            - np.array([mu / r0**2, 0, 0])
+            - n0**2 * q * np.array([1.0, 1.0, 0.0])
+        )
 
     def grad_u_cw(q):
-        return n0**2 * np.array([-3 * q[0], 0.0, q[2]])
+        return n0**2 * q * np.array([-3.0, 0.0, 1.0])
 
     grad_model = grad_u if controller == "nonlinear" else grad_u_cw
+    qref_offsets = graph.formation
 
     def parts(t, y):
         q = y[: 3 * N].reshape(N, 3)
@@ -96,20 +103,25 @@ def numpy_rhs(graph, gains, n0, mu, d=5.0, controller="nonlinear"):
         qr = np.array([d / 2 * c, -d * s, np.sqrt(3) / 2 * d * c])
         vr = n0 * np.array([-d / 2 * s, -d * c, -np.sqrt(3) / 2 * d * s])
         ar = -(n0**2) * qr
+        qref = qr[None, :] + qref_offsets
+        # The agent-wise terms for all agents at once; the loop over agents keeps the law's own
+        # order (a follower uses its predecessors' pdot, so it runs after them).
+        Gp = p @ G.T
+        own = grad_model(q) + Gp  # u without the coupling
+        fall = -grad_u(q) - Gp  # pdot without u
+        uff = ar + grad_u(qref) + vr @ G.T
         pdot = np.zeros((N, 3))
         u = np.zeros((N, 3))
-        uff = np.zeros((N, 3))
-        qref = qr[None, :] + graph.formation
         for i in range(N):  # C order is a topological order of the mesh
             if len(preds[i]) == 0:
                 qs, ps, pds = qr, vr, ar
             else:
-                qs = np.mean(q[preds[i]] + offs[i], axis=0)
-                ps = np.mean(p[preds[i]], axis=0)
-                pds = np.mean(pdot[preds[i]], axis=0)
-            u[i] = grad_model(q[i]) + G @ p[i] - K @ (q[i] - qs) + F @ (p[i] - ps) + pds
-            pdot[i] = -grad_u(q[i]) - G @ p[i] + u[i]
-            uff[i] = ar + grad_u(qref[i]) + G @ vr
+                j, w = preds[i], weights[i]
+                qs = w * q[j].sum(axis=0) + off_mean[i]
+                ps = w * p[j].sum(axis=0)
+                pds = w * pdot[j].sum(axis=0)
+            u[i] = own[i] - K @ (q[i] - qs) + F @ (p[i] - ps) + pds
+            pdot[i] = fall[i] + u[i]
         return pdot, u, uff, qref
 
     def rhs(t, y):
