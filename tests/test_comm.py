@@ -221,7 +221,8 @@ def test_gradients_through_the_discrete_simulator():
         g = fj.Gains(K=sc.gains.K * scale, Jbar=sc.gains.Jbar, Rbar=sc.gains.Rbar)
         return _discrete.rollout(sc.network, g, q0, p0, comm, plan, loop, save=False)["cost"]
 
-    grad = jax.grad(loss)(1.0)
+    grad = jax.jit(jax.grad(loss))(1.0)
+    loss = jax.jit(loss)  # one program for both differences
     h = 1e-5
     fd = (loss(1.0 + h) - loss(1.0 - h)) / (2 * h)
     np.testing.assert_allclose(grad, fd, rtol=1e-6)

@@ -64,5 +64,7 @@ def test_packets_on_the_step_grid_give_consistent_gradients():
         return _discrete.rollout(sc.network, g, q0, p0, comm, plan, None, save=False)["cost"]
 
     h = 1e-5
+    grad = jax.jit(jax.grad(loss))(1.0)
+    loss = jax.jit(loss)  # one program for both differences
     fd = (loss(1.0 + h) - loss(1.0 - h)) / (2 * h)
-    np.testing.assert_allclose(jax.grad(loss)(1.0), fd, rtol=1e-6)
+    np.testing.assert_allclose(grad, fd, rtol=1e-6)

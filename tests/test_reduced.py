@@ -121,8 +121,8 @@ def test_reduced_trajectories_and_gradients_equal_explicit():
         q_ref, _ = jax.vmap(net.reference)(ts)
         return jnp.mean((q - q_ref) ** 2)
 
-    v1, g1 = jax.value_and_grad(lambda g: loss(red, g))(sc.gains)
-    v0, g0 = jax.value_and_grad(lambda g: loss(expl, g))(sc.gains)
+    v1, g1 = jax.jit(jax.value_and_grad(lambda g: loss(red, g)))(sc.gains)
+    v0, g0 = jax.jit(jax.value_and_grad(lambda g: loss(expl, g)))(sc.gains)
     np.testing.assert_allclose(v1, v0, rtol=1e-9)
     for k in ("K", "Jbar", "Rbar"):
         np.testing.assert_allclose(getattr(g1, k), getattr(g0, k), rtol=1e-7, atol=1e-12)

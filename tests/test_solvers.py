@@ -100,8 +100,8 @@ def test_network_default_solver_is_affine_in_closed_form_and_fused_otherwise():
         q, _, _, _ = fj.solve(net, g, q0, p0, jnp.asarray([0.0, 2.0]), solver=solver)
         return jnp.sum((q[-1] - net.reference(2.0)[0]) ** 2)
 
-    ga = jax.grad(final_error)(gains, fj.AffineTsit5())
-    gf = jax.grad(final_error)(gains, fj.FusedTsit5())
+    ga = jax.jit(jax.grad(final_error), static_argnums=1)(gains, fj.AffineTsit5())
+    gf = jax.jit(jax.grad(final_error), static_argnums=1)(gains, fj.FusedTsit5())
     for name in ("K", "Jbar", "Rbar"):
         np.testing.assert_allclose(getattr(ga, name), getattr(gf, name), rtol=1e-6, atol=1e-12)
 
@@ -157,7 +157,7 @@ def test_mass_inverse_once_per_solve_keeps_the_mass_derivative():
         return jnp.sum(q[-1] ** 2)
 
     assert net.with_mass_inverse().plant.mass_inverse is not None and net.plant.mass_inverse is None
-    g = float(jax.grad(final)(1.0))
+    g = float(jax.jit(jax.grad(final))(1.0))
     h = 1e-4
     fd = (float(final(1.0 + h)) - float(final(1.0 - h))) / (2 * h)
     assert abs(g) > 1e-6
