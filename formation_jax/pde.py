@@ -42,6 +42,8 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import equinox as eqx
+import jax
 import numpy as np
 
 from .control import Gains
@@ -125,22 +127,26 @@ def field(traj) -> np.ndarray:
     return qe.reshape((qe.shape[0],) + tuple(traj.shape) + (qe.shape[-1],))
 
 
+@eqx.filter_jit
+def _drift_and_reference_acceleration(net, t, q, p):
+    """drift(q, p) at every saved time and agent (T, N, n) and the leader's reference
+    acceleration (T, n), as one compiled program (op by op, a new mesh compiled ~15 small ones)."""
+    return jax.vmap(net.plant.drift)(q, p), jax.vmap(lambda s: net.leader_state(s)[2])(t)
+
+
 def operator_residual(net, gains: Gains, traj) -> np.ndarray:
     """w_i(t) = qt_tt + F2 qt_t + F1 qt at every saved time and agent, (T, N, n).
 
     qt_tt comes from the saved controls (qdd = M0^-1 (drift(q, p) + u)), so it is exact for
     any setting; with ideal communication and shared gains w = 0 to solver tolerance.
     """
-    import jax
-    import jax.numpy as jnp
-
     if traj.u is None:
         raise ValueError("`traj` has no controls (simulate with save_controls=True)")
     F1, F2, M0, *_ = _mats(gains, None if net.plant.M.ndim == 3 else np.asarray(net.plant.M))
     Mi = np.linalg.inv(M0)
-    q, p, u = (jnp.asarray(x) for x in (traj.q, traj.p, traj.u))
-    pdot = np.asarray(jax.vmap(net.plant.drift)(q, p)) + np.asarray(u)
-    acc_ref = np.asarray(jax.vmap(lambda t: net.leader_state(t)[2])(jnp.asarray(traj.t)))  # (T, n)
+    t, q, p = (np.asarray(x, dtype=float) for x in (traj.t, traj.q, traj.p))
+    drift, acc_ref = (np.asarray(x) for x in _drift_and_reference_acceleration(net, t, q, p))
+    pdot = drift + np.asarray(traj.u)
     qe, pe = np.asarray(traj.q_err), np.asarray(traj.p_err)
     qdd = pdot @ Mi.T - acc_ref[:, None, :]
     return qdd + (pe @ Mi.T) @ F2.T + qe @ F1.T
