@@ -30,7 +30,7 @@ def _cli(*args, **environ):
 _cli_own_cache = _cli
 
 
-def test_cli_paper_example_writes_outputs(tmp_path):
+def test_cli_paper_example_writes_outputs(tmp_path, capsys):
     out, png, gif = tmp_path / "out.npz", tmp_path / "fig.png", tmp_path / "run.gif"
     res = _cli(
         "--mesh", "3x2", "--t-final", "11.84", "--num-saves", "101", "--out", str(out), "--plot", str(png),
@@ -52,9 +52,10 @@ def test_cli_paper_example_writes_outputs(tmp_path):
     assert bad.stderr.strip().count("\n") == 0 and "mesh" in bad.stderr
     assert not (tmp_path / "no.npz").exists()
     for flags, word in ((("--animate", str(tmp_path / "run.avi")), "--animate"), (("--frames", "5"), "--frames")):
-        bad = _cli("--mesh", "3x2", "--out", str(tmp_path / "no.npz"), *flags)
-        assert bad.returncode == 2 and "Traceback" not in bad.stderr, bad.stderr
-        assert bad.stderr.strip().count("\n") == 0 and word in bad.stderr
+        code = run(["--mesh", "3x2", "--out", str(tmp_path / "no.npz"), *flags])  # as the command runs it
+        err = capsys.readouterr().err
+        assert code == 2 and "Traceback" not in err, err
+        assert err.strip().count("\n") == 0 and word in err
         assert not (tmp_path / "no.npz").exists() and not (tmp_path / "run.avi").exists()
 
 
@@ -76,19 +77,44 @@ def test_cli_compilation_cache(tmp_path):
     off = _cli(*args, FORMATION_JAX_CACHE_DIR="off", XDG_CACHE_HOME=str(tmp_path / "xdg"))
     assert off.returncode == 0 and off.stdout == first.stdout
     assert not (tmp_path / "xdg").exists()
-    empty = _cli(*args, XDG_CACHE_HOME=str(tmp_path / "xdg"), FORMATION_JAX_CACHE_DIR="")
-    assert empty.returncode == 0 and not (tmp_path / "xdg").exists()  # empty also means off
     default = _cli(*args, XDG_CACHE_HOME=str(tmp_path / "xdg"), FORMATION_JAX_CACHE_DIR=None)
     assert default.returncode == 0 and default.stdout == first.stdout
     # The default place holds the same programs (JAX's keys differ from one cache directory to
     # another, so compare the programs' names, not the keys).
     names = lambda es: sorted(e.rsplit("-", 2)[0] for e in es)  # noqa: E731
     assert names(os.listdir(tmp_path / "xdg" / "formation_jax" / "xla")) == names(entries)
+
+
+def test_compilation_cache_settings(tmp_path, monkeypatch, capsys):
+    """What the commands' `enable_compilation_cache` makes of the environment, in this process
+    (the runs above show the commands use it): empty means off, a directory that cannot be
+    created turns the cache off with a note, and a directory set through JAX is kept."""
+    import jax
+
+    from formation_jax.cli import enable_compilation_cache
+
+    session = jax.config.values["jax_compilation_cache_dir"]
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     blocked = tmp_path / "file"
     blocked.write_text("not a directory")
-    res = _cli(*args, FORMATION_JAX_CACHE_DIR=str(blocked / "xla"))
-    assert res.returncode == 0 and res.stdout == first.stdout
-    assert "compilation cache off" in res.stderr and str(blocked) in res.stderr
+    try:
+        jax.config.update("jax_compilation_cache_dir", None)
+        for off in ("", "off", "0", " None "):
+            monkeypatch.setenv("FORMATION_JAX_CACHE_DIR", off)
+            assert enable_compilation_cache() is None
+            assert jax.config.values["jax_compilation_cache_dir"] is None
+        assert not (tmp_path / "xdg").exists()
+        monkeypatch.setenv("FORMATION_JAX_CACHE_DIR", str(blocked / "xla"))
+        assert enable_compilation_cache() is None
+        assert jax.config.values["jax_compilation_cache_dir"] is None
+        err = capsys.readouterr().err
+        assert "compilation cache off" in err and str(blocked) in err and err.count("\n") == 1
+        jax.config.update("jax_compilation_cache_dir", str(tmp_path / "jax"))
+        monkeypatch.setenv("FORMATION_JAX_CACHE_DIR", str(tmp_path / "ours"))
+        assert enable_compilation_cache() == str(tmp_path / "jax")  # JAX's own setting wins
+        assert not (tmp_path / "ours").exists()
+    finally:
+        jax.config.update("jax_compilation_cache_dir", session)
 
 
 def _bad(capsys, tmp_path, args, message):
