@@ -36,6 +36,45 @@ Measured with short timing scripts during development on this machine (not re-ru
 The same job's time varies by up to 2x between processes here, so every comparison below was made
 inside one process, alternating the variants.
 
+### The progress bar of a compiled run (2026-12-16)
+
+- A host callback (`jax.debug.callback`) at every save point costs 0.3-0.5 ms each, the computation
+  waiting for it: +12 % on the whole `fj.simulate` call of the ideal 128x128 run with 1001 saves
+  (2.57 -> 2.87 s), +2.6 % on the delayed one with 201 saves (4.00 -> 4.11 s).
+- Reporting at about 50 evenly spaced saves only (`lax.cond` around the callback): +1.4 %, +0.1 % and
+  -1.2 % (noise) in the table above. Kept.
+- Ctrl-C needs no callback at all: a watcher thread reads the signal from `signal.set_wakeup_fd`'s pipe,
+  which CPython's C-level handler writes while the main thread waits inside XLA, and ends the process
+  (measured: exit 130 0.026-0.039 s after the signal, three times, in the middle of a 64x64 delayed run;
+  a script starts `simulate --progress`, waits for the bar, sends SIGINT and times `wait()`).
+
+### The contractivity check of per-agent gains (2026-12-16)
+
+- Before: every agent's N(eps) at each of the 113 grid points and about 15 golden-section points,
+  32 s at N = 16384 (`--gain-spread 0.2`): per eps 0.22 s of batched `np.linalg.eigvals` on
+  (16384, 12, 12) and 0.08 s building the matrices. `jnp.linalg.eigvals` (LAPACK too): 0.36 s per eps.
+- The best eps is not always the smallest: on 6000 random gain sets near the paper's (1069 with a
+  margin), some peak inside the grid, up to 42 % above the margin at eps = 1e-12. So the search over
+  eps stays; only the agents it looks at change.
+- N(eps) is Hamiltonian, and its characteristic polynomial is
+  det(s^2 I + s (F^T - F) + (eta (eta + eps) - 1) F F^T), a gyroscopic quadratic: for
+  eps >= 1/eta - eta every eigenvalue is imaginary (margin 0). True, but a smaller eigenproblem does
+  not follow from it; not used.
+- Kept: the search on the 32 agents lowest at the first grid point, checked against every agent at the
+  eps it finds (more candidates when one is lower there), identical gain sets once. 0.57-0.60 s at
+  N = 16384, the same margin and eps to the last digit (the section above); tests compare it with the
+  search over every agent on five gain sets, and with one candidate (several rounds).
+
+### The test suite's time (2026-12-16)
+
+- 423 s -> 376-378 s on this machine (2 workers): one compilation cache shared by every process of a
+  session (pytest workers, notebook kernels, command subprocesses; it starts empty each session),
+  eager `fj.solve`/`FixedStep` calls that no longer recompile, jitted gradients in tests, a vectorised
+  NumPy reference model, `operator_residual` as one program, fewer command subprocesses.
+- Tried and dropped: the notebooks first in the queue (389 s, no better); XLA backend optimisation
+  level 0 for the notebooks (the sweep cell 25.6 -> 36.3 s: slower programs cost more than the
+  compiles save).
+
 * Closed-form loop solution (third session): with the controller's model equal to the plant and a
   shared mass and gains, `(I - W)^-1 b = -K (q - Z - r q_r) + F M0^-1 (p - r p_r) + r pdot_r` with two
   constants solved once (`Network._accelerations_reduced`, tested equal to the explicit solve). At
@@ -569,6 +608,49 @@ def _progress_section(lines, mesh):
     lines.append("")
 
 
+def worker_contractivity(mesh, spread, repeats):
+    """The contractivity check of per-agent gains (``--gain-spread``): `fj.contractivity_margin`
+    against the same search with every agent at every eps (NumPy eigenvalues, the definition)."""
+    import formation_jax as fj
+    from formation_jax import analysis
+
+    gains = fj.paper_sff(_shape(mesh), gain_spread=float(spread)).gains
+    times = []
+    for _ in range(int(repeats)):
+        t = time.perf_counter()
+        ours = fj.contractivity_margin(gains)
+        times.append(time.perf_counter() - t)
+    t = time.perf_counter()
+    every = analysis._search(lambda e: analysis._margin_at(gains, e, None), np.logspace(-12, 2, 113), True)
+    every_s = time.perf_counter() - t
+    return dict(ours_s=min(times), every_s=every_s, margin=ours[0], eps=ours[1], every_margin=every[0],
+                every_eps=every[1], N=int(np.shape(gains.K)[0]))  # fmt: skip
+
+
+def _contractivity_section(lines, mesh):
+    """The contractivity check of per-agent gains against the search over every agent."""
+    lines += [
+        f"## The contractivity check of per-agent gains ({mesh})\n",
+        "`fj.contractivity_margin(gains)` for `--gain-spread` gains (K_i, Rb_i scaled per agent) against the same "
+        "grid-and-golden search over eps with every agent's N(eps) at every eps (NumPy `eigvals`, what the check "
+        "did before), in one process; ours best of 3 (`python -m benchmarks.run --only contractivity`). "
+        f"Measured {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.\n",
+        "| gain spread | N | ours s | every agent s | speed-up | margin (ours) | margin (every agent) | eps (ours) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for spread in (0.2, 0.05):
+        r = _spawn("contractivity", mesh, spread, 3)
+        print("contractivity", spread, r, flush=True)
+        if "error" in r:
+            lines.append(f"| {spread} | error: {r['error']} |")
+            continue
+        lines.append(
+            f"| {spread} | {r['N']} | {r['ours_s']:.3f} | {r['every_s']:.1f} | {r['every_s'] / r['ours_s']:.0f}x | "
+            f"{r['margin']:.10g} | {r['every_margin']:.10g} | {r['eps']:.3g} |"
+        )
+    lines.append("")
+
+
 def worker_fixed_peer(mesh, setting):
     from benchmarks.peer import N0, PeerFixedStep, PeerNetwork
 
@@ -626,6 +708,7 @@ def _fixed_step(lines, mesh, whole=True):
 
 WORKERS = {
     "progress": worker_progress,
+    "contractivity": worker_contractivity,
     "fixed-jax": worker_fixed_jax,
     "fixed-peer": worker_fixed_peer,
     "forward-jax": worker_forward_jax,
@@ -837,9 +920,9 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "RESULTS.md"))
     ap.add_argument(
         "--only",
-        choices=["fixed", "progress"],
+        choices=["fixed", "progress", "contractivity"],
         help="run one section and replace it in --out (fixed: the off-ideal fixed-step settings at 128x128; "
-        "progress: the progress bar's cost)",
+        "progress: the progress bar's cost; contractivity: the check of per-agent gains)",
     )
     ap.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -851,7 +934,8 @@ def main(argv=None):
 
     if args.only:
         section = []
-        {"fixed": _fixed_step, "progress": _progress_section}[args.only](section, "32x32" if args.quick else "128x128")
+        sections = {"fixed": _fixed_step, "progress": _progress_section, "contractivity": _contractivity_section}
+        sections[args.only](section, "32x32" if args.quick else "128x128")
         _replace_section(args.out, section)
         print(f"wrote {args.out}")
         return 0
@@ -947,6 +1031,7 @@ def main(argv=None):
         lines.append(f"error: {g.get('error', '')} {fd.get('error', '')}\n")
 
     _fixed_step(lines, "32x32" if args.quick else "128x128", whole=not args.quick)
+    _contractivity_section(lines, "32x32" if args.quick else "128x128")
     if not args.quick:
         whole = _whole_processes(lines)
         big1 = _spawn("forward-jax", "1000x1000", 1)

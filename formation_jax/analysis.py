@@ -61,7 +61,7 @@ def contractivity_eta(gains: Gains, M=None) -> np.ndarray:
     """eta = 1 - alpha / beta of the Hessian blockdiag(K, M0^-1) of H_d ([cond3]), per agent."""
     K, _, _ = _stack(gains)
     n = K.shape[-1]
-    Minv = np.linalg.inv(_mass(M, n, K.shape[0]))
+    K, Minv = np.broadcast_arrays(K, np.linalg.inv(_mass(M, n, K.shape[0])))
     lam = np.concatenate(
         [
             np.linalg.eigvalsh(0.5 * (K + np.swapaxes(K, -1, -2))),
@@ -74,9 +74,9 @@ def contractivity_eta(gains: Gains, M=None) -> np.ndarray:
 
 def contractivity_matrix(gains: Gains, eps: float, M=None) -> np.ndarray:
     """N(eps) = [[F_d, eta F_d F_d^T], [-(eta + eps) I, -F_d^T]] ([eq:N]), per agent."""
-    F = desired_interconnection(gains)
-    F = F[None] if F.ndim == 2 else F
     eta = contractivity_eta(gains, M)[:, None, None]
+    F = desired_interconnection(gains)
+    F = np.broadcast_to(F, eta.shape[:1] + F.shape[-2:])
     m = F.shape[-1]
     FT = np.swapaxes(F, -1, -2)
     eye = np.broadcast_to(np.eye(m), F.shape)
@@ -93,6 +93,57 @@ def _margin_at(gains, eps, M):
     return 0.0 if m <= ZERO_TOL * (1.0 + float(np.abs(ev).max())) else m
 
 
+class _Agents:
+    """N(eps) of many agents (`contractivity_matrix`) with its eps-free blocks built once.
+
+    ``at(eps, idx)`` gives, for the agents ``idx`` (default all), min |Re eig N_i(eps)| and
+    max |eig N_i(eps)|."""
+
+    def __init__(self, gains: Gains, M):
+        self.eta = contractivity_eta(gains, M)
+        F = desired_interconnection(gains)
+        F = np.broadcast_to(F, self.eta.shape + F.shape[-2:])
+        FT = np.swapaxes(F, -1, -2)
+        self.top = np.concatenate([F, self.eta[:, None, None] * F @ FT], axis=-1)
+        self.right = -FT
+        self.m, self.count = F.shape[-1], F.shape[0]
+
+    def at(self, eps: float, idx=None):
+        sel = slice(None) if idx is None else idx
+        top, right, eta = self.top[sel], self.right[sel], self.eta[sel]
+        m = self.m
+        lower = np.zeros(right.shape[:1] + (m, m))
+        lower[:, np.arange(m), np.arange(m)] = -(eta + eps)[:, None]
+        ev = np.linalg.eigvals(np.concatenate([top, np.concatenate([lower, right], axis=-1)], axis=-2))
+        return np.abs(ev.real).min(axis=-1), np.abs(ev).max(axis=-1)
+
+
+def _score(low, radius):
+    """The margin at one eps from the agents' smallest |Re eig| and largest |eig|: their minimum,
+    or 0 when it is round-off of eigvals (below ZERO_TOL (1 + the largest |eig|))."""
+    m = float(low.min())
+    return 0.0 if m <= ZERO_TOL * (1.0 + float(radius.max())) else m
+
+
+def _search(f, grid, refine):
+    """max of f over the grid, refined by a golden-section search around the best grid point."""
+    vals = np.array([f(e) for e in grid])
+    k = int(np.argmax(vals))
+    best_eps, best = float(grid[k]), float(vals[k])
+    if refine and grid.size > 2:
+        lo = np.log10(grid[max(k - 1, 0)])
+        hi = np.log10(grid[min(k + 1, grid.size - 1)])
+        s, val = _golden_max(lambda s: f(10.0**s), lo, hi, xatol=1e-3)
+        if val > best:
+            best, best_eps = val, float(10.0**s)
+    return best, best_eps
+
+
+#: Per-agent gains: the search runs on this many agents at a time (the lowest margins), checked
+#: against every agent at the eps it finds.
+CANDIDATES = 32
+
+
 def contractivity_margin(gains: Gains, M=None, eps=None) -> tuple[float, float]:
     """Margin of Theorem [Th1]: max over eps > 0 of min |Re eig N(eps)|, and the best eps.
 
@@ -103,20 +154,47 @@ def contractivity_margin(gains: Gains, M=None, eps=None) -> tuple[float, float]:
     eps, so (with F_d Hurwitz) the target dynamics are contractive.  An
     eigenvalue whose real part is below ``ZERO_TOL * (1 + |eig N|_max)``
     (round-off of eigvals) is on the axis: that eps scores 0.
+
+    Per-agent gains: identical gain sets are checked once, and the search over eps runs on the
+    `CANDIDATES` agents with the smallest margins at the first grid point.  The eps it finds is
+    then checked on every agent; if one scores lower there, the lowest agents join the candidates
+    and the search runs again.  Since the candidates' minimum bounds every agent's minimum from
+    above at each eps, the returned margin (every agent's minimum at the eps found) is the largest
+    over all the eps the search visited; on the tests' gain sets it equals the search over every
+    agent to the last digit.  At N = 16384 it costs a few evaluations of every agent instead of
+    about 130 (0.6 s instead of 32 s, benchmarks/RESULTS.md).
     """
     grid = np.logspace(-12, 2, 113) if eps is None else np.asarray(eps, dtype=float).ravel()
     if np.any(grid <= 0):
         raise ValueError("`eps` values must be > 0")
-    vals = np.array([_margin_at(gains, e, M) for e in grid])
-    k = int(np.argmax(vals))
-    best_eps, best = float(grid[k]), float(vals[k])
-    if eps is None and grid.size > 2:
-        lo = np.log10(grid[max(k - 1, 0)])
-        hi = np.log10(grid[min(k + 1, grid.size - 1)])
-        s, val = _golden_max(lambda s: _margin_at(gains, 10.0**s, M), lo, hi, xatol=1e-3)
-        if val > best:
-            best, best_eps = val, float(10.0**s)
-    return best, best_eps
+    refine = eps is None
+    if not gains.per_agent and (M is None or np.ndim(M) == 2):
+        return _search(lambda e: _margin_at(gains, e, M), grid, refine)
+    agents = _distinct(gains, M)
+    if agents.count <= 2 * CANDIDATES:
+        return _search(lambda e: _score(*agents.at(e)), grid, refine)
+    low, _ = agents.at(float(grid[0]))
+    cand = np.argsort(low, kind="stable")[:CANDIDATES]
+    while True:
+        best, best_eps = _search(lambda e, c=cand: _score(*agents.at(e, c)), grid, refine)
+        low, radius = agents.at(best_eps)
+        every = _score(low, radius)
+        # An agent outside the candidates lower at that eps: the lowest ones join the search.
+        more = np.union1d(cand, np.argsort(low, kind="stable")[:CANDIDATES])
+        if every >= best or more.size == cand.size:
+            return every, best_eps
+        cand = more
+
+
+def _distinct(gains: Gains, M) -> _Agents:
+    """`_Agents` of the distinct (K, Jbar, Rbar, M) sets among the agents (repeats change no
+    minimum or maximum over agents)."""
+    K, J, R = _stack(gains)
+    K, J, R, Ms = np.broadcast_arrays(K, J, R, _mass(M, K.shape[-1], K.shape[0]))
+    rows = np.concatenate([a.reshape(a.shape[0], -1) for a in (K, J, R, Ms)], axis=1)
+    _, first = np.unique(rows, axis=0, return_index=True)
+    first = np.sort(first)
+    return _Agents(Gains(K[first], J[first], R[first]), Ms[first])
 
 
 def _golden_max(f, lo: float, hi: float, xatol: float) -> tuple[float, float]:

@@ -180,3 +180,53 @@ def test_pco_is_a_natural_cw_orbit():
         u = np.asarray(net.control(jnp.asarray(t), q_ref, p_ref, fj.paper_gains()))
         np.testing.assert_allclose(u[0], 0.0, atol=1e-12)
     np.testing.assert_allclose(fj.pco(d=2.0)(0.0), [1.0, 0.0, 2.0])
+
+
+def _margin_of_every_agent(gains, M=None):
+    """The margin searched with every agent at every eps (the definition, no candidates)."""
+    from formation_jax import analysis
+
+    grid = np.logspace(-12, 2, 113)
+    return analysis._search(lambda e: analysis._margin_at(gains, e, M), grid, True)
+
+
+@pytest.mark.parametrize("candidates", [32, 1])
+def test_per_agent_margin_equals_the_search_over_every_agent(monkeypatch, candidates):
+    """Per-agent gains: the candidate search returns the margin and eps of the search over every
+    agent, with the peak at the first grid point, inside the grid, or no margin; with a single
+    candidate the check against every agent has to bring the others in."""
+    from formation_jax import analysis
+
+    monkeypatch.setattr(analysis, "CANDIDATES", candidates)
+    calls = []
+    at = analysis._Agents.at
+    monkeypatch.setattr(analysis._Agents, "at", lambda self, e, idx=None: calls.append(idx is None) or at(self, e, idx))
+    p = fj.paper_gains()
+    spread = [fj.paper_sff((10, 10), gain_spread=0.05, hetero_seed=k).gains for k in (1, 2)]
+
+    def stacked(g, count):
+        return [np.broadcast_to(np.asarray(getattr(g, k)), (count, 3, 3)) for k in ("K", "Jbar", "Rbar")]
+
+    parts = [stacked(spread[0], 100), stacked(spread[1], 100), stacked(p, 50)]
+    mixed = fj.Gains(*(np.concatenate([part[k] for part in parts]) for k in range(3)))
+    sets = [
+        (spread[0], None),  # peak inside the grid
+        (fj.paper_sff((10, 10), gain_spread=0.2).gains, None),  # peak at the first grid point
+        (mixed, None),  # 250 agents, 201 distinct
+        (fj.paper_sff((10, 10), gain_spread=0.5).gains, None),  # no margin
+        (p, np.asarray(fj.paper_sff((10, 10), mass_spread=0.02).network.plant.M)),  # shared gains, per-agent mass
+    ]
+    peaks, rounds = [], []
+    for gains, M in sets:
+        calls.clear()
+        want = _margin_of_every_agent(gains, M)
+        if not gains.per_agent:  # also as the same gains stacked per agent
+            assert _margin_of_every_agent(fj.Gains(*stacked(gains, 100)), M) == want
+        got = fj.contractivity_margin(gains, M)
+        assert got == want
+        peaks.append(got[1])
+        rounds.append(sum(calls))  # evaluations of every agent: the first grid point, one per round
+    assert peaks[0] > 1e-6 and peaks[1] < 1e-10 and peaks[3] == 1e-12
+    assert max(rounds) <= (2 if candidates == 32 else 6)  # not ~130 evaluations of every agent
+    if candidates == 1:
+        assert max(rounds) > 2  # a check against every agent brought others in
