@@ -84,7 +84,7 @@ def _vector_field(net, t, y, gains):
 
 
 @eqx.filter_jit
-def _row_linear_t(net, t, e, gains):
+def _row_linear(net, t, e, gains):
     return net._row_linear(e, gains)
 
 
@@ -113,7 +113,7 @@ def _term(net: Network, gains: Gains):
     if net._closed_form(gains):
         return RowAffineTerm(
             vf,
-            linear=Partial(_row_linear_t, net),
+            linear=Partial(_row_linear, net),
             forcing=Partial(_row_forcing, net),
             offset=(net.loop_target, None),
             weight=net.reach,
