@@ -143,7 +143,7 @@ scal = nb(
 tune = nb(
     [
         "md:# 03 — Tuning at 64 agents, evaluated at 4096\n\nThe guarded gradient tuner of `tuning/` on the 8x8 "
-        "mesh (30 steps here to keep the notebook short; the CLI default is 60), then the tuned gains on a 64x64 "
+        "mesh (30 steps here to keep the notebook short; the CLI runs until the loss has converged, 93 steps at 64 agents, at most 200), then the tuned gains on a 64x64 "
         "mesh without retuning.",
         HEADER + "\nfrom tuning import TuneConfig, tune\nfrom tuning.montecarlo import rollouts, summarize",
         "res = tune(TuneConfig(mesh=(8, 8), steps=30))\nprint('validation loss', res.loss_initial, '->', "

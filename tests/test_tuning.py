@@ -212,6 +212,33 @@ def test_resume_equals_uninterrupted(small_run, tmp_path):
     assert [r["loss"] for r in resumed.history] == [r["loss"] for r in full.history]
 
 
+def test_convergence_criterion():
+    """converged(): the training loss fell by at most tol (relative) over the last window steps,
+    each accepted at its full length."""
+    from tuning import converged
+
+    def hist(losses, shrinks=None, accepted=None):
+        n = len(losses)
+        shrinks = shrinks or [0] * n
+        accepted = accepted or [1] * n
+        return [
+            dict(step=k, loss=v, accepted=a, shrinks=s) for k, (v, s, a) in enumerate(zip(losses, shrinks, accepted))
+        ]
+
+    flat = [1.0, 0.5, 0.4, 0.3999, 0.39985, 0.3998]
+    assert converged(hist(flat), window=3, tol=1e-3)  # 0.4 -> 0.3998: 5.0e-4 of 0.3998
+    assert not converged(hist(flat), window=3, tol=4e-4)
+    assert not converged(hist(flat), window=4, tol=1e-3)  # 0.5 -> 0.3998: 0.2506
+    assert converged(hist(flat), window=4, tol=0.26)
+    assert not converged(hist(flat), window=6, tol=1.0)  # the window is longer than the run
+    assert converged(hist([1.0, 0.5, 0.5001, 0.5002]), window=2, tol=0.0)  # a rise is no fall
+    assert not converged(hist(flat, shrinks=[0, 0, 0, 1, 0, 0]), window=3, tol=1e-3)  # a guard shrank a step
+    assert not converged(hist(flat, accepted=[1, 1, 1, 1, 0, 1]), window=3, tol=1e-3)  # one was refused
+    assert converged(hist(flat, shrinks=[0, 0, 1, 0, 0, 0]), window=3, tol=1e-3)  # before the window
+    with pytest.raises(ValueError, match="`tol` must be >= 0"):
+        TuneConfig(tol=-1.0)
+
+
 def test_infeasible_start_rejected():
     g = fj.paper_gains()
     weak = fj.Gains(g.K, g.Jbar, np.diag([0.5, 0.5, 0.5]))
@@ -280,6 +307,19 @@ def test_cli_writes_gains_and_replays(tmp_path, capsys):
     assert (out / "tuning.png").stat().st_size > 10_000
     rows = (out / "history.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + 1 + 4
+    assert data["stopped"] == "step limit" and data["steps_run"] == data["step_limit"] == 4
+    assert data["convergence"] == {"tol": 1e-3, "window": 20}
+    assert "stopped at the step limit (4 steps), not converged" in capsys.readouterr().out
+    # A loose test stops the same run as soon as its window is full: 2 steps of the 4.
+    done = tmp_path / "converged"
+    code = optimize_run([*_small_cli(steps=4, val_every=2), "--tol", "10", "--window", "2", "--out", str(done)])
+    assert code == 0
+    assert "converged after 2 steps" in capsys.readouterr().out
+    data = json.loads((done / "gains.json").read_text())
+    assert data["stopped"] == "converged" and data["steps_run"] == 2 and data["step_limit"] == 4
+    assert len((done / "history.csv").read_text().strip().splitlines()) == 1 + 1 + 2
+    assert optimize_run([*_small_cli(steps=4, val_every=2), "--window", "0"]) == 2
+    assert "`window` must be >= 1, got 0" in capsys.readouterr().err
     from formation_jax.simulate import run as simulate_run
 
     assert simulate_run(["--gains", str(out / "gains.json"), "--t-final", "1", "--num-saves", "5"]) == 0

@@ -6,12 +6,13 @@
 * `tuning.objective`: docs/model.md's loss over a Monte Carlo batch;
 * `tuning.surrogate`: the smooth contractivity barrier;
 * `tuning.optimizer`: guarded optax steps (pure init / update);
-* `tune`: the whole run with validation and checkpoints.
+* `tune`: the whole run with validation and checkpoints, stopped by `converged` or the step limit.
 """
 
 from . import params as params  # noqa: F401
 from ._tune import TuneConfig as TuneConfig
 from ._tune import TuneResult as TuneResult
+from ._tune import converged as converged
 from ._tune import most_square_mesh as most_square_mesh
 from ._tune import tune as tune
 from .objective import Objective as Objective

@@ -22,7 +22,7 @@ from .optimizer import Feasibility, TunerState, check_feasible, guarded, make_op
 from .sharding import shard_batch
 from .surrogate import barrier
 
-__all__ = ["TuneConfig", "TuneResult", "tune", "most_square_mesh", "VALIDATION_SEED_OFFSET"]
+__all__ = ["TuneConfig", "TuneResult", "tune", "converged", "most_square_mesh", "VALIDATION_SEED_OFFSET"]
 
 #: Validation initial states use seed + this offset (disjoint from training).
 VALIDATION_SEED_OFFSET = 10_000
@@ -45,7 +45,9 @@ class TuneConfig:
 
     mesh: tuple[int, ...] = (8, 8)
     model: str = "nonlinear"
-    steps: int = 60
+    steps: int = 200  # at most; the run stops earlier once `converged`
+    tol: float = 1e-3  # convergence: relative fall of the training loss over `window` steps
+    window: int = 20
     batch: int = 4
     val_batch: int = 8
     lr: float = 0.08
@@ -84,6 +86,8 @@ class TuneConfig:
     def __post_init__(self):
         checks = [
             ("steps", self.steps >= 0, ">= 0"),
+            ("tol", self.tol >= 0, ">= 0"),
+            ("window", self.window >= 1, ">= 1"),
             ("batch", self.batch >= 1, ">= 1"),
             ("val_batch", self.val_batch >= 1, ">= 1"),
             ("lr", self.lr > 0, "> 0"),
@@ -159,6 +163,8 @@ class TuneResult:
     config: TuneConfig
     c_n_start: float | None = None  # robust runs: worst c_N over the validation states, start gains
     c_n_final: float | None = None  # the same for the returned gains
+    stopped: str = "step limit"  # "converged", "step limit" or "interrupted" (stop_after)
+    steps_run: int = 0  # optimiser steps taken in all (with a resumed run's earlier ones)
 
 
 class Problem:
@@ -268,7 +274,7 @@ def estimate(cfg: TuneConfig):
 def _problem(cfg: TuneConfig) -> Problem:
     """A cached Problem per configuration, so repeated or resumed runs in one
     process reuse the compiled loss and gradient."""
-    key = dataclasses.replace(cfg, command="")
+    key = dataclasses.replace(cfg, command="", tol=0.0, window=1)  # the stop test builds nothing
     if key not in _PROBLEMS:
         if len(_PROBLEMS) >= 4:
             _PROBLEMS.pop(next(iter(_PROBLEMS)))
@@ -310,6 +316,24 @@ def _write_history(path, rows):
     os.replace(tmp, path)
 
 
+def converged(history: list, window: int, tol: float) -> bool:
+    """The stop criterion on the run's history (rows as `tune` records them, step 0 first).
+
+    Converged when the last ``window`` steps were all accepted at their full length (no guard
+    shrank or refused one, so the constraints are not what holds the loss) and the training loss
+    fell by at most ``tol`` relative over them: ``L[k - window] - L[k] <= tol * |L[k]|``.  A rise
+    counts as no fall.  Adam's constant steps keep the gradient from vanishing (at the default
+    run's plateau its norm stays at about 0.3 of the first), so the test is on the loss.
+    """
+    if len(history) < window + 1:
+        return False
+    last = history[-window:]
+    if not all(int(r["accepted"]) == 1 and int(r["shrinks"]) == 0 for r in last):
+        return False
+    before, now = float(history[-window - 1]["loss"]), float(history[-1]["loss"])
+    return before - now <= tol * abs(now)
+
+
 # -- the run ----------------------------------------------------------------------------
 def tune(
     cfg: TuneConfig,
@@ -333,7 +357,9 @@ def tune(
         memory_limit: the memory the run may take (GiB or a size; default the memory available).
         max_steps: step budget of a fixed-step (robust) loss (default 1000000).
 
-    The run is sized first (`estimate`): one that cannot fit or finish raises ``ValueError``.
+    The run takes at most ``cfg.steps`` steps and stops earlier once `converged` (``cfg.window``,
+    ``cfg.tol``); ``TuneResult.stopped`` says which.  The run is sized first (`estimate`): one
+    that cannot fit or finish raises ``ValueError``.
     """
     fj.resources.check(estimate(cfg), memory_limit, max_steps)
     prob = _problem(cfg) if start_gains is None else Problem(cfg, start_gains)
@@ -369,14 +395,19 @@ def tune(
         ]
         best = (loss_initial, 0, theta0)
     done_here = 0
+    stopped = "step limit"
     while int(state.step) < cfg.steps:
+        if converged(history, cfg.window, cfg.tol):
+            stopped = "converged"
+            break
         if stop_after is not None and done_here >= stop_after:
+            stopped = "interrupted"
             break
         t0 = time.perf_counter()
         state, info = prob.tuner.update(state)
         k = int(state.step)
         val = ""
-        if info.accepted and (k % cfg.val_every == 0 or k == cfg.steps):
+        if info.accepted and k % cfg.val_every == 0:
             val = prob.validation_loss(state.theta)
             if val < best[0]:
                 best = (val, k, state.theta)
@@ -408,8 +439,10 @@ def tune(
             _write_history(os.path.join(out_dir, "history.csv"), history)
         if progress:
             progress(k, cfg.steps, row)
+    if stopped == "step limit" and converged(history, cfg.window, cfg.tol):
+        stopped = "converged"  # on the last step
     # The final iterate is always validated (it may be the best).
-    if int(state.step) >= cfg.steps and history[-1]["val_loss"] == "" and history[-1]["accepted"]:
+    if stopped != "interrupted" and history[-1]["val_loss"] == "" and history[-1]["accepted"]:
         val = prob.validation_loss(state.theta)
         history[-1]["val_loss"] = val
         if val < best[0]:
@@ -432,5 +465,7 @@ def tune(
         history=history,
         scenario=prob.scenario,
         config=cfg,
+        stopped=stopped,
+        steps_run=int(state.step),
         **c_n,
     )

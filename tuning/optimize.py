@@ -30,7 +30,14 @@ def build_parser():
     ap.add_argument("--mesh", default=None, help="mesh shape RxC (overrides --agents)")
     ap.add_argument("--model", default=d.model, choices=("nonlinear", "cw", "j2"), help="the controller's model")
     ap.add_argument("--truth", default=None, choices=("nonlinear", "cw", "j2"), help="the plant, if not --model")
-    ap.add_argument("--steps", type=int, default=d.steps, help="optimiser steps")
+    ap.add_argument("--steps", type=int, default=d.steps, help=f"at most this many optimiser steps (default {d.steps})")
+    ap.add_argument(
+        "--tol",
+        type=float,
+        default=d.tol,
+        help=f"converged when the training loss falls by at most this, relative, over --window steps ({d.tol:g})",
+    )
+    ap.add_argument("--window", type=int, default=d.window, help=f"steps of the convergence test (default {d.window})")
     ap.add_argument("--batch", type=int, default=d.batch, help="Monte Carlo initial states per step")
     ap.add_argument("--val-batch", type=int, default=d.val_batch, help="validation initial states")
     ap.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")
@@ -87,8 +94,17 @@ class Progress:
         )
         if k == total:
             self.stream.write("\n")
-        fj.resources.line_open(k != total)
+        self.open = k != total
+        fj.resources.line_open(self.open)
         self.stream.flush()
+
+    def close(self):
+        """End the bar's line if the run stopped before the step limit (converged)."""
+        if getattr(self, "open", False):
+            self.stream.write("\n")
+            self.open = False
+            fj.resources.line_open(False)
+            self.stream.flush()
 
 
 _SETTING_FIELDS = (
@@ -128,6 +144,8 @@ def _config_from_args(args, argv) -> TuneConfig:
         gains_kind=args.gains_kind,
         field_degree=args.field_degree,
         val_every=args.val_every,
+        tol=args.tol,
+        window=args.window,
         rtol=args.rtol,
         atol=args.atol,
         barrier=args.barrier,
@@ -147,6 +165,10 @@ def write_outputs(out_dir, result, plot=True):
         contractivity_margin=result.feasibility.margin,
         contractivity_eps=result.feasibility.eps,
         best_step=result.best_step,
+        stopped=result.stopped,
+        steps_run=result.steps_run,
+        step_limit=cfg.steps,
+        convergence={"tol": cfg.tol, "window": cfg.window},
         mesh=list(cfg.mesh),
         model=cfg.model,
         rho=cfg.rho,
@@ -234,15 +256,18 @@ def run(argv=None) -> int:
                 f"batch {cfg.batch}, output {out_dir}",
                 file=sys.stderr,
             )
+        bar = Progress(cfg.steps) if main and args.progress is not False else None
         result = tune(
             cfg,
             out_dir=out_dir,
             resume=bool(args.resume),
             start_gains=start_gains,
-            progress=Progress(cfg.steps) if main and args.progress is not False else None,
+            progress=bar,
             memory_limit=args.memory_limit,
             max_steps=args.max_steps,
         )
+        if bar is not None:
+            bar.close()
         if not main:
             return 0
         write_outputs(out_dir, result, plot=not args.no_plot)
@@ -253,6 +278,13 @@ def run(argv=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     red = 1 - result.loss_final / result.loss_initial
+    if result.stopped == "converged":
+        print(
+            f"converged after {result.steps_run} steps (training loss fell by <= {cfg.tol:g} relative over "
+            f"the last {cfg.window})"
+        )
+    else:
+        print(f"stopped at the step limit ({cfg.steps} steps), not converged; more --steps may lower the loss")
     print(
         f"validation loss {result.loss_initial:.6g} -> {result.loss_final:.6g} ({100 * red:.1f} % lower), "
         f"best step {result.best_step}; contractivity margin {result.feasibility.margin:.4g}, "
