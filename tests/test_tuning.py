@@ -237,6 +237,18 @@ def test_convergence_criterion():
     assert converged(hist(flat, shrinks=[0, 0, 1, 0, 0, 0]), window=3, tol=1e-3)  # before the window
     with pytest.raises(ValueError, match="`tol` must be >= 0"):
         TuneConfig(tol=-1.0)
+    # A run that stops before its step limit ends the progress bar's line once.
+    import io
+
+    from tuning.optimize import Progress
+
+    stream = io.StringIO()
+    bar = Progress(4, stream=stream)
+    bar(2, 4, dict(loss=0.5, margin=0.1, step_time=0.1, accepted=1))
+    assert stream.getvalue().startswith("\rstep    2/4 [") and not stream.getvalue().endswith("\n")
+    bar.close()
+    bar.close()
+    assert stream.getvalue().endswith("\n") and stream.getvalue().count("\n") == 1
 
 
 def test_infeasible_start_rejected():

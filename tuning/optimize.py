@@ -77,6 +77,7 @@ class Progress:
         self.total, self.stream, self.width = max(total, 1), stream, width
         self.t0 = time.perf_counter()
         self.first = None  # (time, step) after the first step of this call (compiled by then)
+        self.open = False  # a bar line without its newline is on the stream
 
     def __call__(self, k, total, row):
         frac = k / self.total
@@ -100,7 +101,7 @@ class Progress:
 
     def close(self):
         """End the bar's line if the run stopped before the step limit (converged)."""
-        if getattr(self, "open", False):
+        if self.open:
             self.stream.write("\n")
             self.open = False
             fj.resources.line_open(False)
