@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import formation_jax as fj
-from tuning import params
+from tuning import expected_loss, loss_matrix, params
 from tuning._tune import TuneConfig, most_square_mesh, tune
 from tuning.objective import _STEP_TIMES, Objective, _solve
 from tuning.optimize import run as optimize_run
@@ -57,6 +57,41 @@ def test_loss_matches_independent_scipy_trapezoid():
             total += scipy.integrate.simpson(f, x=grid)
         vals.append(total / (6 * T))
     assert loss == pytest.approx(np.mean(vals), rel=1e-6)
+    # The closed form of identical gains (tuning.loss_matrix): (1 / (N T)) sum_i x_i(0)^T W x_i(0),
+    # exact for the CW model, 1e-6 off for the nonlinear one at 1 km.
+    W = loss_matrix(sc.gains, T)
+    x = np.concatenate([q0 - sc.reference_state(0.0)[0], p0 - sc.reference_state(0.0)[1]], axis=-1)
+    assert loss == pytest.approx(np.einsum("bni,ij,bnj->", x, W, x) / (x.shape[0] * x.shape[1] * T), rel=1e-5)
+
+
+@pytest.mark.slow  # ~10 s: one more compiled loss (the CW network)
+def test_cw_loss_is_the_closed_form_exactly():
+    sc = fj.paper_sff((3, 2), model="cw")
+    q0, p0 = sc.initial_states(7, 2)
+    obj = Objective(sc.network, sc.t_final, rtol=1e-10, atol=1e-10, max_steps=100_000)
+    loss = float(jax.jit(lambda g, q, p: obj(g, q, p))(sc.gains, jnp.asarray(q0), jnp.asarray(p0)))
+    W = loss_matrix(sc.gains, sc.t_final)
+    x = np.concatenate([q0 - sc.reference_state(0.0)[0], p0 - sc.reference_state(0.0)[1]], axis=-1)
+    assert loss == pytest.approx(np.einsum("bni,ij,bnj->", x, W, x) / (12 * sc.t_final), rel=1e-8)
+
+
+def test_expected_loss_is_the_mean_over_the_initial_states():
+    """tuning.expected_loss = tr(W Sigma) / T against the mean of the closed form over 25600
+    agents' draws of docs/model.md (within 3 standard errors), for two gain sets."""
+    sc = fj.paper_sff((8, 8))
+    q0, p0 = sc.initial_states(1, 400)
+    q_ref, p_ref = (np.asarray(a) for a in sc.reference_state(0.0))
+    x = np.concatenate([q0 - q_ref, p0 - p_ref], axis=-1).reshape(-1, 6)
+    g = sc.gains
+    for gains in (g, fj.Gains(1.7 * np.asarray(g.K), 0.6 * np.asarray(g.Jbar), 1.3 * np.asarray(g.Rbar))):
+        per = np.einsum("ki,ij,kj->k", x, loss_matrix(gains), x) / fj.orbit_period()
+        assert abs(expected_loss(gains) - per.mean()) < 3 * per.std() / np.sqrt(per.size)
+    assert expected_loss(g, alpha=2.0) == pytest.approx(4 * expected_loss(g), rel=1e-12)
+    per_agent = fj.Gains(*(np.broadcast_to(getattr(g, k), (4, 3, 3)) for k in ("K", "Jbar", "Rbar")))
+    with pytest.raises(ValueError, match="`gains` must be identical"):
+        expected_loss(per_agent)
+    with pytest.raises(ValueError, match="`horizon` must be a positive number of hours, got -1"):
+        expected_loss(g, horizon=-1)
 
 
 def test_loss_gradient_against_finite_differences():

@@ -6,10 +6,13 @@
 * `tuning.objective`: docs/model.md's loss over a Monte Carlo batch;
 * `tuning.surrogate`: the smooth contractivity barrier;
 * `tuning.optimizer`: guarded optax steps (pure init / update);
+* `expected_loss`: the loss of identical gains in the paper's setting, in closed form;
 * `tune`: the whole run with validation and checkpoints, stopped by `converged` or the step limit.
 """
 
 from . import params as params  # noqa: F401
+from ._expected import expected_loss as expected_loss
+from ._expected import loss_matrix as loss_matrix
 from ._tune import TuneConfig as TuneConfig
 from ._tune import TuneResult as TuneResult
 from ._tune import converged as converged
