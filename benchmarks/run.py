@@ -621,7 +621,7 @@ def worker_contractivity(mesh, spread, repeats):
         ours = fj.contractivity_margin(gains)
         times.append(time.perf_counter() - t)
     t = time.perf_counter()
-    every = analysis._search(lambda e: analysis._margin_at(gains, e, None), np.logspace(-12, 2, 113), True)
+    every = analysis._margin_every_agent(gains)
     every_s = time.perf_counter() - t
     return dict(ours_s=min(times), every_s=every_s, margin=ours[0], eps=ours[1], every_margin=every[0],
                 every_eps=every[1], N=int(np.shape(gains.K)[0]))  # fmt: skip

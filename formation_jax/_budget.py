@@ -10,7 +10,7 @@ the estimate and the limit.
 
 The estimates are upper bounds of the peak resident memory, calibrated against measured peaks
 (``tests/test_budget.py`` checks that they bound and stay within 2x of what a run really
-holds); they count float64 numbers.  ``estimate.fits(limit)`` lets a batched run pick the
+holds); they count float64 numbers.  ``Estimate.chunk_that_fits`` lets a batched run pick the
 largest chunk that fits.
 """
 

@@ -74,30 +74,21 @@ def contractivity_eta(gains: Gains, M=None) -> np.ndarray:
 
 def contractivity_matrix(gains: Gains, eps: float, M=None) -> np.ndarray:
     """N(eps) = [[F_d, eta F_d F_d^T], [-(eta + eps) I, -F_d^T]] ([eq:N]), per agent."""
-    eta = contractivity_eta(gains, M)[:, None, None]
-    F = desired_interconnection(gains)
-    F = np.broadcast_to(F, eta.shape[:1] + F.shape[-2:])
-    m = F.shape[-1]
-    FT = np.swapaxes(F, -1, -2)
-    eye = np.broadcast_to(np.eye(m), F.shape)
-    return np.block([[F, eta * F @ FT], [-(eta + eps) * eye, -FT]])
+    return _Agents(gains, M).matrix(eps)
 
 
 #: Real parts below this times (1 + spectral radius of N) are on the imaginary axis.
 ZERO_TOL = 1e-10
 
-
-def _margin_at(gains, eps, M):
-    ev = np.linalg.eigvals(contractivity_matrix(gains, eps, M))
-    m = float(np.abs(ev.real).min())
-    return 0.0 if m <= ZERO_TOL * (1.0 + float(np.abs(ev).max())) else m
+#: The eps of the margin's search: 1e-12 .. 1e2, 8 points a decade.
+EPS_GRID = np.logspace(-12, 2, 113)
 
 
 class _Agents:
-    """N(eps) of many agents (`contractivity_matrix`) with its eps-free blocks built once.
+    """N(eps) of many agents with its eps-free blocks built once.
 
-    ``at(eps, idx)`` gives, for the agents ``idx`` (default all), min |Re eig N_i(eps)| and
-    max |eig N_i(eps)|."""
+    ``matrix(eps, idx)`` is N(eps) of the agents ``idx`` (default all); ``at(eps, idx)`` gives
+    their min |Re eig N_i(eps)| and max |eig N_i(eps)|."""
 
     def __init__(self, gains: Gains, M):
         self.eta = contractivity_eta(gains, M)
@@ -108,13 +99,16 @@ class _Agents:
         self.right = -FT
         self.m, self.count = F.shape[-1], F.shape[0]
 
-    def at(self, eps: float, idx=None):
+    def matrix(self, eps: float, idx=None) -> np.ndarray:
         sel = slice(None) if idx is None else idx
         top, right, eta = self.top[sel], self.right[sel], self.eta[sel]
         m = self.m
         lower = np.zeros(right.shape[:1] + (m, m))
         lower[:, np.arange(m), np.arange(m)] = -(eta + eps)[:, None]
-        ev = np.linalg.eigvals(np.concatenate([top, np.concatenate([lower, right], axis=-1)], axis=-2))
+        return np.concatenate([top, np.concatenate([lower, right], axis=-1)], axis=-2)
+
+    def at(self, eps: float, idx=None):
+        ev = np.linalg.eigvals(self.matrix(eps, idx))
         return np.abs(ev.real).min(axis=-1), np.abs(ev).max(axis=-1)
 
 
@@ -139,6 +133,13 @@ def _search(f, grid, refine):
     return best, best_eps
 
 
+def _margin_every_agent(gains: Gains, M=None) -> tuple[float, float]:
+    """The margin's search with every agent at every eps: the definition the candidate search of
+    `contractivity_margin` is held to (tests, benchmarks)."""
+    agents = _Agents(gains, M)
+    return _search(lambda e: _score(*agents.at(e)), EPS_GRID, True)
+
+
 #: Per-agent gains: the search runs on this many agents at a time (the lowest margins), checked
 #: against every agent at the eps it finds.
 CANDIDATES = 32
@@ -147,7 +148,7 @@ CANDIDATES = 32
 def contractivity_margin(gains: Gains, M=None, eps=None) -> tuple[float, float]:
     """Margin of Theorem [Th1]: max over eps > 0 of min |Re eig N(eps)|, and the best eps.
 
-    The search is a log grid of eps (default 1e-12 .. 1e2, 8 points a decade)
+    The search is a log grid of eps (default `EPS_GRID`: 1e-12 .. 1e2, 8 points a decade)
     refined by a bounded scalar search around the best grid point.  For
     per-agent gains the margin is the smallest over agents at a common eps.
     A positive margin means N(eps) has no imaginary-axis eigenvalue for that
@@ -164,12 +165,10 @@ def contractivity_margin(gains: Gains, M=None, eps=None) -> tuple[float, float]:
     agent to the last digit.  At N = 16384 it costs a few evaluations of every agent instead of
     about 130 (0.6 s instead of 32 s, benchmarks/RESULTS.md).
     """
-    grid = np.logspace(-12, 2, 113) if eps is None else np.asarray(eps, dtype=float).ravel()
+    grid = EPS_GRID if eps is None else np.asarray(eps, dtype=float).ravel()
     if np.any(grid <= 0):
         raise ValueError("`eps` values must be > 0")
     refine = eps is None
-    if not gains.per_agent and (M is None or np.ndim(M) == 2):
-        return _search(lambda e: _margin_at(gains, e, M), grid, refine)
     agents = _distinct(gains, M)
     if agents.count <= 2 * CANDIDATES:
         return _search(lambda e: _score(*agents.at(e)), grid, refine)

@@ -182,14 +182,6 @@ def test_pco_is_a_natural_cw_orbit():
     np.testing.assert_allclose(fj.pco(d=2.0)(0.0), [1.0, 0.0, 2.0])
 
 
-def _margin_of_every_agent(gains, M=None):
-    """The margin searched with every agent at every eps (the definition, no candidates)."""
-    from formation_jax import analysis
-
-    grid = np.logspace(-12, 2, 113)
-    return analysis._search(lambda e: analysis._margin_at(gains, e, M), grid, True)
-
-
 @pytest.mark.parametrize("candidates", [32, 1])
 def test_per_agent_margin_equals_the_search_over_every_agent(monkeypatch, candidates):
     """Per-agent gains: the candidate search returns the margin and eps of the search over every
@@ -218,10 +210,10 @@ def test_per_agent_margin_equals_the_search_over_every_agent(monkeypatch, candid
     ]
     peaks, rounds = [], []
     for gains, M in sets:
-        calls.clear()
-        want = _margin_of_every_agent(gains, M)
+        want = analysis._margin_every_agent(gains, M)
         if not gains.per_agent:  # also as the same gains stacked per agent
-            assert _margin_of_every_agent(fj.Gains(*stacked(gains, 100)), M) == want
+            assert analysis._margin_every_agent(fj.Gains(*stacked(gains, 100)), M) == want
+        calls.clear()
         got = fj.contractivity_margin(gains, M)
         assert got == want
         peaks.append(got[1])
