@@ -91,13 +91,22 @@ def _transient_bound(gains, agents) -> float | None:
 
 
 def design_report(
-    sc: fj.Scenario, gains: fj.Gains, comm=None, saturation=None, t_final=None, actuator: bool = True
+    sc: fj.Scenario,
+    gains: fj.Gains,
+    comm=None,
+    saturation=None,
+    t_final=None,
+    actuator: bool = True,
+    *,
+    checks: tuple | None = None,
 ) -> dict:
     """The report of the module doc as a dict (the keys of ``--json``); ``actuator=False`` leaves
-    out the actuator section (which evaluates the feedforward of every agent over the horizon)."""
+    out the actuator section (which evaluates the feedforward of every agent over the horizon).
+    ``checks`` = ``(fj.spectral_abscissa(gains), fj.contractivity_margin(gains)[0])`` when the
+    caller has them already (per-agent gains at N = 16384: 0.6 s)."""
     comm = fj.Comm() if comm is None else comm
-    margin, eps = fj.contractivity_margin(gains)
-    report = {"hurwitz_abscissa": fj.spectral_abscissa(gains), "contractivity_margin": margin}
+    absc, margin = (fj.spectral_abscissa(gains), fj.contractivity_margin(gains)[0]) if checks is None else checks
+    report = {"hurwitz_abscissa": absc, "contractivity_margin": margin}
     depth = _depth(sc.graph)
     if gains.per_agent or comm.lossy:
         why = "per-agent gains" if gains.per_agent else "packet drops (a lossy link is not time-invariant)"

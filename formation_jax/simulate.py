@@ -188,7 +188,9 @@ def run(argv=None) -> int:
         from formation_jax.design import design_report, warnings_of
 
         # The design report's checks (link gain and lag; with --umax, the actuator): warn, never refuse.
-        report = design_report(sc, gains, comm, saturation, args.t_final, actuator=saturation is not None)
+        report = design_report(
+            sc, gains, comm, saturation, args.t_final, actuator=saturation is not None, checks=(absc, margin)
+        )
         for line in warnings_of(report):
             warnings.warn(line, stacklevel=2)
         if margin <= 0:
