@@ -316,30 +316,26 @@ def run(argv=None) -> int:
         bar.print(line) if bar is not None else print(line, flush=True)
 
     with bar or contextlib.nullcontext():
-        rows = _sweep_rows(args, graphs, sizes, comms, gains, saturation, noise, plant, progress, bar)
+        rows = sweep(
+            graphs,
+            sizes,
+            comms,
+            alpha=args.alpha,
+            seed=args.seed,
+            t_final=args.t_final,
+            gains=gains,
+            saturation=saturation,
+            noise=noise,
+            dt=args.dt,
+            plant=plant,
+            progress=progress,
+            max_steps=args.max_steps,
+            memory_limit=args.memory_limit,
+            bar=bar,
+        )
     if not distributed.is_main():  # process 0 writes the outputs
         return 0
     return _write(args, rows, plant)
-
-
-def _sweep_rows(args, graphs, sizes, comms, gains, saturation, noise, plant, progress, bar):
-    return sweep(
-        graphs,
-        sizes,
-        comms,
-        alpha=args.alpha,
-        seed=args.seed,
-        t_final=args.t_final,
-        gains=gains,
-        saturation=saturation,
-        noise=noise,
-        dt=args.dt,
-        plant=plant,
-        progress=progress,
-        max_steps=args.max_steps,
-        memory_limit=args.memory_limit,
-        bar=bar,
-    )
 
 
 def _write(args, rows, plant) -> int:

@@ -395,13 +395,10 @@ def tune(
         ]
         best = (loss_initial, 0, theta0)
     done_here = 0
-    stopped = "step limit"
-    while int(state.step) < cfg.steps:
-        if converged(history, cfg.window, cfg.tol):
-            stopped = "converged"
-            break
+    interrupted = False
+    while int(state.step) < cfg.steps and not converged(history, cfg.window, cfg.tol):
         if stop_after is not None and done_here >= stop_after:
-            stopped = "interrupted"
+            interrupted = True
             break
         t0 = time.perf_counter()
         state, info = prob.tuner.update(state)
@@ -439,10 +436,12 @@ def tune(
             _write_history(os.path.join(out_dir, "history.csv"), history)
         if progress:
             progress(k, cfg.steps, row)
-    if stopped == "step limit" and converged(history, cfg.window, cfg.tol):
-        stopped = "converged"  # on the last step
+    if interrupted:
+        stopped = "interrupted"
+    else:
+        stopped = "converged" if converged(history, cfg.window, cfg.tol) else "step limit"
     # The final iterate is always validated (it may be the best).
-    if stopped != "interrupted" and history[-1]["val_loss"] == "" and history[-1]["accepted"]:
+    if not interrupted and history[-1]["val_loss"] == "" and history[-1]["accepted"]:
         val = prob.validation_loss(state.theta)
         history[-1]["val_loss"] = val
         if val < best[0]:

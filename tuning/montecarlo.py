@@ -220,8 +220,8 @@ def pick_chunk(est, batch: int, chunk="auto", memory_limit=None) -> int:
     if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
         raise ValueError(f"`chunk` must be a positive integer, 'auto' or None, got {chunk!r}")
     chunk = min(int(chunk), batch)
-    if est.chunk_that_fits(chunk, limit) < chunk:
-        fit = est.chunk_that_fits(chunk, limit)
+    fit = est.chunk_that_fits(chunk, limit)
+    if fit < chunk:
         raise ValueError(
             f"`chunk`: {chunk} samples at once need more than the {_res.format_bytes(limit)} {where} "
             f"({est.describe()} per sample); use a chunk of at most {fit}, or 'auto'"
