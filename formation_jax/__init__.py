@@ -45,6 +45,7 @@ from .agents import ss_coefficient as ss_coefficient
 from .analysis import amplification as amplification  # noqa: E402
 from .analysis import closed_loop_matrix as closed_loop_matrix
 from .analysis import contractivity_margin as contractivity_margin
+from .analysis import control_deviation_matrix as control_deviation_matrix
 from .analysis import desired_interconnection as desired_interconnection
 from .analysis import spectral_abscissa as spectral_abscissa
 from .comm import Comm as Comm  # noqa: E402

@@ -14,6 +14,7 @@ from .control import Gains
 __all__ = [
     "desired_interconnection",
     "closed_loop_matrix",
+    "control_deviation_matrix",
     "spectral_abscissa",
     "contractivity_eta",
     "contractivity_matrix",
@@ -49,6 +50,24 @@ def closed_loop_matrix(gains: Gains, M=None) -> np.ndarray:
     Minv = np.linalg.inv(_mass(M, n, K.shape[0]))
     A = np.block([[np.zeros_like(K), Minv], [-K, (J - R) @ Minv]])
     return A[0] if not gains.per_agent else A
+
+
+def control_deviation_matrix(gains: Gains, agents) -> np.ndarray:
+    """C with u - u_ff = C x for one agent's tracking error x = (q - q_ref, p - p_ref), (n, 2n):
+    C = [Hess U - K, (Jb - Rb + G + R) M0^-1], the agents' potential U linearised at the origin
+    (exact for the Clohessy-Wiltshire model).  Shared gains and agents (n x n M, G, R; no
+    per-agent potential parameters)."""
+    import jax
+
+    if gains.per_agent or agents.M.ndim != 2 or agents.G.ndim != 2 or agents.potential_params is not None:
+        raise ValueError("`gains` and `agents` must be shared by every agent (n x n matrices)")
+    n = gains.n
+    K = np.asarray(gains.K, float)
+    F = np.asarray(gains.Jbar, float) - np.asarray(gains.Rbar, float)
+    Minv = np.linalg.inv(np.asarray(agents.M, float))
+    hess = np.asarray(jax.hessian(agents.potential)(jax.numpy.zeros(n)))
+    G = np.asarray(agents.G, float) + np.asarray(agents.R, float)
+    return np.hstack([hess - K, (F + G) @ Minv])
 
 
 def spectral_abscissa(gains: Gains) -> float:

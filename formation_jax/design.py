@@ -68,19 +68,13 @@ def _feedforward_peaks(net, t_final, num_times=721):
 def _transient_bound(gains, agents) -> float | None:
     """sup_t ||C expm(A t)||_2 max |x(0)| (module doc), with the Hessian of the agents' potential at
     the formation's origin (the CW one for the nonlinear model); None for per-agent masses."""
-    import jax
     import scipy.linalg
 
     if agents.M.ndim != 2 or agents.G.ndim != 2 or agents.potential_params is not None:
         return None
     n = gains.n
-    K = np.asarray(gains.K, float)
-    F = np.asarray(gains.Jbar, float) - np.asarray(gains.Rbar, float)
-    Minv = np.linalg.inv(np.asarray(agents.M, float))
-    hess = np.asarray(jax.hessian(agents.potential)(jax.numpy.zeros(n)))
-    G = np.asarray(agents.G, float) + np.asarray(agents.R, float)
     A = fj.closed_loop_matrix(gains, agents.M)  # [[0, M0^-1], [-K, F M0^-1]]
-    C = np.hstack([hess - K, (F + G) @ Minv])
+    C = fj.control_deviation_matrix(gains, agents)
     ts = np.linspace(0.0, 20.0 / max(1e-9, -float(np.linalg.eigvals(A).real.max())), 2001)
     step = scipy.linalg.expm(A * (ts[1] - ts[0]))
     E, worst = np.eye(2 * n), 0.0

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 
 import formation_jax as fj
+from formation_jax.scenarios import P_SPREAD, Q_SPREAD
 
 __all__ = ["expected_loss", "loss_matrix"]
 
@@ -17,9 +16,9 @@ def loss_matrix(gains: fj.Gains, horizon: float | None = None, rho: float = 1e-2
 
     With ideal links and identical gains every agent's error obeys x' = A x on its own
     (``fj.closed_loop_matrix``; docs/model.md's oracle), and the control's deviation from the
-    feedforward is linear in it where the drift is: u - u_ff = C x with
-    C = [-K - dD/dq, (Jb - Rb) M0^-1 - dD/dp], the drift's Jacobian D taken at the reference
-    (exact for the Clohessy-Wiltshire model, a linearisation for the others).  So the running cost
+    feedforward is linear in it where the drift is: u - u_ff = C x
+    (`formation_jax.control_deviation_matrix`; exact for the Clohessy-Wiltshire model, a
+    linearisation for the others).  So the running cost
     |q - q_ref|^2 + rho |u - u_ff|^2 is x^T Q x with Q = diag(I, 0) + rho C^T C, and
     W(T) = int_0^T exp(A^T t) Q exp(A t) dt = W_inf - exp(A^T T) W_inf exp(A T), where W_inf
     solves the Lyapunov equation A^T W_inf + W_inf A + Q = 0 (A is Hurwitz for every K, Rb > 0).
@@ -34,13 +33,8 @@ def loss_matrix(gains: fj.Gains, horizon: float | None = None, rho: float = 1e-2
         raise ValueError(f"`horizon` must be a positive number of hours, got {horizon!r}")
     plant = fj.hill(model)
     n = gains.n
-    M = np.asarray(plant.M, dtype=float)
-    zero = jnp.zeros((1, n))
-    Dq, Dp = (np.asarray(J)[0, :, 0, :] for J in jax.jacfwd(plant.drift, argnums=(0, 1))(zero, zero))
-    K = np.asarray(gains.K, dtype=float)
-    F = np.asarray(gains.Jbar, dtype=float) - np.asarray(gains.Rbar, dtype=float)
-    A = np.asarray(fj.closed_loop_matrix(gains, M), dtype=float)
-    C = np.concatenate([-K - Dq, F @ np.linalg.inv(M) - Dp], axis=1)
+    A = np.asarray(fj.closed_loop_matrix(gains, plant.M), dtype=float)
+    C = fj.control_deviation_matrix(gains, plant)
     Q = np.zeros((2 * n, 2 * n))
     Q[:n, :n] = np.eye(n)
     Q += rho * C.T @ C
@@ -63,6 +57,6 @@ def expected_loss(
     """
     W = loss_matrix(gains, horizon, rho, model)
     n = gains.n
-    sigma = np.concatenate([np.full(n, alpha**2 / 3), np.full(n, (alpha / 2) ** 2 / 3)])
+    sigma = np.concatenate([np.full(n, (alpha * Q_SPREAD) ** 2 / 3), np.full(n, (alpha * P_SPREAD) ** 2 / 3)])
     T = fj.orbit_period() if horizon is None else float(horizon)
     return float(np.sum(np.diag(W) * sigma) / T)
