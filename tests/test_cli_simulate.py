@@ -27,9 +27,6 @@ def _cli(*args, **environ):
     )
 
 
-_cli_own_cache = _cli
-
-
 def test_cli_paper_example_writes_outputs(tmp_path, capsys):
     out, png, gif = tmp_path / "out.npz", tmp_path / "fig.png", tmp_path / "run.gif"
     res = _cli(
@@ -65,19 +62,19 @@ def test_cli_compilation_cache(tmp_path):
     args = ("--mesh", "4x2", "--t-final", "2", "--num-saves", "3")
     cache = tmp_path / "xla"
     # JAX's own variable (the test session's shared cache) would take precedence: unset it.
-    _cli = functools.partial(_cli_own_cache, JAX_COMPILATION_CACHE_DIR=None)
-    first = _cli(*args, FORMATION_JAX_CACHE_DIR=str(cache))
+    cli = functools.partial(_cli, JAX_COMPILATION_CACHE_DIR=None)
+    first = cli(*args, FORMATION_JAX_CACHE_DIR=str(cache))
     assert first.returncode == 0, first.stderr
     entries = sorted(os.listdir(cache))
     assert any(e.endswith("-cache") for e in entries), entries
-    second = _cli(*args, FORMATION_JAX_CACHE_DIR=str(cache))
+    second = cli(*args, FORMATION_JAX_CACHE_DIR=str(cache))
     assert second.returncode == 0, second.stderr
     assert second.stdout == first.stdout and "c_N=" in first.stdout
     assert sorted(os.listdir(cache)) == entries  # every program was found in the cache
-    off = _cli(*args, FORMATION_JAX_CACHE_DIR="off", XDG_CACHE_HOME=str(tmp_path / "xdg"))
+    off = cli(*args, FORMATION_JAX_CACHE_DIR="off", XDG_CACHE_HOME=str(tmp_path / "xdg"))
     assert off.returncode == 0 and off.stdout == first.stdout
     assert not (tmp_path / "xdg").exists()
-    default = _cli(*args, XDG_CACHE_HOME=str(tmp_path / "xdg"), FORMATION_JAX_CACHE_DIR=None)
+    default = cli(*args, XDG_CACHE_HOME=str(tmp_path / "xdg"), FORMATION_JAX_CACHE_DIR=None)
     assert default.returncode == 0 and default.stdout == first.stdout
     # The default place holds the same programs (JAX's keys differ from one cache directory to
     # another, so compare the programs' names, not the keys).
