@@ -651,6 +651,54 @@ def _contractivity_section(lines, mesh):
     lines.append("")
 
 
+#: The tuning runs users start (the README's), by name: the flags after ``--agents 64``.
+TUNING_RUNS = {
+    "default (ideal)": [],
+    "estimated": ["--comm", "estimated", "--filter-tau", "0.05"],
+    "delayed": ["--comm", "delayed", "--delay", "0.05"],
+}
+
+
+def _tuning_section(lines, mesh):
+    """Whole tuning runs (`python -m tuning.optimize --agents 64 ...`), cold compilation cache: wall
+    time, steps, how the run stopped, the loss, and for the ideal run the gap to the optimum."""
+    del mesh  # the runs are the README's, at 64 agents
+    lines += [
+        "## Whole tuning runs (64 agents, cold compilation cache)\n",
+        "`python -m tuning.optimize --agents 64 FLAGS --no-plot --out DIR`, one run each, in fresh processes with "
+        "an empty compilation cache (`python -m benchmarks.run --only tuning`). There is no NumPy peer of the "
+        "tuner; the target is 60 s each. For the ideal run, the closed-form expected loss of the final gains "
+        "against the best identical gains' (`tuning.best_identical_gains`). Measured "
+        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.\n",
+        "| run | flags | wall s | peak MB | stopped | steps | validation loss start -> final | above the optimum |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, flags in TUNING_RUNS.items():
+            out = os.path.join(tmp, name.split()[0])
+            cmd = ["/usr/bin/time", "-f", "%M", sys.executable, "-m", "tuning.optimize", "--agents", "64", *flags]
+            cmd += ["--no-plot", "--out", out]
+            env = _env(**{CACHE_ENV: os.path.join(tmp, "xla-" + name.split()[0])})
+            t = time.perf_counter()
+            res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, timeout=3600)
+            wall = time.perf_counter() - t
+            print("tuning", name, wall, res.returncode, res.stdout[-400:], flush=True)
+            if res.returncode:
+                lines.append(f"| {name} | error: exit {res.returncode}: {res.stderr.strip().splitlines()[-1]} |")
+                continue
+            peak_mb = int(res.stderr.strip().splitlines()[-1]) / 1024
+            with open(os.path.join(out, "gains.json")) as fh:
+                meta = json.load(fh)
+            e = meta.get("expected_loss")
+            gap = f"{100 * (e['final'] / e['best'] - 1):.2f} %" if e else "-"
+            shown = f"`{' '.join(flags)}`" if flags else "(none)"
+            lines.append(
+                f"| {name} | {shown} | {wall:.1f} | {peak_mb:.0f} | {meta['stopped']} "
+                f"| {meta['steps_run']} | {meta['loss_initial']:.6g} -> {meta['loss_final']:.6g} | {gap} |"
+            )
+    lines.append("")
+
+
 def worker_fixed_peer(mesh, setting):
     from benchmarks.peer import N0, PeerFixedStep, PeerNetwork
 
@@ -920,9 +968,10 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "RESULTS.md"))
     ap.add_argument(
         "--only",
-        choices=["fixed", "progress", "contractivity"],
+        choices=["fixed", "progress", "contractivity", "tuning"],
         help="run one section and replace it in --out (fixed: the off-ideal fixed-step settings at 128x128; "
-        "progress: the progress bar's cost; contractivity: the check of per-agent gains)",
+        "progress: the progress bar's cost; contractivity: the check of per-agent gains; tuning: the "
+        "README's tuning runs at 64 agents)",
     )
     ap.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -934,7 +983,12 @@ def main(argv=None):
 
     if args.only:
         section = []
-        sections = {"fixed": _fixed_step, "progress": _progress_section, "contractivity": _contractivity_section}
+        sections = {
+            "fixed": _fixed_step,
+            "progress": _progress_section,
+            "contractivity": _contractivity_section,
+            "tuning": _tuning_section,
+        }
         sections[args.only](section, "32x32" if args.quick else "128x128")
         _replace_section(args.out, section)
         print(f"wrote {args.out}")
@@ -1034,6 +1088,7 @@ def main(argv=None):
     _contractivity_section(lines, "32x32" if args.quick else "128x128")
     if not args.quick:
         whole = _whole_processes(lines)
+        _tuning_section(lines, None)
         big1 = _spawn("forward-jax", "1000x1000", 1)
         print("1e6", big1, flush=True)
         lines += ["\n## N = 10^6 (1000x1000), one orbit\n"]

@@ -8,11 +8,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.integrate
+import scipy.linalg
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import formation_jax as fj
-from tuning import expected_loss, loss_matrix, params
+from tuning import best_identical_gains, expected_loss, loss_matrix, params
 from tuning._tune import TuneConfig, most_square_mesh, tune
 from tuning.objective import _STEP_TIMES, Objective, _solve
 from tuning.optimize import run as optimize_run
@@ -92,6 +93,57 @@ def test_expected_loss_is_the_mean_over_the_initial_states():
         expected_loss(per_agent)
     with pytest.raises(ValueError, match="`horizon` must be a positive number of hours, got -1"):
         expected_loss(g, horizon=-1)
+
+
+def test_loss_matrix_against_scipy_lyapunov_and_expm():
+    """loss_matrix (JAX: the Lyapunov equation as a Kronecker system, jax.scipy's expm) against
+    SciPy's Bartels-Stewart solver and expm on fj.closed_loop_matrix / control_deviation_matrix."""
+    plant = fj.hill("cw")
+    g = fj.paper_gains()
+    other = fj.Gains(np.diag([3.0, 5.0, 8.0]), g.Jbar, 2 * g.Rbar)
+    for gains, T, rho in ((g, fj.orbit_period(), 1e-2), (other, 2.0, 0.3)):
+        A = fj.closed_loop_matrix(gains, plant.M)
+        C = fj.control_deviation_matrix(gains, plant)
+        Q = np.diag([1.0, 1, 1, 0, 0, 0]) + rho * C.T @ C
+        W_inf = scipy.linalg.solve_continuous_lyapunov(A.T, -Q)
+        E = scipy.linalg.expm(A * T)
+        np.testing.assert_allclose(loss_matrix(gains, T, rho), W_inf - E.T @ W_inf @ E, rtol=1e-10, atol=1e-12)
+
+
+def test_best_identical_gains_is_the_minimum():
+    """tuning.best_identical_gains: a stationary point of expected_loss that no identical gains
+    near it or far from it beat, the same from another start, and feasible."""
+    best = best_identical_gains()
+    assert best.grad_norm < 1e-8 and best.feasibility.ok
+    assert best.loss == pytest.approx(expected_loss(best.gains), rel=1e-12)
+    assert best.loss < 0.7 * expected_loss(fj.paper_gains())
+    par = params.shared(3)
+    theta = par.theta(best.gains)
+    rng = np.random.default_rng(0)
+    for scale in (1e-3, 1e-1, 1.0):
+        for _ in range(8):
+            g = par.gains(theta + scale * rng.normal(size=theta.shape))
+            other = expected_loss(fj.Gains(*(np.asarray(getattr(g, k)) for k in ("K", "Jbar", "Rbar"))))
+            assert other > best.loss
+    start = fj.Gains(2 * np.eye(3), np.zeros((3, 3)), 0.5 * np.eye(3))
+    assert best_identical_gains(start=start).loss == pytest.approx(best.loss, rel=1e-10)
+    with pytest.raises(ValueError, match="fail the checks .* < `margin_floor` 10.0"):
+        best_identical_gains(margin_floor=10.0)
+    with pytest.raises(ValueError, match="`steps` must be an integer >= 1, got 0"):
+        best_identical_gains(steps=0)
+    per_agent = fj.Gains(*(np.broadcast_to(getattr(start, k), (4, 3, 3)) for k in ("K", "Jbar", "Rbar")))
+    with pytest.raises(ValueError, match="`start` must be identical 3 x 3 gains"):
+        best_identical_gains(start=per_agent)
+
+
+@pytest.mark.slow  # ~30 s: the default tuning run
+def test_default_run_ends_within_one_percent_of_the_optimum():
+    """The default run (`python -m tuning.optimize --agents 64`: mesh 8 x 8, 4 training draws)
+    converges to identical gains whose expected loss is within 1 % of the best identical gains'."""
+    res = tune(TuneConfig())
+    assert res.stopped == "converged" and res.feasibility.ok
+    assert res.expected["final"] <= 1.01 * res.expected["best"]
+    assert res.expected["best"] == pytest.approx(best_identical_gains(model="nonlinear").loss, rel=1e-12)
 
 
 def test_loss_gradient_against_finite_differences():
@@ -356,7 +408,13 @@ def test_cli_writes_gains_and_replays(tmp_path, capsys):
     assert len(rows) == 1 + 1 + 4
     assert data["stopped"] == "step limit" and data["steps_run"] == data["step_limit"] == 4
     assert data["convergence"] == {"tol": 1e-3, "window": 20}
-    assert "stopped at the step limit (4 steps), not converged" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "stopped at the step limit (4 steps), not converged" in printed
+    # Shared gains in the paper's setting: the closed-form expected loss against the optimum's.
+    e = data["expected_loss"]
+    best = best_identical_gains(horizon=2.0, model="nonlinear").loss
+    assert e["best"] == pytest.approx(best, rel=1e-12) and e["start"] > e["final"] > best
+    assert f"these are {100 * (e['final'] / best - 1):.2f} % above the optimum" in printed
     # A loose test stops the same run as soon as its window is full: 2 steps of the 4.
     done = tmp_path / "converged"
     code = optimize_run([*_small_cli(steps=4, val_every=2), "--tol", "10", "--window", "2", "--out", str(done)])

@@ -6,11 +6,14 @@
 * `tuning.objective`: docs/model.md's loss over a Monte Carlo batch;
 * `tuning.surrogate`: the smooth contractivity barrier;
 * `tuning.optimizer`: guarded optax steps (pure init / update);
-* `expected_loss`: the loss of identical gains in the paper's setting, in closed form;
+* `expected_loss`: the loss of identical gains in the paper's setting, in closed form, and
+  `best_identical_gains`: its minimum, the target the tuner is held to;
 * `tune`: the whole run with validation and checkpoints, stopped by `converged` or the step limit.
 """
 
 from . import params as params  # noqa: F401
+from ._expected import Optimum as Optimum
+from ._expected import best_identical_gains as best_identical_gains
 from ._expected import expected_loss as expected_loss
 from ._expected import loss_matrix as loss_matrix
 from ._tune import TuneConfig as TuneConfig

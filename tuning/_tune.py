@@ -165,6 +165,9 @@ class TuneResult:
     c_n_final: float | None = None  # the same for the returned gains
     stopped: str = "step limit"  # "converged", "step limit" or "interrupted" (stop_after)
     steps_run: int = 0  # optimiser steps taken in all (with a resumed run's earlier ones)
+    # shared gains in the paper's setting: `expected_loss` of the start and returned gains and
+    # `best_identical_gains`' loss (keys start, final, best); None elsewhere
+    expected: dict | None = None
 
 
 class Problem:
@@ -269,6 +272,17 @@ def estimate(cfg: TuneConfig):
     est.add("batch state", B * res.STATE_COPIES * state, "`batch`")
     est.add("batch checkpoints", min(2**30, cfg.batch * min(1024, cfg.max_steps) * 8 * state), "`batch`")
     return est
+
+
+def _expected_losses(cfg: TuneConfig, start: fj.Gains, final: fj.Gains, t_final: float) -> dict:
+    """The start and returned gains' expected loss against the best identical gains' (closed forms)."""
+    from ._expected import best_identical_gains, expected_loss
+
+    T = t_final if cfg.horizon is None else float(cfg.horizon)
+    kw = dict(horizon=T, rho=cfg.rho, model=cfg.model)
+    concrete = [fj.Gains(*(np.asarray(getattr(g, k), float) for k in ("K", "Jbar", "Rbar"))) for g in (start, final)]
+    best = best_identical_gains(margin_floor=cfg.margin_floor, **kw)
+    return dict(start=expected_loss(concrete[0], **kw), final=expected_loss(concrete[1], **kw), best=best.loss)
 
 
 def _problem(cfg: TuneConfig) -> Problem:
@@ -448,9 +462,11 @@ def tune(
             best = (val, int(state.step), state.theta)
     best_val, best_step, best_theta = best
     gains = prob.gains_of(best_theta)
-    c_n = {}
+    extra = {}
+    if not cfg.robust and cfg.gains_kind == "shared" and cfg.truth in (None, cfg.model):
+        extra["expected"] = _expected_losses(cfg, prob.gains_of(prob.theta0()), gains, prob.scenario.t_final)
     if cfg.robust:
-        c_n = dict(
+        extra = dict(
             c_n_start=prob.validation_amplification(prob.gains_of(prob.theta0())),
             c_n_final=prob.validation_amplification(gains),
         )
@@ -466,5 +482,5 @@ def tune(
         config=cfg,
         stopped=stopped,
         steps_run=int(state.step),
-        **c_n,
+        **extra,
     )

@@ -184,6 +184,8 @@ def write_outputs(out_dir, result, plot=True):
         truth=cfg.truth or cfg.model,
         command=cfg.command,
     )
+    if result.expected is not None:
+        meta["expected_loss"] = result.expected
     if cfg.robust:
         meta["c_N_start"] = result.c_n_start
         meta["c_N_final"] = result.c_n_final
@@ -291,6 +293,12 @@ def run(argv=None) -> int:
         f"best step {result.best_step}; contractivity margin {result.feasibility.margin:.4g}, "
         f"abscissa {result.feasibility.abscissa:.4g}; wrote {out_dir}/gains.json"
     )
+    if result.expected is not None:
+        e = result.expected
+        print(
+            f"expected loss (closed form) {e['start']:.6g} -> {e['final']:.6g}; the best identical gains reach "
+            f"{e['best']:.6g}, so these are {100 * (e['final'] / e['best'] - 1):.2f} % above the optimum"
+        )
     if cfg.robust:
         print(f"in this setting c_N (validation states, worst) {result.c_n_start:.4g} -> {result.c_n_final:.4g}")
     return 0
