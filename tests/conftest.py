@@ -3,7 +3,17 @@ import os
 import shutil
 import tempfile
 
-import jax
+# The tests compile hundreds of small programs and run most of them for milliseconds, so XLA's
+# compile time dominates them.  LLVM's expensive optimisation passes take about a fifth of it
+# (measured: the adjoint and reduced-loop tests 83 -> 67 s, the notebooks 151 -> 143 s) and make no
+# difference to the numbers (XLA keeps IEEE semantics without them; adaptive, delayed and estimated
+# runs of the 8x8 mesh were checked bit for bit); users' runs keep XLA's defaults.  Set before JAX starts
+# its backend, here and, through the environment, in every worker, kernel and subprocess.
+_FAST_COMPILE = "--xla_llvm_disable_expensive_passes=true"
+if _FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FAST_COMPILE).strip()
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
