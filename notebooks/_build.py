@@ -177,6 +177,23 @@ tune = nb(
         "est = [scalability.mode_comm('estimated')]\nfor gains, name in ((fj.paper_gains(), 'paper'), (rob.gains, "
         "'robust')):\n    r = scalability.sweep(('chain',), (128,), est, gains=gains)[0]\n"
         "    print(f\"{name:7s} chain of 128, estimated: c_N = {r['c_N']:.4g}\")",
+        "md:## Where the network matters: per-agent gains and gain fields\n\n"
+        "`python -m tuning.gain_study` tunes shared gains, per-agent gains and a gain field of degree 1 "
+        "(`--gains-kind`) at 64 agents, each until converged or 200 steps, with delayed links (H = 0.05 h) and with "
+        "estimated accelerations (tau = 0.05 h), and evaluates them without retuning on fresh initial states at 64 "
+        "and at 4096 agents (a field at the big mesh's coordinates, per-agent gains from the nearest small agent). "
+        "It takes about half an hour, so this notebook reads the table it wrote (docs/gain_study.csv). "
+        "`lag loss` is the loss of a run that starts exactly on the reference: what the link alone costs.",
+        "import csv\nimport os\n\n"
+        "with open(os.path.join(os.path.dirname(fj.__file__), '..', 'docs', 'gain_study.csv')) as fh:\n"
+        "    study = list(csv.DictReader(fh))\n"
+        "print(f\"{'setting':9s} {'gains':9s} {'steps':>5s} {'val 64':>8s} {'loss 64':>8s} {'loss 4096':>10s} \"\n"
+        "      f\"{'c_N 4096':>10s} {'lag loss 4096':>13s}\")\n"
+        "for r in study:\n"
+        "    print(f\"{r['setting']:9s} {r['gains']:9s} {r['steps']:>5s} {float(r['val_loss_64']):8.4g} \"\n"
+        "          f\"{float(r['loss_64']):8.4g} {float(r['loss_4096']):10.4g} {float(r['c_N_4096']):10.4g} \"\n"
+        "          f\"{float(r['lag_loss_4096']):13.4g}\")",
+        "md:What the table says (the run of 2026-12-17):\n\n* **Shared gains are the best of the three at 4096 agents in both settings.** Delayed: loss 31.6 against 41.9 for the paper's gains, 35.5 for the field and 41.9 for per-agent gains; estimated: c_N 9.6e5 against 5.4e7 (paper), 1.0e6 (field) and 1.1e7 (per-agent).\n* **Per-agent gains overfit.** With 64 x 12 parameters and 4 training draws the training loss falls (delayed 1.09 -> 0.77) while the validation loss rises from step 10 (1.066 -> 1.20); the tuner keeps the best validated iterate, which for delayed links is the start (the paper's gains), and for estimated accelerations a step-40 iterate that is worse than shared gains at 64 agents already (0.0764 against 0.0494).\n* **A field of degree 1 sits between:** better than the paper's gains everywhere, worse than shared gains.\n* **Delayed links: the loss is mostly the lag.** A run that starts on the reference costs 0.926 with the paper's gains and 0.755 with the tuned shared gains, 87 % and 89 % of their losses at 64 agents (99 % at 4096): the formation lags the leader by depth x H with any gains; tuning only changes how the followers respond to that lag.\n* **Estimated accelerations at 4096 agents diverge for every gain kind** (the link's gain above 1 compounds over ~126 links); tuning lowers the growth 56-fold, it cannot remove it.\n* The tuner's reported validation loss agrees with the fresh-state evaluation at 64 agents to 0.2-3.4 %.",
     ]
 )
 

@@ -474,3 +474,38 @@ def test_cli_killed_then_resumed_equals_uninterrupted(tmp_path):
 def test_cli_rejects_bad_numbers(capsys):
     assert optimize_run(["--batch", "0", "--out", "/nonexistent/never"]) == 2
     assert "`batch` must be >= 1, got 0" in capsys.readouterr().err
+
+
+def test_gain_study_transfers_gains_to_a_bigger_mesh_without_retuning():
+    """tuning.gain_study.transfer: a field is its polynomial at the big mesh's z, per-agent gains
+    are the nearest small agent's, shared gains stay; where the two meshes share a point (z = a/7
+    on 8 x 8 and 9a/63 on 64 x 64) the big agent has exactly the small agent's gains."""
+    from types import SimpleNamespace
+
+    from tuning.gain_study import transfer
+
+    small, big = fj.paper_sff((8, 8)), fj.paper_sff((64, 64))
+    rng = np.random.default_rng(3)
+    zs, zb = small.graph.coordinates(), big.graph.coordinates()
+    same = [int(np.flatnonzero(np.all(np.isclose(zb, z), axis=1))[0]) for z in zs]  # big agent at each small z
+    for kind, par in (("field", params.field(small.graph, 1)), ("per_agent", params.per_agent())):
+        theta = par.theta(small.gains, num_agents=64) + 0.1 * rng.normal(size=par.shape(64))
+        res = SimpleNamespace(config=TuneConfig(gains_kind=kind), gains=par.gains(theta), theta=theta, scenario=small)
+        out = transfer(res, big)
+        for k in ("K", "Jbar", "Rbar"):
+            b, s = np.asarray(getattr(out, k)), np.asarray(getattr(res.gains, k))
+            assert b.shape == (4096, 3, 3)
+            np.testing.assert_allclose(b[same], s, rtol=1e-12, atol=1e-12)
+        if kind == "per_agent":  # every big agent carries some small agent's gains, the nearest
+            K = np.asarray(out.K)[:, 0, 0]
+            nearest = np.argmin(((zb[:, None] - zs[None]) ** 2).sum(-1), axis=1)
+            assert np.array_equal(K, np.asarray(res.gains.K)[nearest, 0, 0])
+    res = SimpleNamespace(config=TuneConfig(), gains=small.gains, theta=None, scenario=small)
+    assert transfer(res, big) is small.gains
+
+
+def test_gain_study_cli_rejects_bad_numbers(capsys):
+    from tuning.gain_study import run as study_run
+
+    assert study_run(["--eval-batch", "0"]) == 2
+    assert "--eval-batch must be >= 1, got 0" in capsys.readouterr().err

@@ -8,7 +8,9 @@
 * `tuning.optimizer`: guarded optax steps (pure init / update);
 * `expected_loss`: the loss of identical gains in the paper's setting, in closed form, and
   `best_identical_gains`: its minimum, the target the tuner is held to;
-* `tune`: the whole run with validation and checkpoints, stopped by `converged` or the step limit.
+* `tune`: the whole run with validation and checkpoints, stopped by `converged` or the step limit;
+* `tuning.gain_study`: shared, per-agent and field gains tuned off the ideal network at 64 agents,
+  evaluated at 4096 (``python -m tuning.gain_study``).
 """
 
 from . import params as params  # noqa: F401

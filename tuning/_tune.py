@@ -466,7 +466,7 @@ def tune(
     if not cfg.robust and cfg.gains_kind == "shared" and cfg.truth in (None, cfg.model):
         extra["expected"] = _expected_losses(cfg, prob.gains_of(prob.theta0()), gains, prob.scenario.t_final)
     if cfg.robust:
-        extra = dict(
+        extra.update(
             c_n_start=prob.validation_amplification(prob.gains_of(prob.theta0())),
             c_n_final=prob.validation_amplification(gains),
         )
