@@ -352,6 +352,23 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   8.7x delayed + saturation + noise; the whole process 3.0x to 7.1x. The estimated mode's main fused
   evaluation is 0.22 ms of its 0.5 ms per stage (profile); drops and saturation are the sequential
   loops above.
+* 2026-12-17, the robust tuner's step (8x8, batch 4, one orbit, estimated links, one process): the
+  forward loss 0.193 s, its value and gradient 0.88 s (4.6x: the checkpointed step recomputes the
+  forward), one state alone 0.061 s (so the batch of 4 costs 3.2x one: arithmetic, not overhead, at
+  this size). A run is 96 such steps, 1.3 s each with the guards and validation: 106-141 s whole.
+  Not tried yet: keeping every step's stages when they fit in memory (tens of MB here) instead of
+  the checkpoint, which would bring the gradient towards 3x the forward.
+* 2026-12-17, the best identical gains (`tuning.best_identical_gains`): optax's L-BFGS with its zoom
+  line search under `lax.while_loop` took 4.2-4.8 s (43 iterations, mostly compiling the loop);
+  SciPy's BFGS on a jitted value and gradient 3.4 s (95 iterations, 0.07 s of them); kept the
+  latter. The same minimum 0.0398485 from the paper's gains and 6 random starts. Eager
+  `jax.hessian` of the nonlinear Hill potential took 2.5 s of it (0.3 s jitted: now jitted in
+  `fj.control_deviation_matrix`).
+* 2026-12-17, the test suite: XLA's `--xla_llvm_disable_expensive_passes=true` (tests/conftest.py)
+  cut the adjoint and reduced-loop tests from 83 to 67 s and the notebooks from 151 to 143 s (serial),
+  with bit-identical trajectories; `--xla_backend_optimization_level=1` on top and the legacy
+  (non-thunk) CPU runtime changed nothing in a 20-run SAS sweep (25.0, 22.7, 22.8, 24.7 s).
+  A fixed-step program compiles in 0.8-1.0 s whatever N (8 to 1024): its HLO is about 2700 lines.
 """
 
 

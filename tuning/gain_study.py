@@ -90,15 +90,13 @@ def evaluate(scenario: fj.Scenario, gains: fj.Gains, setting: dict, batch: int) 
     return dict(loss=float(loss[:-1].mean()), c_N=float(c_n[:-1].max()), lag_loss=float(loss[-1]))
 
 
-def study(
-    settings=tuple(SETTINGS), kinds=KINDS, big_mesh=(64, 64), eval_batch=4, gains_dir=None, log=print
-) -> list[dict]:
+def study(settings=tuple(SETTINGS), kinds=KINDS, eval_batch=4, gains_dir=None, log=print) -> list[dict]:
     """The rows of the study (FIELDS), the paper's gains first in each setting."""
     rows = []
     for name in settings:
         setting = SETTINGS[name]
         small = fj.paper_sff((8, 8))
-        big = fj.paper_sff(tuple(big_mesh))
+        big = fj.paper_sff((64, 64))
         runs = [("paper", small.gains, big.gains, float("nan"), 0, "-", 0.0)]
         for kind in kinds:
             cfg = TuneConfig(gains_kind=kind, **setting)
