@@ -1,5 +1,5 @@
-"""Regenerate the notebooks' sources: ``python notebooks/_build.py`` (then ``ruff check --fix notebooks``
-and execute them, e.g. with nbclient; they are stored with their outputs)."""
+"""Regenerate the notebooks' sources: ``python notebooks/_build.py`` (then ``ruff check --fix notebooks``,
+``ruff format notebooks``, and execute them, e.g. with nbclient; they are stored with their outputs)."""
 
 import nbformat as nbf
 
