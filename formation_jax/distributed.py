@@ -27,6 +27,7 @@ is left looking complete.
 from __future__ import annotations
 
 import argparse
+import atexit
 import os
 import sys
 import threading
@@ -50,6 +51,7 @@ DEFAULT_TIMEOUT = 120.0
 
 _active = False
 _index = 0
+_stopping = threading.Event()  # set when this process ends: the heartbeat stops before the runtime does
 
 
 def add_args(ap: argparse.ArgumentParser):
@@ -192,7 +194,7 @@ def _watch(timeout: float):
     def loop():
         beat = 0
         seen = {p: (None, time.monotonic()) for p in range(count) if p != me}
-        while True:
+        while not _stopping.is_set():
             beat += 1
             try:
                 client.key_value_set(f"{_HEARTBEAT}{me}", str(beat), allow_overwrite=True)
@@ -207,9 +209,15 @@ def _watch(timeout: float):
                     elif now - seen[p][1] > timeout:
                         abort(f"process {p} stopped answering for {timeout:g} s (--distributed-timeout); stopping")
             except Exception as exc:
+                if _stopping.is_set():  # this process is ending and JAX is shutting its client down
+                    return
                 abort(f"lost the coordinator of the distributed run: {_one_line(exc)}")
-            time.sleep(1.0)
+            _stopping.wait(1.0)
 
+    # JAX shuts the runtime down at exit (an atexit hook registered by `initialize`); this hook,
+    # registered later, runs before it.  Without it the heartbeat could call the client while it is
+    # being shut down and end a process that had finished with "lost the coordinator".
+    atexit.register(_stopping.set)
     threading.Thread(target=loop, name="formation_jax-heartbeat", daemon=True).start()
 
 
@@ -223,6 +231,7 @@ def _try_get(client, key):
 
 
 def _mark_done():
+    _stopping.set()  # no heartbeat after this: the others stop waiting for this process
     try:
         from jax._src.distributed import global_state
 
