@@ -356,8 +356,10 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   forward loss 0.193 s, its value and gradient 0.88 s (4.6x: the checkpointed step recomputes the
   forward), one state alone 0.061 s (so the batch of 4 costs 3.2x one: arithmetic, not overhead, at
   this size). A run is 96 such steps, 1.3 s each with the guards and validation: 106-141 s whole.
-  Not tried yet: keeping every step's stages when they fit in memory (tens of MB here) instead of
-  the checkpoint, which would bring the gradient towards 3x the forward.
+  Without the `jax.checkpoint` on the step (every stage kept: it fits at this size) the value and
+  gradient took as long (estimated 1.11 s with it, 1.25 s without; delayed 1.20 and 1.25 s; the
+  same gradients), so the recomputation is not what costs: the reverse pass of the step itself is
+  5-9x a forward step. Not kept.
 * 2026-12-17, the best identical gains (`tuning.best_identical_gains`): optax's L-BFGS with its zoom
   line search under `lax.while_loop` took 4.2-4.8 s (43 iterations, mostly compiling the loop);
   SciPy's BFGS on a jitted value and gradient 3.4 s (95 iterations, 0.07 s of them); kept the
