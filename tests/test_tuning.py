@@ -509,3 +509,20 @@ def test_gain_study_cli_rejects_bad_numbers(capsys):
 
     assert study_run(["--eval-batch", "0"]) == 2
     assert "--eval-batch must be >= 1, got 0" in capsys.readouterr().err
+
+
+def test_lag_loss_is_the_circle_s_closed_form():
+    """tuning.gain_study.lag_loss against its closed form for the paper's reference, a circle of
+    radius d = 5 km at the rate n0: at depth k the error is 2 d^2 (1 - cos(n0 k H)) for t >= k H and
+    2 d^2 (1 - cos(n0 t)) before (the held q_r(0))."""
+    from tuning.gain_study import lag_loss
+
+    sc = fj.paper_sff((8, 8))
+    T, H, d = sc.t_final, 0.05, 5.0
+    n0 = 2 * np.pi / T
+    s = np.asarray(sc.graph.levels) * H
+    closed = np.mean(2 * d**2 * ((1 - np.cos(n0 * s)) * (T - s) + s - np.sin(n0 * s) / n0)) / T
+    assert lag_loss(sc, H) == pytest.approx(closed, rel=1e-6)
+    assert lag_loss(fj.paper_sff((16,)), H) > lag_loss(fj.paper_sff((4,)), H)  # deeper chains lag more
+    with pytest.raises(ValueError, match="`delay` must be > 0 hours, got 0"):
+        lag_loss(sc, 0.0)

@@ -36,7 +36,7 @@ from . import params
 from ._tune import TuneConfig, tune
 from .optimize import write_outputs
 
-__all__ = ["SETTINGS", "KINDS", "transfer", "evaluate", "study"]
+__all__ = ["SETTINGS", "KINDS", "transfer", "evaluate", "lag_loss", "study"]
 
 #: The settings studied: TuneConfig fields by name.
 SETTINGS = {
@@ -88,6 +88,38 @@ def evaluate(scenario: fj.Scenario, gains: fj.Gains, setting: dict, batch: int) 
     out = run(np.concatenate([q0, q_ref[None]]), np.concatenate([p0, p_ref[None]]))
     loss, c_n = np.asarray(out["loss"]), np.asarray(out["c_N"])
     return dict(loss=float(loss[:-1].mean()), c_N=float(c_n[:-1].max()), lag_loss=float(loss[-1]))
+
+
+def lag_loss(scenario: fj.Scenario, delay: float, num: int = 4001) -> float:
+    """The position part of the loss of the lagged reference itself, which no gains remove.
+
+    With delayed links (``delay`` H) a follower's desired position is the mean of what its
+    predecessors sent H ago, so an agent at depth d (`formation_jax.Graph.levels`) whose
+    predecessors all hold their own lagged references is at q_r(t - d H) + f_i, and at
+    q_r(0) + f_i while t < d H (before t = 0 nothing was sent).  Its position error is then
+    q_r(max(t - d H, 0)) - q_r(t), whatever the gains, and this returns
+
+        (1 / (N T)) int_0^T sum_i |q_r(max(t - d_i H, 0)) - q_r(t)|^2 dt
+
+    (trapezoid on ``num`` points, the horizon T of ``scenario``).  It needs every follower's
+    predecessors one level above it (chains and directed meshes: every path from the leader has
+    the same length); the control part of the loss (rho |u - u_ff|^2) is not included.
+    """
+    g = scenario.graph
+    levels = np.asarray(g.levels)
+    if int(g.leaders.sum()) != 1 or np.any(levels[g.src] != levels[g.dst] - 1):
+        raise ValueError("`scenario` must have one leader and every follower's predecessors one level above it")
+    if not delay > 0:
+        raise ValueError(f"`delay` must be > 0 hours, got {delay!r}")
+    T = scenario.t_final
+    t = np.linspace(0.0, T, int(num))
+    q_r = jax.jit(jax.vmap(lambda s: scenario.network.leader_state(s)[0]))
+    now = np.asarray(q_r(t))
+    total = 0.0
+    for d, count in zip(*np.unique(levels, return_counts=True)):
+        lagged = np.asarray(q_r(np.maximum(t - d * float(delay), 0.0)))
+        total += count * np.trapezoid(np.sum((lagged - now) ** 2, axis=-1), t)
+    return float(total / (levels.size * T))
 
 
 def study(settings=tuple(SETTINGS), kinds=KINDS, eval_batch=4, gains_dir=None, log=print) -> list[dict]:
