@@ -694,18 +694,17 @@ def _tuning_section(lines, mesh):
     ]
     with tempfile.TemporaryDirectory() as tmp:
         for name, flags in TUNING_RUNS.items():
-            out = os.path.join(tmp, name.split()[0])
-            cmd = ["/usr/bin/time", "-f", "%M", sys.executable, "-m", "tuning.optimize", "--agents", "64", *flags]
-            cmd += ["--no-plot", "--out", out]
-            env = _env(**{CACHE_ENV: os.path.join(tmp, "xla-" + name.split()[0])})
-            t = time.perf_counter()
-            res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, timeout=3600)
-            wall = time.perf_counter() - t
-            print("tuning", name, wall, res.returncode, res.stdout[-400:], flush=True)
-            if res.returncode:
-                lines.append(f"| {name} | error: exit {res.returncode}: {res.stderr.strip().splitlines()[-1]} |")
+            key = name.split()[0]
+            out, peak = os.path.join(tmp, key), os.path.join(tmp, key + ".kb")
+            cmd = ["/usr/bin/time", "-f", "%M", "-o", peak, sys.executable, "-m", "tuning.optimize", "--agents", "64"]
+            cmd += [*flags, "--no-plot", "--out", out]
+            wall, rc, stdout = _wall(cmd, env={CACHE_ENV: os.path.join(tmp, "xla-" + key)})
+            print("tuning", name, wall, rc, stdout[-400:], flush=True)
+            if rc:
+                lines.append(f"| {name} | error: exit {rc} |")
                 continue
-            peak_mb = int(res.stderr.strip().splitlines()[-1]) / 1024
+            with open(peak) as fh:
+                peak_mb = int(fh.read().split()[-1]) / 1024
             with open(os.path.join(out, "gains.json")) as fh:
                 meta = json.load(fh)
             e = meta.get("expected_loss")

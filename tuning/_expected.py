@@ -61,10 +61,7 @@ def _W(K, J, R, Minv, hess, GR, rho, T):
     return 0.5 * (W + W.T)
 
 
-@functools.partial(jax.jit, static_argnames="n")
-def _loss_matrix_jit(K, J, R, Minv, hess, GR, rho, T, n):
-    del n
-    return _W(K, J, R, Minv, hess, GR, rho, T)
+_loss_matrix_jit = jax.jit(_W)
 
 
 def loss_matrix(gains: fj.Gains, horizon: float | None = None, rho: float = 1e-2, model: str = "cw") -> np.ndarray:
@@ -86,7 +83,7 @@ def loss_matrix(gains: fj.Gains, horizon: float | None = None, rho: float = 1e-2
     consts = _setting(n, rho, model)
     T = _horizon(horizon)
     K, J, R = (np.asarray(getattr(gains, k), float) for k in ("K", "Jbar", "Rbar"))
-    return np.asarray(_loss_matrix_jit(K, J, R, *consts, float(rho), T, n))
+    return np.asarray(_loss_matrix_jit(K, J, R, *consts, float(rho), T))
 
 
 def expected_loss(

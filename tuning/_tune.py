@@ -185,7 +185,7 @@ class Problem:
         else:
             self.param = params_mod.field(sc.graph, cfg.field_degree, n)
         self.start_gains = sc.gains if start_gains is None else start_gains
-        t_final = sc.t_final if cfg.horizon is None else float(cfg.horizon)
+        self.t_final = t_final = sc.t_final if cfg.horizon is None else float(cfg.horizon)
         if cfg.robust:
             comm, saturation, noise = cfg.setting()
             self.objective = RobustObjective(
@@ -274,15 +274,13 @@ def estimate(cfg: TuneConfig):
     return est
 
 
-def _expected_losses(cfg: TuneConfig, start: fj.Gains, final: fj.Gains, t_final: float) -> dict:
+def _expected_losses(cfg: TuneConfig, start: fj.Gains, final: fj.Gains, horizon: float) -> dict:
     """The start and returned gains' expected loss against the best identical gains' (closed forms)."""
     from ._expected import best_identical_gains, expected_loss
 
-    T = t_final if cfg.horizon is None else float(cfg.horizon)
-    kw = dict(horizon=T, rho=cfg.rho, model=cfg.model)
-    concrete = [fj.Gains(*(np.asarray(getattr(g, k), float) for k in ("K", "Jbar", "Rbar"))) for g in (start, final)]
+    kw = dict(horizon=horizon, rho=cfg.rho, model=cfg.model)
     best = best_identical_gains(margin_floor=cfg.margin_floor, **kw)
-    return dict(start=expected_loss(concrete[0], **kw), final=expected_loss(concrete[1], **kw), best=best.loss)
+    return dict(start=expected_loss(start, **kw), final=expected_loss(final, **kw), best=best.loss)
 
 
 def _problem(cfg: TuneConfig) -> Problem:
@@ -464,7 +462,7 @@ def tune(
     gains = prob.gains_of(best_theta)
     extra = {}
     if not cfg.robust and cfg.gains_kind == "shared" and cfg.truth in (None, cfg.model):
-        extra["expected"] = _expected_losses(cfg, prob.gains_of(prob.theta0()), gains, prob.scenario.t_final)
+        extra["expected"] = _expected_losses(cfg, prob.gains_of(prob.theta0()), gains, prob.t_final)
     if cfg.robust:
         extra.update(
             c_n_start=prob.validation_amplification(prob.gains_of(prob.theta0())),
