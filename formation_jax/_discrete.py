@@ -317,6 +317,15 @@ def _mv(mat, x):
     return out
 
 
+def _sq_rows(x):
+    """|x_i|^2 for every row of x (N, n), as n column products (elementwise, like `_mv`): XLA's CPU
+    reduction over the short axis costs several times the arithmetic (benchmarks/RESULTS.md)."""
+    out = x[:, 0] * x[:, 0]
+    for j in range(1, x.shape[1]):
+        out = out + x[:, j] * x[:, j]
+    return out
+
+
 def _gyro(agents, v):
     """(G + R) v with shared or per-agent matrices."""
     return _mv(agents.G, v) + _mv(agents.R, v)
@@ -518,7 +527,9 @@ def rollout(
             dy["w"] = dw
         if "c" in y:
             u_ff = net.feedforward(t)
-            dy["c"] = (jnp.sum((q - q_ref) ** 2) + rho * jnp.sum((u - u_ff) ** 2)) / N
+            # Per agent, summed once at the end: a reduction over agents at every evaluation costs
+            # more than the rest of the cost rate (XLA's CPU reductions; benchmarks/RESULTS.md).
+            dy["c"] = (_sq_rows(q - q_ref) + rho * _sq_rows(u - u_ff)) / N
         out.update(u=u, a=a, qm=qm, pm=pm)
         if recv is not None:
             out["recv"] = recv
@@ -640,10 +651,13 @@ def rollout(
             d["nu"] = draw_noise(k)
         return d
 
-    def err_norm(t, y):
+    def err_sq(t, y):
+        """|(qt_i, pt_i)|^2 per agent, (N,)."""
         q_ref, p_ref = net.reference(t)
-        e = jnp.sum((y["q"] - q_ref) ** 2, axis=-1) + jnp.sum((y["p"] - p_ref) ** 2, axis=-1)
-        return jnp.sqrt(jnp.max(e))
+        return _sq_rows(y["q"] - q_ref) + _sq_rows(y["p"] - p_ref)
+
+    def err_norm(t, y):
+        return jnp.sqrt(jnp.max(err_sq(t, y)))
 
     # Initial discrete state: packet 0 at t = 0; before it nothing was sent (q(0), p(0), 0).
     d0 = {}
@@ -660,7 +674,7 @@ def rollout(
         d0["f"] = sent_forcing(qm0, pm0, zero)
     y0 = {"q": guard(q0), "p": p0}  # every result depends on the traced settings' check
     if want_cost:
-        y0["c"] = jnp.zeros((), q0.dtype)
+        y0["c"] = jnp.zeros((N,), q0.dtype)
     if mode == "estimated":
         y0["w"] = vm0[src] if per_edge else vm0
     hist0 = None
@@ -703,11 +717,14 @@ def rollout(
             else:
                 sent = (sent_forcing(aux["qm"], aux["pm"], aux["a"]),)
             hist = tuple(h.at[slot].set(x) for h, x in zip(hist, sent))
-        peak = jnp.maximum(peak, err_norm(t + dt, y2))
+        # Each agent's own running max (elementwise, fused into the step): one reduction over the
+        # agents at the end instead of one per step.
+        peak = jnp.maximum(peak, err_sq(t + dt, y2))
         return (y2, d, hist, k + 1, ti, peak), None
 
-    peak0 = err_norm(0.0, y0)
-    carry = (y0, d0, hist0, jnp.zeros((), jnp.int32), jnp.ones((), jnp.int32), peak0)
+    sq0 = err_sq(0.0, y0)
+    peak0 = jnp.sqrt(jnp.max(sq0))
+    carry = (y0, d0, hist0, jnp.zeros((), jnp.int32), jnp.ones((), jnp.int32), sq0)
     result = {"peak0": peak0}
     if save:
 
@@ -730,8 +747,8 @@ def rollout(
     else:
         # Reverse mode keeps only the carry per step and recomputes the stages (memory O(steps * N)).
         carry, _ = jax.lax.scan(jax.checkpoint(step), carry, None, length=plan.num_steps)
-        result["cost"] = carry[0]["c"]
-    result["peak"] = carry[5]
+        result["cost"] = jnp.sum(carry[0]["c"])
+    result["peak"] = jnp.sqrt(jnp.max(carry[5]))
     result["final"] = err_norm(plan.t_final, carry[0])
     q_ref_T, _ = net.reference(plan.t_final)
     result["final_q"] = jnp.sqrt(jnp.max(jnp.sum((carry[0]["q"] - q_ref_T) ** 2, axis=-1)))
