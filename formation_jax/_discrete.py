@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _budget, _progress
+from ._loop import WavefrontSolver
 from .agents import N0, orbit_period
 from .comm import Comm, Noise, Saturation, _values
 from .control import Gains
@@ -189,24 +190,22 @@ class EdgeLevels(eqx.Module):
     src: jax.Array  # (L, W, Q) their in-neighbours, padded with N
     edge: jax.Array  # (L, W, Q) the edge ids, padded with E
 
-    def __call__(self, b, edge_w, post=None):
-        """Solve ``a_i = post_i(sum_e w_e a_src(e))`` (linear: ``b_i + sum_e w_e a_src(e)``) level by level.
+    def __call__(self, b, edge_w, post=None, args=()):
+        """Solve ``a_i = b_i + sum_e w_e a_src(e)``, or ``a_i = post(m_i, *args_i)`` with
+        ``m_i = sum_e w_e a_src(e)`` (nonlinear), level by level.
 
-        ``b`` (N, n), ``edge_w`` (E,); ``post(idx, m)`` returns the agents' values from their
-        incoming sums (``idx`` padded with N)."""
+        ``b`` (N, n), ``edge_w`` (E,); ``args``: (N, ...) per-agent arrays handed to ``post`` for
+        the agents of each level (zero on padding)."""
         N, n = b.shape
         a0 = jnp.zeros((N + 1, n), b.dtype)
         w_pad = jnp.concatenate([edge_w, jnp.zeros((1,), edge_w.dtype)])
-        b_pad = jnp.concatenate([b, jnp.zeros((1, n), b.dtype)], axis=0)
-        if post is None:
-
-            def post(idx, m):
-                return b_pad[idx] + m
+        pad = lambda x: jnp.concatenate([x, jnp.zeros((1,) + x.shape[1:], x.dtype)], axis=0)  # noqa: E731
+        b_pad, args_pad = pad(b), tuple(pad(x) for x in args)
 
         def step(a, xs):
             nodes, src, edge = xs
             m = jnp.sum(w_pad[edge][..., None] * a[src], axis=1)
-            val = post(nodes, m)
+            val = b_pad[nodes] + m if post is None else post(m, *(x[nodes] for x in args_pad))
             return a.at[nodes].set(val, mode="drop"), None
 
         a, _ = jax.lax.scan(step, a0, (self.nodes, self.src, self.edge))
@@ -274,10 +273,13 @@ def _chain_edges(net: Network) -> jax.Array | None:
 
 
 class Loop(eqx.Module):
-    """The acceleration loop solvers available to a discrete run."""
+    """The acceleration loop solvers available to a discrete run: a chain's associative scan,
+    a mesh's wavefronts (`formation_jax._loop.WavefrontSolver` with per-edge weights), or
+    topological levels for any other acyclic graph."""
 
     levels: EdgeLevels | None
     chain_into: jax.Array | None
+    wave: WavefrontSolver | None = None
 
     def masked(self, b, edge_w):
         """Exact ``a = b + W_w a`` with edge weights ``edge_w`` (lower triangular after ordering)."""
@@ -289,7 +291,21 @@ class Loop(eqx.Module):
 
             _, a = jax.lax.associative_scan(combine, (w, b))
             return a
+        if self.wave is not None:
+            return self.wave.solve(b, edge_w)
         return self.levels(b, edge_w)
+
+    @property
+    def forward_substitution(self) -> bool:
+        """Whether a nonlinear loop (saturation) can be solved: the graph is acyclic."""
+        return self.wave is not None or self.levels is not None
+
+    def nonlinear(self, like, edge_w, post, args):
+        """Exact ``a_i = post(sum_e w_e a_src(e), *args_i)``, agent after agent in a topological
+        order (wavefronts on a mesh, levels otherwise); ``like`` gives the shape and dtype."""
+        if self.wave is not None:
+            return self.wave.solve(like, edge_w, post=post, args=args)
+        return self.levels(like, edge_w, post=post, args=args)
 
 
 def make_loop(net: Network, comm: Comm | None = None, saturation: Saturation | None = None) -> Loop:
@@ -299,8 +315,14 @@ def make_loop(net: Network, comm: Comm | None = None, saturation: Saturation | N
     if comm is not None and not (comm.mode == "ideal" and (comm.lossy or saturation is not None)):
         return Loop(levels=None, chain_into=None)
     chain = _chain_edges(net)
-    levels = None if chain is not None and saturation is None and comm is not None else edge_levels(net)
-    return Loop(levels=levels, chain_into=chain)
+    wave = None
+    if isinstance(net.solver, WavefrontSolver):
+        wave = net.solver.with_edges(net.dst, net.src, net.num_agents)
+    if comm is None:  # every structure (tests compare them)
+        return Loop(levels=edge_levels(net), chain_into=chain, wave=wave)
+    if chain is not None and saturation is None:
+        return Loop(levels=None, chain_into=chain)
+    return Loop(levels=None if wave is not None else edge_levels(net), chain_into=None, wave=wave)
 
 
 def _mv(mat, x):
@@ -407,12 +429,12 @@ def rollout(
     ideal_plain = mode == "ideal" and not per_edge and sat is None
     if mode == "ideal" and not ideal_plain and loop is None:
         raise ValueError("`loop` is needed for ideal communication with drops or saturation")
-    if mode == "ideal" and sat is not None and (loop is None or loop.levels is None) and not ideal_plain:
+    if mode == "ideal" and sat is not None and (loop is None or not loop.forward_substitution) and not ideal_plain:
         raise ValueError(
             "saturation with ideal communication needs an acyclic graph: on a directed cycle of followers "
             "the saturated acceleration loop has no forward substitution; use another `comm` mode"
         )
-    if mode == "ideal" and per_edge and loop.levels is None and loop.chain_into is None:
+    if mode == "ideal" and per_edge and not loop.forward_substitution and loop.chain_into is None:
         raise ValueError("packet drops with ideal communication need an acyclic graph (the masked loop)")
     key_drop = jax.random.PRNGKey(comm.seed)
     key_noise = jax.random.PRNGKey(noise.seed if noise is not None else 0)
@@ -590,20 +612,20 @@ def rollout(
         if sat is None:
             alpha = loop.masked(to_v(base) + c, ew)
         else:
-            pad = lambda x: jnp.concatenate([x, jnp.zeros((1,) + x.shape[1:], x.dtype)], axis=0)  # noqa: E731
-            vr_pad, dr_pad, c_pad = pad(v_fb + jnp.where(lead, pdot_r, 0.0)), pad(drift), pad(c)
+            v_all = v_fb + jnp.where(lead, pdot_r, 0.0)
             if net.hetero_mass:
-                M_pad, Mi_pad = pad(net.model.M), pad(net.model.M_inv)
 
-                def post(idx, m):
-                    acc = dr_pad[idx] + sat(vr_pad[idx] + _mv(M_pad[idx], c_pad[idx] + m))
-                    return _mv(Mi_pad[idx], acc)
+                def post(m, dr, v, cc, M, Mi):
+                    return _mv(Mi, dr + sat(v + _mv(M, cc + m)))
+
+                args = (drift, v_all, c, net.model.M, net.model.M_inv)
             else:
 
-                def post(idx, m):
-                    return dr_pad[idx] + sat(vr_pad[idx] + c_pad[idx] + m)
+                def post(m, dr, v_c):
+                    return dr + sat(v_c + m)
 
-            alpha = loop.levels(drift, ew, post=post)
+                args = (drift, v_all + c)
+            alpha = loop.nonlinear(drift, ew, post, args)
         a = from_v(alpha)
         if per_edge:
             recv = jnp.concatenate([rq, rp, jnp.where(live, alpha[src], held[:, 2 * n :])], axis=1)

@@ -63,26 +63,83 @@ class WavefrontSolver(eqx.Module):
     strides: tuple[int, ...] = eqx.field(static=True)
     num_levels: int = eqx.field(static=True)
     width: int = eqx.field(static=True)
+    # With `with_edges`: the id of the edge from each predecessor (E where there is none), so that
+    # `solve` can take per-edge weights at call time (the masked loop of packet drops).
+    e_fold: jax.Array | None = None  # (L, P)
+    e_axes: jax.Array | None = None  # (L, P, D - 1)
+
+    def skew(self, x):
+        """(N, ...) per-agent values in the skewed layout (L, P, ...), zero on padding."""
+        rest = x.shape[1:]
+        x_pad = jnp.concatenate([x, jnp.zeros((1,) + rest, x.dtype)], axis=0)
+        return x_pad[self.skew_index].reshape((self.num_levels, self.width) + rest)
+
+    def unskew(self, rows):
+        """The inverse of `skew`: (L, P, ...) -> (N, ...)."""
+        rest = rows.shape[2:]
+        return rows.reshape((-1,) + rest)[self.unskew_index]
 
     def __call__(self, b):
-        N = b.shape[0]
-        rest = b.shape[1:]
-        b_pad = jnp.concatenate([b, jnp.zeros((1,) + rest, b.dtype)], axis=0)
-        sk = b_pad[self.skew_index].reshape((self.num_levels, self.width) + rest)
-        expand = (slice(None),) + (None,) * len(rest)
+        return self.solve(b)
 
-        def step(a_prev, xs):
-            b_s, wf, wa = xs
-            a = b_s + wf[expand] * a_prev
+    def solve(self, b, edge_w=None, post=None, args=()):
+        """``a_i = b_i + sum_e w_e a_src(e)``, or ``a_i = post(m_i, *args_i)`` with
+        ``m_i = sum_e w_e a_src(e)`` (nonlinear, e.g. saturated), wavefront by wavefront.
+
+        ``edge_w`` (E,): per-edge weights in the network's edge order (needs `with_edges`);
+        default the mesh's 1 / Q_i.  ``args``: (N, ...) per-agent arrays handed to ``post``
+        row by row in the skewed layout (``post`` must map zero arguments to finite values with
+        finite derivatives: padding cells see them)."""
+        rest = b.shape[1:]
+        if edge_w is None:
+            wf, wa = self.w_fold, self.w_axes
+        else:
+            if self.e_fold is None:
+                raise ValueError("per-edge weights need the solver's edge ids (`with_edges`)")
+            w_pad = jnp.concatenate([edge_w, jnp.zeros((1,), edge_w.dtype)])
+            wf, wa = w_pad[self.e_fold], w_pad[self.e_axes]
+        expand = (slice(None),) + (None,) * len(rest)
+        xs = (wf, wa, self.skew(b) if post is None else tuple(self.skew(x) for x in args))
+
+        def step(a_prev, row):
+            w_f, w_a, data = row
+            m = w_f[expand] * a_prev
             for k, stride in enumerate(self.strides):
-                a = a + wa[:, k][expand] * jnp.roll(a_prev, stride, axis=0)
+                m = m + w_a[:, k][expand] * jnp.roll(a_prev, stride, axis=0)
+            a = data + m if post is None else post(m, *data)
             return a, a
 
-        _, rows = jax.lax.scan(step, sk[0], (sk[1:], self.w_fold[1:], self.w_axes[1:]))
-        allrows = jnp.concatenate([sk[:1], rows], axis=0).reshape((-1,) + rest)
-        out = allrows[self.unskew_index]
-        assert out.shape[0] == N
-        return out
+        _, rows = jax.lax.scan(step, jnp.zeros((self.width,) + rest, b.dtype), xs)
+        return self.unskew(rows)
+
+    def with_edges(self, dst, src, num_agents: int) -> "WavefrontSolver":
+        """This solver with the edge id of every predecessor link, from the network's edge list
+        ``src[e] -> dst[e]`` (the mesh's own edges, in any order)."""
+        dst, src = np.asarray(dst, np.int64), np.asarray(src, np.int64)
+        N, E = int(num_agents), dst.size
+        key = dst * (N + 1) + src
+        order = np.argsort(key)
+        sorted_key = key[order]
+        skew = np.asarray(self.skew_index).reshape(self.num_levels, self.width)
+        prev = np.concatenate([np.full((1, self.width), N), skew[:-1]], axis=0)  # row s - 1
+
+        def ids(pred, live):
+            k = skew * (N + 1) + pred
+            pos = np.clip(np.searchsorted(sorted_key, k), 0, max(E - 1, 0))
+            found = live & (sorted_key[pos] == k) if E else np.zeros_like(live)
+            if np.any(live & ~found):
+                raise ValueError("the network's edges are not the mesh's predecessor links")
+            return np.where(found, order[pos] if E else 0, E)
+
+        e_fold = ids(prev, np.asarray(self.w_fold) > 0)
+        cols = [ids(np.roll(prev, s, axis=1), np.asarray(self.w_axes)[..., k] > 0) for k, s in enumerate(self.strides)]
+        e_axes = np.stack(cols, axis=-1) if cols else np.zeros(skew.shape + (0,), np.int64)
+        return eqx.tree_at(
+            lambda m: (m.e_fold, m.e_axes),
+            self,
+            (device_array(e_fold), device_array(e_axes)),
+            is_leaf=lambda x: x is None,
+        )
 
 
 class LevelSolver(eqx.Module):

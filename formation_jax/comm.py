@@ -170,8 +170,11 @@ class Saturation(eqx.Module):
     def __call__(self, u):
         if self.kind == "axis":
             return jnp.clip(u, -self.umax, self.umax)
-        norm = jnp.sqrt(jnp.sum(u**2, axis=-1, keepdims=True))
-        scale = jnp.where(norm > self.umax, self.umax / jnp.where(norm > 0, norm, 1.0), 1.0)
+        sq = jnp.sum(u**2, axis=-1, keepdims=True)
+        # sqrt of a safe value: at u = 0 the gradient of sqrt(|u|^2) is 0/0 (NaN in reverse mode,
+        # even where the unsaturated branch is selected).
+        norm = jnp.sqrt(jnp.where(sq > 0, sq, 1.0))
+        scale = jnp.where(sq > self.umax**2, self.umax / norm, 1.0)
         return u * scale
 
 

@@ -185,29 +185,57 @@ def test_masked_loop_is_exact(shape):
     w = live * np.asarray(net.inv_degree)[np.asarray(net.dst)]
     want = _dense_masked(np.asarray(net.dst), np.asarray(net.src), None, b, w)
     np.testing.assert_allclose(np.asarray(loop.masked(jnp.asarray(b), jnp.asarray(w))), want, atol=1e-12)
-    # The generic level scan agrees with the chain's associative scan.
+    # The generic level scan agrees with the chain's associative scan and the mesh's wavefronts.
     lv = _discrete.edge_levels(net)
     np.testing.assert_allclose(np.asarray(lv(jnp.asarray(b), jnp.asarray(w))), want, atol=1e-12)
+    assert (loop.wave is not None) == (shape == MESH)
 
 
-def test_saturated_loop_is_solved_by_forward_substitution():
-    """pdot_i = drift_i + sat(v_i + mean_j pdot_j): the level scan against a NumPy sweep."""
+@pytest.mark.parametrize("kind", ["axis", "norm"])
+def test_saturated_loop_is_solved_by_forward_substitution(kind):
+    """pdot_i = drift_i + sat(v_i + sum_e w_e pdot_src(e)), with some links down: the mesh's
+    wavefronts and the generic level scan against a NumPy sweep in agent order."""
     net = scenario(MESH, "nonlinear").network
-    lv = _discrete.edge_levels(net)
+    loop = _discrete.make_loop(net)
+    assert loop.wave is not None
     rng = np.random.default_rng(1)
     N = net.num_agents
     drift, v = rng.normal(size=(N, 3)), 3 * rng.normal(size=(N, 3))
-    sat = fj.Saturation(1.5)
-    w = np.asarray(net.inv_degree)[np.asarray(net.dst)]
-    vp = jnp.asarray(np.concatenate([v, np.zeros((1, 3))]))
-    dp = jnp.asarray(np.concatenate([drift, np.zeros((1, 3))]))
-    got = np.asarray(lv(jnp.asarray(drift), jnp.asarray(w), post=lambda i, m: dp[i] + sat(vp[i] + m)))
+    sat = fj.Saturation(1.5, kind)
+    live = rng.random(net.dst.shape[0]) < 0.7
+    w = live * np.asarray(net.inv_degree)[np.asarray(net.dst)]
     want = np.zeros((N, 3))
     dst, src = np.asarray(net.dst), np.asarray(net.src)
     for i in range(N):  # C order is topological on a mesh
         m = sum(w[e] * want[src[e]] for e in np.nonzero(dst == i)[0])
-        want[i] = drift[i] + np.clip(v[i] + m, -1.5, 1.5)
-    np.testing.assert_allclose(got, want, atol=1e-12)
+        want[i] = drift[i] + np.asarray(sat(jnp.asarray(v[i] + m)))
+    assert np.abs(want - drift).max() < np.abs(v).max() - 0.5  # saturation is active
+    post = lambda m, dr, vv: dr + sat(vv + m)  # noqa: E731
+    args = (jnp.asarray(drift), jnp.asarray(v))
+    for solve in (loop.nonlinear, lambda *a: loop.levels(a[0], a[1], post=a[2], args=a[3])):
+        got = np.asarray(solve(args[0], jnp.asarray(w), post, args))
+        np.testing.assert_allclose(got, want, atol=1e-12)
+
+
+def test_saturated_loop_gradient_is_finite_and_matches_differences():
+    """Reverse mode through the wavefronts' padding cells (zero arguments, where the norm's
+    gradient is 0/0 unless guarded) gives finite gradients equal to central differences."""
+    net = scenario(MESH, "nonlinear").network
+    loop = _discrete.make_loop(net)
+    rng = np.random.default_rng(2)
+    N = net.num_agents
+    drift, v = jnp.asarray(rng.normal(size=(N, 3))), jnp.asarray(2 * rng.normal(size=(N, 3)))
+    sat = fj.Saturation(1.5, "norm")
+    w = jnp.asarray(np.asarray(net.inv_degree)[np.asarray(net.dst)])
+
+    def f(scale):
+        a = loop.nonlinear(drift, w, lambda m, dr, vv: dr + sat(vv + m), (drift, scale * v))
+        return jnp.sum(a**2)
+
+    g = float(jax.grad(f)(1.0))
+    h = 1e-6
+    assert np.isfinite(g)
+    np.testing.assert_allclose(g, (f(1.0 + h) - f(1.0 - h)) / (2 * h), rtol=1e-6)
 
 
 def test_gradients_through_the_discrete_simulator():
