@@ -280,6 +280,17 @@ class Loop(eqx.Module):
     levels: EdgeLevels | None
     chain_into: jax.Array | None
     wave: WavefrontSolver | None = None
+    into: jax.Array | None = None  # (Q, N) the ids of each agent's in-edges, padded with E (drops)
+
+    def edge_sum(self, R):
+        """``sum_{e: dst(e) = i} R_e`` for every agent, (N, ...), as one gather per in-edge slot (a
+        scatter-add, `jax.ops.segment_sum`, costs 2x that on CPU: 0.28 against 0.13 ms for (E, 3) at
+        128x128)."""
+        R_pad = jnp.concatenate([R, jnp.zeros((1,) + R.shape[1:], R.dtype)], axis=0)
+        out = R_pad[self.into[0]]
+        for k in range(1, self.into.shape[0]):
+            out = out + R_pad[self.into[k]]
+        return out
 
     def masked(self, b, edge_w):
         """Exact ``a = b + W_w a`` with edge weights ``edge_w`` (lower triangular after ordering)."""
@@ -312,17 +323,32 @@ def make_loop(net: Network, comm: Comm | None = None, saturation: Saturation | N
     """The loop structures a run needs: only ideal communication with drops or saturation uses
     them (the other modes have no loop; plain ideal uses the network's own solver).  With
     ``comm`` None both are built."""
+    into = _in_edges(net) if comm is None or comm.lossy else None
     if comm is not None and not (comm.mode == "ideal" and (comm.lossy or saturation is not None)):
-        return Loop(levels=None, chain_into=None)
+        return Loop(levels=None, chain_into=None, into=into)
     chain = _chain_edges(net)
     wave = None
     if isinstance(net.solver, WavefrontSolver):
         wave = net.solver.with_edges(net.dst, net.src, net.num_agents)
     if comm is None:  # every structure (tests compare them)
-        return Loop(levels=edge_levels(net), chain_into=chain, wave=wave)
+        return Loop(levels=edge_levels(net), chain_into=chain, wave=wave, into=into)
     if chain is not None and saturation is None:
-        return Loop(levels=None, chain_into=chain)
-    return Loop(levels=None if wave is not None else edge_levels(net), chain_into=None, wave=wave)
+        return Loop(levels=None, chain_into=chain, into=into)
+    return Loop(levels=None if wave is not None else edge_levels(net), chain_into=None, wave=wave, into=into)
+
+
+def _in_edges(net: Network) -> jax.Array:
+    """(Q, N): the ids of agent i's in-edges in increasing order, padded with E (Q the largest
+    in-degree, at least 1)."""
+    dst = np.asarray(net.dst)
+    N, E = net.num_agents, dst.size
+    order = np.argsort(dst, kind="stable")
+    indeg = np.bincount(dst, minlength=N)
+    Q = max(int(indeg.max()) if E else 0, 1)
+    into = np.full((Q, N), E, np.int64)
+    slot = np.arange(E) - np.concatenate([[0], np.cumsum(indeg)])[dst[order]]
+    into[slot, dst[order]] = order
+    return jnp.asarray(into)
 
 
 def _mv(mat, x):
@@ -427,6 +453,8 @@ def rollout(
     lead = net.leaders[:, None]
     sat = saturation
     ideal_plain = mode == "ideal" and not per_edge and sat is None
+    if per_edge and (loop is None or loop.into is None):
+        raise ValueError("`loop` with the edge slots is needed for packet drops (`make_loop(net, comm)`)")
     if mode == "ideal" and not ideal_plain and loop is None:
         raise ValueError("`loop` is needed for ideal communication with drops or saturation")
     if mode == "ideal" and sat is not None and (loop is None or not loop.forward_substitution) and not ideal_plain:
@@ -453,7 +481,7 @@ def rollout(
         return vm if net.exact_model and not noisy else _mv(plant.M_inv, p)
 
     def edge_mean(R):
-        return inv_deg[:, None] * jax.ops.segment_sum(R, dst, num_segments=N)
+        return inv_deg[:, None] * loop.edge_sum(R)
 
     def received(mq, sp_mean, ma):
         """Followers' received forcing ``K (q* + offsets) - F v* + M a*`` from neighbour means

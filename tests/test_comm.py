@@ -191,6 +191,16 @@ def test_masked_loop_is_exact(shape):
     assert (loop.wave is not None) == (shape == MESH)
 
 
+@pytest.mark.parametrize("shape", [CHAIN, MESH, (2, 2, 3)])
+def test_edge_sums_by_in_edge_slots_equal_the_scatter(shape):
+    net = scenario(shape, "nonlinear").network
+    loop = _discrete.make_loop(net)
+    R = np.random.default_rng(3).normal(size=(net.dst.shape[0], 9))
+    want = jax.ops.segment_sum(jnp.asarray(R), net.dst, num_segments=net.num_agents)
+    np.testing.assert_allclose(np.asarray(loop.edge_sum(jnp.asarray(R))), np.asarray(want), rtol=0, atol=1e-14)
+    assert loop.into.shape == (int(np.bincount(np.asarray(net.dst)).max()), net.num_agents)
+
+
 @pytest.mark.parametrize("kind", ["axis", "norm"])
 def test_saturated_loop_is_solved_by_forward_substitution(kind):
     """pdot_i = drift_i + sat(v_i + sum_e w_e pdot_src(e)), with some links down: the mesh's
