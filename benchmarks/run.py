@@ -371,6 +371,63 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   with bit-identical trajectories; `--xla_backend_optimization_level=1` on top and the legacy
   (non-thunk) CPU runtime changed nothing in a 20-run SAS sweep (25.0, 22.7, 22.8, 24.7 s).
   A fixed-step program compiles in 0.8-1.0 s whatever N (8 to 1024): its HLO is about 2700 lines.
+* 2026-12-17, session 13, profiled with `jax.profiler` (perfetto trace, time per XLA op per step):
+  * XLA's CPU backend hands reductions to YNNPACK, which is slow here: max_i |(qt_i, pt_i)| at
+    N = 16384 took 350 us (99 us with `--xla_cpu_experimental_ynn_fusion_type=-reduce`), and the
+    step's sup of it was 474 us of a 2.75 ms estimated-mode step at 128x128. Even the sum over a
+    row's 3 components is a YNN reduction. Now the sup is each agent's own running max, carried
+    elementwise and reduced once at the end; the tuning cost is an RK4 state per agent, summed
+    at the end; squared norms are column products. Same sup, cost to round-off. Estimated mode at
+    128x128 (0.6 h, best of 8, old and new code in alternating processes): 3.27 / 3.13 ms per step
+    before, 2.88 / 2.45 after. The XLA flag itself was not kept (it would have to be set before JAX
+    starts, for the user's whole process).
+  * Drops and saturation with ideal links on a mesh now use the network's wavefront solver with
+    the links' weights given per evaluation (`WavefrontSolver.solve(b, edge_w, post, args)`)
+    instead of topological levels that scatter into an (N, 3) carry. At 128x128 (0.6 h, best of 3,
+    alternated): drops 16.8 -> 13.4 and 18.8 -> 15.2 ms per step; saturation 13.4 -> 10.0 and
+    12.4 -> 11.5. That is less than the solve alone promised: XLA fuses the computation of the
+    post's arguments (drift, the unsaturated control) into the gather that lays them out by
+    wavefront, and runs it element by element (1.2 ms per evaluation). A shear (pad, reshape,
+    slice) instead of the gather: the same fusion, into the transpose (1.3 ms), and the
+    per-agent-gains adaptive run no faster (0.85 against 0.62 s); `lax.optimization_barrier`: XLA
+    removes it before fusion. Not kept.
+  * The saturated loop's padding cells see zero controls, where the norm saturation's
+    gradient was 0/0: NaN gradients. `Saturation("norm")` now takes the root of a safe value
+    (a test differentiates through the wavefronts).
+  * The robust loss's reverse pass (estimated links, one orbit): value and gradient 6-9x the
+    forward at N = 1024 (one state) and 7-10x at 8x8 with 4 states; delayed 12x at N = 1024. The
+    trace shows 900-1350 XLA ops per step backward against 190 forward, each about 1 us at these
+    sizes: the pass is op-bound. Tried, none kept: a custom VJP for the 3x3 products (the pads of
+    the column slices' transposes go, 1355 -> 904 ops per step, time unchanged); products as a
+    broadcast-and-reduce (the forward 4x slower); `jax.checkpoint` around each RK4 stage (value and
+    gradient 2-2.5x slower); forward mode over the 15 shared-gain parameters (`jax.jvp` under
+    `vmap`: 32x the forward at 8x8, batch 4); components-major (3, N) arrays (a chain of products
+    and its gradient: no better at N = 1024 or 16384).
+  * Tuning on a coarser grid: `python -m tuning.optimize --agents 64 --comm estimated
+    --filter-tau 0.05 --dt 0.0125` converged after 105 steps in 73.0 s whole process (0.52 s median
+    step) against 146.8 s at the default dt (97 steps, 1.32 s; the same session). The final gains
+    evaluated on the validation states at dt = 0.005 h: loss 0.047967 against 0.047965 for the
+    gains tuned at 0.005 h. Not made the default (still over 60 s, and the delayed mode's loss is
+    first-order in dt: 0.6 % off at 0.0125 h).
+  * The delayed mode converges at first order in dt (docs/model.md, the fixed-step simulator):
+    the 8x8 loss moves by 3.2e-3, 1.6e-3, 7.9e-4, 3.9e-4 as dt halves from 0.01 to 0.000625 h;
+    the estimated mode at fourth order (9.9e-5, 4.7e-6, 2.6e-7, 1.5e-8). The sent acceleration
+    jumps at t = 0 and at multiples of the delay, and steps are not split there. The peer has the
+    same semantics on the same grid, so it agrees to round-off and cannot show it.
+  * Packet drops: the per-edge means (`jax.ops.segment_sum`, a scatter-add: 0.28 ms for (E, 3) at
+    128x128, 0.23 ms each in the trace, two or three per evaluation) are one gather per in-edge slot
+    (0.13 ms). Drops at 128x128: 8.8-9.0 -> 7.6-7.7 ms per step (alternated runs, in a faster spell
+    of the machine than the wavefront numbers above).
+  * Still where the time goes (traces at 128x128): saturation, the fused gather of the loop's
+    arguments above (1.2 ms of an evaluation) and 255 row steps of about 7 us (the row's fusion,
+    stacking the row, two carry copies); drops, the same plus the packet (`cond`, 0.8 ms per
+    step); delayed with saturation and noise, the noise draw (threefry, 1.4 ms per packet at
+    N = 16384; the stream is fixed by docs/model.md); estimated, the evaluation's main fusion
+    (0.37 ms) and 12 copies of (N, 3) carries per step (about 0.3 ms).
+* 2026-12-17 04:32 UTC, `python -m benchmarks.run --only fixed` after the changes above: the
+  compiled solve 17.6x the peer delayed (18.3x before: no change there but the reductions, within
+  the machine's noise), 23.6x sampled, 13.6x estimated (12.2x), 5.0x drops (3.3x), 10.4x
+  saturation (6.6x), 10.5x delayed + saturation + noise (8.7x); the whole process 3.3x to 7.9x.
 """
 
 
