@@ -320,9 +320,10 @@ class Loop(eqx.Module):
 
 
 def make_loop(net: Network, comm: Comm | None = None, saturation: Saturation | None = None) -> Loop:
-    """The loop structures a run needs: only ideal communication with drops or saturation uses
-    them (the other modes have no loop; plain ideal uses the network's own solver).  With
-    ``comm`` None both are built."""
+    """The loop structures a run needs: the in-edge slots of the per-edge means with drops (any
+    mode), and the masked or saturated loop's solver with ideal communication and drops or
+    saturation (the other modes have no loop; plain ideal uses the network's own solver).  With
+    ``comm`` None all are built."""
     into = _in_edges(net) if comm is None or comm.lossy else None
     if comm is not None and not (comm.mode == "ideal" and (comm.lossy or saturation is not None)):
         return Loop(levels=None, chain_into=None, into=into)
