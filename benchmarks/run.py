@@ -428,6 +428,11 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   compiled solve 17.6x the peer delayed (18.3x before: no change there but the reductions, within
   the machine's noise), 23.6x sampled, 13.6x estimated (12.2x), 5.0x drops (3.3x), 10.4x
   saturation (6.6x), 10.5x delayed + saturation + noise (8.7x); the whole process 3.3x to 7.9x.
+* 2026-12-17, the default SAS sweep (`FORMATION_JAX_CACHE_DIR=off /usr/bin/time python -m
+  formation_jax.scalability --out DIR`: chains and meshes of 16 to 10^4 agents, four modes, 48
+  runs): 141.6 s whole process and 0.85 GB (the performance issue measured 7 minutes). The runs'
+  own times add up to 136.7 s: 1.2 s each below 1024 agents (compilation), and 90 s for the 16
+  runs at 4096 and 10^4 agents. The target is 2 minutes.
 """
 
 
