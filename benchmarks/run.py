@@ -433,6 +433,12 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   runs): 141.6 s whole process and 0.85 GB (the performance issue measured 7 minutes). The runs'
   own times add up to 136.7 s: 1.2 s each below 1024 agents (compilation), and 90 s for the 16
   runs at 4096 and 10^4 agents. The target is 2 minutes.
+* 2026-12-17, the fixed-step simulator's ideal links in the paper's setting (exact model, shared
+  mass and gains, no noise or saturation) take the loop's closed form (`Network.accelerations`)
+  instead of the wavefront solve at every evaluation: 100x100 one orbit 9.24 -> 4.12 s (c_N
+  equal to 15 digits, the final error to 1e-14; a test compares it with the explicit loop on a
+  300-agent chain). The default SAS sweep: 141.6 -> 127.8 s whole process (the ideal runs 41.8 ->
+  27.3 s; every c_N within 1.1e-14 of the previous run's). Still over the 2 minutes.
 """
 
 

@@ -475,6 +475,7 @@ def rollout(
     to_v, from_v = _mass_maps(net)
     # pdot = -K q + F v + f exactly (see the doc) when nothing breaks the cancellation.
     cancel = net.exact_model and not noisy and sat is None
+    closed_form = ideal_plain and cancel and net._closed_form(gains)
     want_cost = not save
 
     def v_true(p, vm):
@@ -614,6 +615,11 @@ def rollout(
         """Ideal links: the acceleration loop solved exactly.  Returns (pdot, u, and with drops what
         each edge now holds (E, 3n), else None)."""
         recv = None
+        if closed_form:
+            # The paper's setting: the loop's exact solution in closed form (`Network.accelerations`),
+            # O(N) and parallel instead of a forward substitution per evaluation.
+            a, _ = net.accelerations(t, q, p, gains, controls=False)
+            return a, a - _drift(plant, q, v_true(p, vm)), None
         if per_edge:
             live, held = d["live"][:, None], d["held"]
             rq, rp, _ = over_edges(d, qm, to_v(pm))

@@ -102,6 +102,23 @@ def test_fixed_step_ideal_matches_adaptive():
     assert np.abs(np.asarray(tr.u) - np.asarray(ideal.u)).max() < 1e-4
 
 
+def test_fixed_step_ideal_closed_form_equals_the_explicit_loop_on_a_long_chain():
+    """In the paper's setting the fixed-step ideal run takes the loop's closed form
+    (`Network.accelerations`); on a 300-agent chain, where an inexact loop would show as false
+    amplification, c_N, the loss and the final error equal those of the explicit forward
+    substitution to round-off."""
+    net = scenario((300,), "nonlinear").network
+    assert net.reduced
+    explicit = eqx.tree_at(lambda n: n.loop_target, net, None, is_leaf=lambda x: x is None)
+    assert not explicit.reduced
+    sc = scenario((300,), "nonlinear")
+    q0, p0 = (jnp.asarray(x) for x in sc.initial_state(0))
+    got, want = (_discrete.FixedStep(n, fj.Comm())(sc.gains, q0, p0) for n in (net, explicit))
+    for key in ("c_N", "loss", "final"):
+        np.testing.assert_allclose(float(got[key]), float(want[key]), rtol=1e-10)
+    assert 1.0 < float(got["c_N"]) < 2.0
+
+
 @pytest.mark.parametrize("mode,kw", [("sampled", {"sample_period": 0.02}), ("delayed", {"delay": 0.05})])
 def test_drop_probability_zero_equals_no_drops(mode, kw):
     sc = scenario(CHAIN, "nonlinear")
