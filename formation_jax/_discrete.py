@@ -15,10 +15,11 @@ inside one ``lax.scan`` (differentiable, vmappable, jit-compiled once per shape)
 * delayed signals are read from a ring buffer of the senders' transmitted
   (q, p, pdot) at the step grid by 4-point (cubic) Lagrange interpolation;
 * with ideal communication the acceleration loop is still solved exactly:
-  the network's loop solver when nothing else changes, a masked forward
+  its closed form in the paper's setting (exact model, shared mass and gains, no noise), the
+  network's loop solver when nothing else changes, a masked forward
   substitution over the edges that are up when packets drop, and a nonlinear
-  forward substitution ``pdot_i = drift_i + sat(v_i + mean_j pdot_j)`` by
-  topological levels under saturation;
+  forward substitution ``pdot_i = drift_i + sat(v_i + mean_j pdot_j)`` under
+  saturation (both by the wavefronts on a mesh, by topological levels otherwise);
 * the running cost of docs/model.md's loss is an extra RK4 state, and the sup of
   max_i |(qt_i, pt_i)| over the step grid is carried for c_N.
 """
