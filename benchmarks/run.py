@@ -439,6 +439,12 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   equal to 15 digits, the final error to 1e-14; a test compares it with the explicit loop on a
   300-agent chain). The default SAS sweep: 141.6 -> 127.8 s whole process (the ideal runs 41.8 ->
   27.3 s; every c_N within 1.1e-14 of the previous run's). Still over the 2 minutes.
+* 2026-12-17, the wavefront loops' arguments materialised before the layout gather, by a dot with
+  the identity (XLA on CPU always writes a dot's output to a buffer; exact for finite values):
+  128x128, 0.6 h, best of 3, alternated with the previous commit: drops 7.4 / 8.3 -> 6.3 / 6.5 ms
+  per step, saturation 6.2 / 5.9 / 5.5 -> 5.4 / 5.4 / 5.2. The same identity dot on the network's
+  own loop solve in the adaptive explicit loop (per-agent gains, 128x128, 1.2 h) made that one
+  slower (0.38-0.40 -> 0.41-0.47 s), so it is only used by the fixed-step loops.
 """
 
 

@@ -304,7 +304,7 @@ class Loop(eqx.Module):
             _, a = jax.lax.associative_scan(combine, (w, b))
             return a
         if self.wave is not None:
-            return self.wave.solve(b, edge_w)
+            return self.wave.solve(_materialized(b), edge_w)
         return self.levels(b, edge_w)
 
     @property
@@ -316,8 +316,20 @@ class Loop(eqx.Module):
         """Exact ``a_i = post(sum_e w_e a_src(e), *args_i)``, agent after agent in a topological
         order (wavefronts on a mesh, levels otherwise); ``like`` gives the shape and dtype."""
         if self.wave is not None:
-            return self.wave.solve(like, edge_w, post=post, args=args)
+            return self.wave.solve(like, edge_w, post=post, args=tuple(_materialized(x) for x in args))
         return self.levels(like, edge_w, post=post, args=args)
+
+
+def _materialized(x):
+    """``x``, computed into a buffer of its own before the wavefront layout gathers it.
+
+    XLA on CPU fuses an elementwise producer into the gather that reads it and then runs it
+    element by element: laying out the saturated loop's arguments cost 1.2 ms of a 128x128
+    evaluation.  A dot's output is always materialised, and against the identity it is ``x``
+    exactly (for finite ``x``): saturation 20-27 % and drops 10 % faster per step
+    (benchmarks/RESULTS.md; `lax.optimization_barrier` is removed before fusion)."""
+    flat = x.reshape(x.shape[0], -1)
+    return jnp.dot(flat, jnp.eye(flat.shape[1], dtype=x.dtype)).reshape(x.shape)
 
 
 def make_loop(net: Network, comm: Comm | None = None, saturation: Saturation | None = None) -> Loop:
