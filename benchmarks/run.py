@@ -445,6 +445,10 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   per step, saturation 6.2 / 5.9 / 5.5 -> 5.4 / 5.4 / 5.2. The same identity dot on the network's
   own loop solve in the adaptive explicit loop (per-agent gains, 128x128, 1.2 h) made that one
   slower (0.38-0.40 -> 0.41-0.47 s), so it is only used by the fixed-step loops.
+* 2026-12-17 05:44 UTC, `python -m benchmarks.run --only fixed` on the final code of the session
+  (after the materialised arguments): the compiled solve 18.7x the peer delayed, 24.0x sampled,
+  12.9x estimated, 6.8x drops (18.7 s, 32.0 s at 04:32), 12.5x saturation (9.97 s, 14.5 s),
+  8.9x delayed + saturation + noise; the whole process 5.0x to 7.8x in every row.
 """
 
 
