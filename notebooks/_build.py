@@ -182,7 +182,7 @@ tune = nb(
         "(`--gains-kind`) at 64 agents, each until converged or 200 steps, with delayed links (H = 0.05 h) and with "
         "estimated accelerations (tau = 0.05 h), and evaluates them without retuning on fresh initial states at 64 "
         "and at 4096 agents (a field at the big mesh's coordinates, per-agent gains from the nearest small agent). "
-        "It takes about half an hour, so this notebook reads the table it wrote (docs/gain_study.csv). "
+        "It takes about 22 minutes, so this notebook reads the table it wrote (docs/gain_study.csv). "
         "`lag loss` is the loss of a run that starts exactly on the reference: what the link alone costs.",
         "import csv\nimport os\n\n"
         "with open(os.path.join(os.path.dirname(fj.__file__), '..', 'docs', 'gain_study.csv')) as fh:\n"

@@ -16,7 +16,7 @@ The paper's gains are the baseline.  Writes one CSV row per (setting, gains) to 
 states (mean over ``--eval-batch`` states), the worst c_N there, the loss of a run that starts
 exactly on the reference (``lag_loss``: what the link alone costs, with no initial error to
 remove), and the tuning run's steps and seconds.  With ``--gains-dir DIR`` each tuned run's
-gains.json is kept in ``DIR/<setting>-<kind>/``.  Takes about 15 minutes on two cores.
+gains.json is kept in ``DIR/<setting>-<kind>/``.  Takes about 22 minutes on two cores.
 """
 
 from __future__ import annotations
@@ -125,10 +125,9 @@ def lag_loss(scenario: fj.Scenario, delay: float, num: int = 4001) -> float:
 def study(settings=tuple(SETTINGS), kinds=KINDS, eval_batch=4, gains_dir=None, log=print) -> list[dict]:
     """The rows of the study (FIELDS), the paper's gains first in each setting."""
     rows = []
+    small, big = fj.paper_sff((8, 8)), fj.paper_sff((64, 64))
     for name in settings:
         setting = SETTINGS[name]
-        small = fj.paper_sff((8, 8))
-        big = fj.paper_sff((64, 64))
         runs = [("paper", small.gains, big.gains, float("nan"), 0, "-", 0.0)]
         for kind in kinds:
             cfg = TuneConfig(gains_kind=kind, **setting)
