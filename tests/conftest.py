@@ -4,12 +4,20 @@ import shutil
 import tempfile
 
 # The tests compile hundreds of small programs and run most of them for milliseconds, so XLA's
-# compile time dominates them.  LLVM's expensive optimisation passes take about a fifth of it
-# (measured: the adjoint and reduced-loop tests 83 -> 67 s, the notebooks 151 -> 143 s) and make no
-# difference to the numbers (XLA keeps IEEE semantics without them; adaptive, delayed and estimated
-# runs of the 8x8 mesh were checked bit for bit); users' runs keep XLA's defaults.  Set before JAX starts
-# its backend, here and, through the environment, in every worker, kernel and subprocess.
-_FAST_COMPILE = "--xla_llvm_disable_expensive_passes=true"
+# compile time dominates them (about 400 of the suite's 740 CPU seconds).  Two XLA flags cut it:
+# * LLVM's expensive optimisation passes off: about a fifth of the compile time (the adjoint and
+#   reduced-loop tests 83 -> 67 s, the notebooks 151 -> 143 s), no difference to the numbers
+#   (adaptive, delayed and estimated runs of the 8x8 mesh checked bit for bit);
+# * XLA CPU's older elemental emitters instead of its fusion emitters: about a third of the
+#   backend compile time (8x8 mesh: a delayed and an estimated program 1.18 -> 0.82 s, two
+#   adaptive ones 3.15 -> 2.03 s; the whole suite 380 -> 325 s on 2 cores).  These are two
+#   code generators of the same HLO; they round differently in the last bit (delayed, sampled,
+#   drops, saturated runs and a loss gradient of the 8x8 mesh differ by 1 ulp here and there;
+#   adaptive ideal, estimated and per-agent runs are bit for bit equal).  No test's tolerance is
+#   that tight, and tests of bit-for-bit reproducibility compare runs under the same flags.
+# Users' runs keep XLA's defaults.  Set before JAX starts its backend, here and, through the
+# environment, in every worker, kernel and subprocess.
+_FAST_COMPILE = "--xla_llvm_disable_expensive_passes=true --xla_cpu_use_fusion_emitters=false"
 if _FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FAST_COMPILE).strip()
 
