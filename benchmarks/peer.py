@@ -41,7 +41,16 @@ JB0 = np.array([[0, 1.0615, 0], [-1.0615, 0, 0], [0, 0, 0]])
 
 
 class PeerNetwork:
-    def __init__(self, shape, K=K0, Jbar=JB0, Rbar=RB0, n0=N0, mu=MU, d=5.0, rho=1e-2):
+    """The paper's network, adaptive RK45 (module doc).
+
+    ``K`` and ``Rbar`` are (3, 3) or per agent (N, 3, 3); ``mass`` (N,) gives per-agent masses
+    (M_i = m_i I, G_i = m_i G, U_i = m_i U; followers match their neighbours' velocities and
+    accelerations, so the loop is solved for accelerations ``alpha = M^-1 b + W alpha``);
+    ``model`` is the controller's model of the nonlinear spacecraft (``"nonlinear"`` or the
+    linear ``"cw"``: then the controller cancels the CW drift, not the true one).
+    """
+
+    def __init__(self, shape, K=K0, Jbar=JB0, Rbar=RB0, n0=N0, mu=MU, d=5.0, rho=1e-2, mass=None, model="nonlinear"):
         self.shape = tuple(shape)
         D = len(self.shape)
         self.N = N = int(np.prod(self.shape))
@@ -63,7 +72,13 @@ class PeerNetwork:
         W = sp.csc_matrix((self.invQ[rows, 0], (rows, cols)), shape=(N, N))
         A = (sp.identity(N, format="csc") - W).tocsc()
         self.lu = spl.splu(A, permc_spec="NATURAL", diag_pivot_thresh=0.0)
-        self.K, self.F = np.asarray(K), np.asarray(Jbar) - np.asarray(Rbar)
+        self.K, self.F = np.asarray(K, float), np.asarray(Jbar, float) - np.asarray(Rbar, float)
+        self.per_agent = self.K.ndim == 3 or self.F.ndim == 3
+        self.m = np.ones((N, 1)) if mass is None else np.asarray(mass, float).reshape(N, 1)
+        self.hetero_mass = mass is not None
+        if model not in ("nonlinear", "cw"):
+            raise ValueError(f"`model` must be 'nonlinear' or 'cw', got {model!r}")
+        self.model = model
         self.n0, self.mu, self.d, self.rho = n0, mu, d, rho
         self.r0 = (mu / n0**2) ** (1 / 3)
         self.G = np.array([[0, -2 * n0, 0], [2 * n0, 0, 0], [0, 0, 0]])
@@ -84,6 +99,23 @@ class PeerNetwork:
         g[:, :2] -= self.n0**2 * q[:, :2]
         return g
 
+    def grad_u_cw(self, q):
+        """The CW model's grad U: n0^2 (-3 x, 0, z)."""
+        return self.n0**2 * q * np.array([-3.0, 0.0, 1.0])
+
+    @staticmethod
+    def hetero(shape, gain_spread=0.0, mass_spread=0.0, seed=0, model="nonlinear"):
+        """docs/model.md's heterogeneous network: ``rng = default_rng(seed)`` draws the masses
+        U[1 - s, 1 + s] (if any), then k_i and r_i (K_i = k_i K0, Rb_i = r_i Rb0)."""
+        N = int(np.prod(shape))
+        rng = np.random.default_rng(seed)
+        mass = rng.uniform(1 - mass_spread, 1 + mass_spread, N) if mass_spread > 0 else None
+        K, Rb = K0, RB0
+        if gain_spread > 0:
+            K = rng.uniform(1 - gain_spread, 1 + gain_spread, N)[:, None, None] * K0
+            Rb = rng.uniform(1 - gain_spread, 1 + gain_spread, N)[:, None, None] * RB0
+        return PeerNetwork(shape, K=K, Rbar=Rb, mass=mass, model=model)
+
     def neighbour_sum(self, x):
         grid = x.reshape(self.shape + (3,))
         out = np.zeros_like(grid)
@@ -97,14 +129,25 @@ class PeerNetwork:
 
     def accelerations(self, t, q, p):
         qr, vr, ar = self.reference(t)
+        m = self.m
         qs = np.where(self.leader, qr + self.formation, self.invQ * self.neighbour_sum(q) + self.mean_off)
-        ps = np.where(self.leader, vr, self.invQ * self.neighbour_sum(p))
-        gu = self.grad_u(q)
-        gp = p @ self.G.T
+        ps = np.where(self.leader, m * vr, m * (self.invQ * self.neighbour_sum(p / m)))
+        gu = m * self.grad_u(q)
+        gp = p @ self.G.T  # G_i M_i^-1 p_i = G p_i
         drift = -gu - gp
-        u0 = gu + gp - (q - qs) @ self.K.T + (p - ps) @ self.F.T
-        b = drift + u0 + np.where(self.leader, ar, 0.0)
-        pdot = self.lu.solve(b)
+        gu_model = gu if self.model == "nonlinear" else m * self.grad_u_cw(q)
+        if self.per_agent:
+            K = np.broadcast_to(self.K, (self.N, 3, 3))
+            F = np.broadcast_to(self.F, (self.N, 3, 3))
+            fb = -np.einsum("nij,nj->ni", K, q - qs) + np.einsum("nij,nj->ni", F, (p - ps) / m)
+        else:
+            fb = -(q - qs) @ self.K.T + ((p - ps) / m) @ self.F.T
+        u0 = gu_model + gp + fb
+        b = drift + u0 + np.where(self.leader, m * ar, 0.0)
+        if self.hetero_mass:  # accelerations: alpha = M^-1 b + W alpha, pdot = M alpha
+            pdot = m * self.lu.solve(b / m)
+        else:
+            pdot = self.lu.solve(b)
         return pdot, pdot - drift
 
     def rhs(self, t, y):
@@ -113,12 +156,13 @@ class PeerNetwork:
         p = y[3 * N : 6 * N].reshape(N, 3)
         pdot, u = self.accelerations(t, q, p)
         out = np.empty_like(y)
-        out[: 3 * N] = p.ravel()
+        out[: 3 * N] = (p / self.m).ravel()
         out[3 * N : 6 * N] = pdot.ravel()
         if y.size > 6 * N:  # running cost of docs/model.md's loss
             qr, vr, ar = self.reference(t)
             qref = qr + self.formation
-            uff = ar + self.grad_u(qref) + vr @ self.G.T
+            m = self.m
+            uff = m * ar + m * self.grad_u(qref) + (m * vr) @ self.G.T
             out[6 * N] = (np.sum((q - qref) ** 2) + self.rho * np.sum((u - uff) ** 2)) / N
         return out
 
@@ -126,7 +170,7 @@ class PeerNetwork:
         rng = np.random.default_rng(seed)
         qr, vr, _ = self.reference(0.0)
         q = qr + self.formation + rng.uniform(-1, 1, (self.N, 3))
-        p = np.broadcast_to(vr, (self.N, 3)) + rng.uniform(-0.5, 0.5, (self.N, 3))
+        p = self.m * vr + rng.uniform(-0.5, 0.5, (self.N, 3))
         return q, p
 
     def solve(self, q0, p0, t_final, rtol=1e-6, atol=1e-6, with_cost=False):
@@ -183,6 +227,8 @@ class PeerFixedStep:
         dt_max=0.005,
         seed=0,
     ):
+        if net.per_agent or net.hetero_mass or net.model != "nonlinear":
+            raise ValueError("the fixed-step peer covers shared gains and masses and the exact model only")
         self.net, self.mode = net, mode
         self.H, self.tau, self.drop, self.umax = delay, filter_tau, drop_prob, umax
         self.q_std, self.p_std = q_std, p_std
@@ -422,10 +468,14 @@ def main(argv=None):
     ap.add_argument("--noise-p", type=float, default=0.0)
     ap.add_argument("--num-saves", type=int, default=201)
     ap.add_argument("--dt", type=float, default=0.005)
+    ap.add_argument("--gain-spread", type=float, default=0.0, help="per-agent K, Rbar (adaptive peer)")
+    ap.add_argument("--mass-spread", type=float, default=0.0, help="per-agent masses (adaptive peer)")
+    ap.add_argument("--hetero-seed", type=int, default=0)
+    ap.add_argument("--model", default="nonlinear", choices=["nonlinear", "cw"], help="the controller's model")
     args = ap.parse_args(argv)
     shape = tuple(int(r) for r in args.mesh.split("x"))
     t0 = time.perf_counter()
-    net = PeerNetwork(shape)
+    net = PeerNetwork.hetero(shape, args.gain_spread, args.mass_spread, args.hetero_seed, args.model)
     q0, p0 = net.initial_state(0)
     T = 2 * np.pi / N0
     if args.comm is None:

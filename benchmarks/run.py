@@ -807,6 +807,131 @@ def worker_fixed_peer(mesh, setting):
     return dict(run_s=run_s, steps=200 * fixed.stride, N=net.N, final=q[-1][-1].tolist(), peak_mb=_peak_mb())
 
 
+EXPLICIT = {
+    "per-agent gains": ["--gain-spread", "0.2"],
+    "per-agent masses": ["--mass-spread", "0.2"],
+    "CW model, nonlinear truth": ["--model", "cw", "--truth", "nonlinear"],
+}
+EXPLICIT_TOL = 1e-8  # the simulate command's default rtol = atol
+
+
+def _explicit_kwargs(setting):
+    """EXPLICIT[setting] as keywords of `formation_jax.paper_sff` (and of `PeerNetwork.hetero`)."""
+    flags = dict(zip(EXPLICIT[setting][::2], EXPLICIT[setting][1::2]))
+    kw = {k[2:].replace("-", "_"): float(v) for k, v in flags.items() if k.endswith("spread")}
+    model = flags.get("--model", "nonlinear")
+    return kw, model
+
+
+def worker_explicit_jax(mesh, setting, repeats):
+    """The compiled adaptive solve (201 saves, one orbit, Tsit5) of a setting that needs the loop
+    solved explicitly at every evaluation (per-agent gains or masses, a model that is not the plant)."""
+    import jax
+    import jax.numpy as jnp
+
+    import formation_jax as fj
+
+    kw, model = _explicit_kwargs(setting.replace("_", " "))
+    truth = {"model": model, "truth": "nonlinear"} if model != "nonlinear" else {}
+    sc = fj.paper_sff(_shape(mesh), **kw, **truth)
+    assert not sc.network._closed_form(sc.gains)
+    q0, p0 = (jnp.asarray(a) for a in sc.initial_state(0))
+    ts = jnp.linspace(0.0, sc.t_final, 201)
+    tol = EXPLICIT_TOL
+
+    def run(q0, p0):
+        q, p, result, steps = fj.solve(sc.network, sc.gains, q0, p0, ts, rtol=tol, atol=tol, max_steps=100_000)
+        return q[-1], result, steps
+
+    t = time.perf_counter()
+    compiled = jax.jit(run).lower(q0, p0).compile()
+    compile_s = time.perf_counter() - t
+    times = []
+    for _ in range(int(repeats)):
+        t = time.perf_counter()
+        qf, _, steps = jax.block_until_ready(compiled(q0, p0))
+        times.append(time.perf_counter() - t)
+    q_ref, _ = sc.network.reference(sc.t_final)
+    err = float(jnp.abs(qf - q_ref).max())
+    return dict(
+        compile_s=compile_s,
+        run_s=min(times),
+        steps=int(steps),
+        N=sc.graph.num_agents,
+        final_err=err,
+        peak_mb=_peak_mb(),
+    )
+
+
+def worker_explicit_peer(mesh, setting):
+    from benchmarks.peer import N0, PeerNetwork
+
+    kw, model = _explicit_kwargs(setting.replace("_", " "))
+    net = PeerNetwork.hetero(_shape(mesh), model=model, **kw)
+    q0, p0 = net.initial_state(0)
+    T = 2 * np.pi / N0
+    t = time.perf_counter()
+    y, steps, nfev = net.solve(q0, p0, T, EXPLICIT_TOL, EXPLICIT_TOL)
+    run_s = time.perf_counter() - t
+    qf = y[: 3 * net.N].reshape(-1, 3)
+    err = float(np.abs(qf - (net.reference(T)[0] + net.formation)).max())
+    return dict(run_s=run_s, steps=steps, nfev=nfev, N=net.N, final_err=err, peak_mb=_peak_mb())
+
+
+def _explicit_section(lines, mesh):
+    """Per-agent gains, masses and a mismatched model: the loop solved at every evaluation."""
+    lines += [
+        f"## The explicit loop: per-agent gains, masses, model mismatch ({mesh}, one orbit, 201 saves)\n",
+        "Where the loop has no closed form the acceleration loop is solved at every evaluation of the "
+        "vector field (wavefronts on a mesh). formation_jax's compiled adaptive solve (Tsit5, second call, "
+        f"best of 2) against `benchmarks.peer.PeerNetwork` (SciPy RK45, SuperLU solve of the loop), both at "
+        f"rtol = atol = {EXPLICIT_TOL:g} (the simulate command's default). Whole process: "
+        "`python -m formation_jax.simulate --mesh M FLAGS --num-saves 201 --out F` (cold compilation cache, "
+        "the contractivity check of per-agent gains included) against `python -m benchmarks.peer --mesh M "
+        "FLAGS` (`python -m benchmarks.run --only explicit`). Measured "
+        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.\n",
+        "| setting | flags | steps | compile s | solve s | peer steps | peer s | solve vs peer | agent-steps/s "
+        "| peak MB | peer peak MB | final max abs q error km (ours, peer) | whole s | peer whole s | whole vs peer |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, flags in EXPLICIT.items():
+            key = name.replace(" ", "_")
+            ours = _spawn("explicit-jax", mesh, key, 2)
+            peer = _spawn("explicit-peer", mesh, key)
+            print("explicit", name, ours, peer, flush=True)
+            if "error" in ours or "error" in peer:
+                lines.append(f"| {name} | error: {ours.get('error', '')} {peer.get('error', '')} |")
+                continue
+            sim = [sys.executable, "-m", "formation_jax.simulate", "--mesh", mesh, *flags, "--num-saves", "201"]
+            w, rc, _ = _wall([*sim, "--out", os.path.join(tmp, "out.npz")], env={CACHE_ENV: os.path.join(tmp, key)})
+            peer_flags = [f for f in flags if f not in ("--truth", "nonlinear")]
+            wp, rcp, _ = _wall(
+                [
+                    sys.executable,
+                    "-m",
+                    "benchmarks.peer",
+                    "--mesh",
+                    mesh,
+                    *peer_flags,
+                    "--rtol",
+                    str(EXPLICIT_TOL),
+                    "--atol",
+                    str(EXPLICIT_TOL),
+                ]
+            )
+            if rc or rcp:
+                w = wp = float("nan")
+            rate = ours["N"] * ours["steps"] / ours["run_s"]
+            lines.append(
+                f"| {name} | `{' '.join(flags)}` | {ours['steps']} | {ours['compile_s']:.1f} | {ours['run_s']:.2f} | "
+                f"{peer['steps']} | {peer['run_s']:.1f} | {peer['run_s'] / ours['run_s']:.1f}x | {rate:.3g} | "
+                f"{ours['peak_mb']:.0f} | {peer['peak_mb']:.0f} | {ours['final_err']:.3g}, {peer['final_err']:.3g} | "
+                f"{w:.1f} | {wp:.1f} | {wp / w:.1f}x |"
+            )
+    lines.append("")
+
+
 def _fixed_step(lines, mesh, whole=True):
     """The off-ideal section: every setting, ours and the peer side by side."""
     lines += [
@@ -855,6 +980,8 @@ WORKERS = {
     "contractivity": worker_contractivity,
     "fixed-jax": worker_fixed_jax,
     "fixed-peer": worker_fixed_peer,
+    "explicit-jax": worker_explicit_jax,
+    "explicit-peer": worker_explicit_peer,
     "forward-jax": worker_forward_jax,
     "forward-peer": worker_forward_peer,
     "grad-jax": worker_grad_jax,
@@ -1064,8 +1191,9 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "RESULTS.md"))
     ap.add_argument(
         "--only",
-        choices=["fixed", "progress", "contractivity", "tuning"],
+        choices=["fixed", "explicit", "progress", "contractivity", "tuning"],
         help="run one section and replace it in --out (fixed: the off-ideal fixed-step settings at 128x128; "
+        "explicit: per-agent gains, masses and model mismatch at 128x128; "
         "progress: the progress bar's cost; contractivity: the check of per-agent gains; tuning: the "
         "README's tuning runs at 64 agents)",
     )
@@ -1081,6 +1209,7 @@ def main(argv=None):
         section = []
         sections = {
             "fixed": _fixed_step,
+            "explicit": _explicit_section,
             "progress": _progress_section,
             "contractivity": _contractivity_section,
             "tuning": _tuning_section,
@@ -1181,6 +1310,8 @@ def main(argv=None):
         lines.append(f"error: {g.get('error', '')} {fd.get('error', '')}\n")
 
     _fixed_step(lines, "32x32" if args.quick else "128x128", whole=not args.quick)
+    if not args.quick:
+        _explicit_section(lines, "128x128")
     _contractivity_section(lines, "32x32" if args.quick else "128x128")
     if not args.quick:
         whole = _whole_processes(lines)

@@ -483,7 +483,7 @@ def rollout(
     inv_deg = net.inv_degree
     dst, src = net.dst, net.src
     model, plant = net.model, net.plant
-    K, F = gains.K, gains.Jbar - gains.Rbar
+    K, F = gains.K, gains.F
     Mm = model.M
     to_v, from_v = _mass_maps(net)
     # pdot = -K q + F v + f exactly (see the doc) when nothing breaks the cancellation.

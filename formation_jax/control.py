@@ -23,6 +23,7 @@ import os
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from . import _checks
@@ -53,6 +54,14 @@ class Gains(eqx.Module):
     def per_agent(self) -> bool:
         return self.K.ndim == 3 or self.Jbar.ndim == 3 or self.Rbar.ndim == 3
 
+    @property
+    def F(self) -> jax.Array:
+        """F = Jbar - Rbar, (n, n), or (N, n, n) when either is per agent (the other broadcast)."""
+        J, R = jnp.asarray(self.Jbar), jnp.asarray(self.Rbar)
+        if J.ndim != R.ndim:
+            J, R = jnp.broadcast_arrays(J, R)
+        return J - R
+
     def to_dict(self) -> dict:
         if self.per_agent:
             raise ValueError("`to_dict` writes the shared (n x n) gains of gains.json; these are per agent")
@@ -76,7 +85,7 @@ def feedback(model: Agents, gains: Gains, q, p, q_star, p_star):
 
     ``model`` is the controller's model of the agents (the plant by default).
     """
-    F = gains.Jbar - gains.Rbar
+    F = gains.F
     v = model.velocity(p)
     return (
         model.grad_potential(q)

@@ -172,7 +172,7 @@ class Network(eqx.Module):
         q_star = jnp.where(lead, qr[None, :] + self.formation, self.neighbour_mean(q) + self.mean_offsets)
         p_star = jnp.where(lead, p_r, self.received_momentum(p))
         if self.exact_model:
-            F = gains.Jbar - gains.Rbar
+            F = gains.F
             b = -_matvec(gains.K, q - q_star) + _matvec(F, model.velocity(p - p_star))
             drift = self.plant.drift(q, p) if controls else None
         else:
@@ -220,7 +220,7 @@ class Network(eqx.Module):
         """``[[-K^T, 0], [(F M0^-1)^T, M0^-T]]``, (2n, 2n): ``[e_q, e_p] @ B = [pdot, qdot]`` (see below)."""
         n = self.n
         Minv = self.model.M_inv
-        F = gains.Jbar - gains.Rbar
+        F = gains.F
         return jnp.block([[-gains.K.T, jnp.zeros((n, n), Minv.dtype)], [(F @ Minv).T, Minv.T]])
 
     def _reduced_rates(self, t, q, p, gains: Gains):

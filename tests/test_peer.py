@@ -68,3 +68,29 @@ def test_packets_on_the_step_grid_give_consistent_gradients():
     loss = jax.jit(loss)  # one program for both differences
     fd = (loss(1.0 + h) - loss(1.0 - h)) / (2 * h)
     np.testing.assert_allclose(grad, fd, rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [dict(gain_spread=0.2), dict(mass_spread=0.3), dict(model="cw"), dict(gain_spread=0.2, mass_spread=0.3, model="cw")],
+    ids=["gains", "masses", "cw model", "all three"],
+)
+def test_explicit_loop_accelerations_match_the_numpy_peer(kw):
+    """The settings that need the explicit loop (per-agent gains or masses, a controller model that
+    is not the plant): the network's accelerations and controls at a perturbed state equal the
+    peer's (its own SuperLU solve of the loop, velocities matched when masses differ)."""
+    model = kw.get("model", "nonlinear")
+    spreads = {k: kw[k] for k in ("gain_spread", "mass_spread") if k in kw}
+    truth = {"truth": "nonlinear", "model": "cw"} if model == "cw" else {}
+    sc = fj.paper_sff(MESH, hetero_seed=3, **spreads, **truth)
+    peer = PeerNetwork.hetero(MESH, seed=3, model=model, **spreads)
+    q0, p0 = sc.initial_state(1)
+    pq, pp = peer.initial_state(1)
+    np.testing.assert_allclose(pp, p0, rtol=0, atol=1e-12)  # the same draws and reference momenta
+    np.testing.assert_allclose(pq, q0, rtol=0, atol=1e-12)
+    for t in (0.0, 1.3):
+        pdot, u = sc.network.accelerations(jnp.asarray(t), jnp.asarray(q0), jnp.asarray(p0), sc.gains)
+        ppdot, pu = peer.accelerations(t, q0, p0)
+        np.testing.assert_allclose(pdot, ppdot, rtol=0, atol=1e-9 * np.abs(ppdot).max())
+        np.testing.assert_allclose(u, pu, rtol=0, atol=1e-9 * np.abs(pu).max())
+    assert not sc.network._closed_form(sc.gains) or not spreads  # these settings use the explicit loop
