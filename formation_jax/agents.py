@@ -170,12 +170,15 @@ class Agents(eqx.Module):
         return jax.vmap(self.potential)(q, self.potential_params)
 
     def grad_potential(self, q):
-        """grad U_i(q_i) for every agent, (N, n): the potential's own ``gradient(q)`` of the
-        stacked (N, n) positions when it has one (`HillPotential`), else autodiff."""
+        """grad U_i(q_i) for every agent, (N, n): the potential's own ``gradient`` of the
+        stacked (N, n) positions when it has one (`HillPotential`, `CWPotential`, `SSPotential`,
+        and `ScaledPotential` of per-agent masses), else autodiff."""
         if self.potential_params is None:
             if hasattr(self.potential, "gradient"):
                 return self.potential.gradient(q)
             return jax.vmap(jax.grad(self.potential))(q)
+        if isinstance(self.potential, ScaledPotential):
+            return self.potential.gradient(q, self.potential_params)
         return jax.vmap(jax.grad(self.potential))(q, self.potential_params)
 
     def gyro_damping(self, v):
@@ -257,6 +260,11 @@ class CWPotential(eqx.Module):
     def __call__(self, q):
         return -1.5 * self.n0**2 * q[0] ** 2 + 0.5 * self.n0**2 * q[2] ** 2
 
+    def gradient(self, q):
+        """grad U of stacked positions (N, 3): n0^2 (-3 x, 0, z) (elementwise, see `HillPotential.gradient`)."""
+        k = self.n0**2 * jnp.asarray([-3.0, 0.0, 1.0], q.dtype)
+        return q * k[(None,) * (q.ndim - 1)]
+
 
 class SSPotential(eqx.Module):
     """Schweighart-Sedwick linearised J2 potential in the Hill frame:
@@ -275,6 +283,11 @@ class SSPotential(eqx.Module):
     def __call__(self, q):
         return -0.5 * (5 * self.c**2 - 2) * self.n0**2 * q[0] ** 2 + 0.5 * (self.n0 * self.c) ** 2 * q[2] ** 2
 
+    def gradient(self, q):
+        """grad U of stacked positions (N, 3): (-(5 c^2 - 2) n0^2 x, 0, (n0 c)^2 z)."""
+        k = jnp.asarray([-(5 * self.c**2 - 2) * self.n0**2, 0.0, (self.n0 * self.c) ** 2], q.dtype)
+        return q * k[(None,) * (q.ndim - 1)]
+
 
 def ss_coefficient(inclination_deg: float, n0: float = N0, mu: float = MU) -> float:
     """c = sqrt(1 + s), s = 3 J2 Re^2 / (8 r0^2) (1 + 3 cos 2i), of the Schweighart-Sedwick model."""
@@ -290,6 +303,12 @@ class ScaledPotential(eqx.Module):
 
     def __call__(self, q, theta):
         return theta * self.base(q)
+
+    def gradient(self, q, theta):
+        """theta_i grad U(q_i) of stacked positions (N, n) and parameters (N,): the base
+        potential's own ``gradient`` when it has one, else autodiff."""
+        base = self.base.gradient(q) if hasattr(self.base, "gradient") else jax.vmap(jax.grad(self.base))(q)
+        return theta[:, None] * base
 
 
 def hill(model: str = "nonlinear", n0: float = N0, mu: float = MU, mass=None, inclination: float = 55.0) -> Agents:

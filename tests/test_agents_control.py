@@ -91,6 +91,22 @@ def test_hill_potential_gradient_is_autodiff_of_the_potential():
     np.testing.assert_allclose(scaled.grad_potential(q), jax.vmap(jax.grad(pot))(q, theta), rtol=1e-15)
 
 
+@pytest.mark.parametrize("model", ["nonlinear", "cw", "j2"])
+def test_closed_form_gradients_of_the_linear_and_scaled_potentials(model):
+    """CWPotential, SSPotential and ScaledPotential (per-agent masses) have closed-form gradients,
+    used by grad_potential: equal to autodiff of the potentials themselves."""
+    q = jax.random.uniform(jax.random.PRNGKey(4), (200, 3), minval=-2000.0, maxval=2000.0)
+    plain = fj.hill(model)
+    auto = jax.vmap(jax.grad(plain.potential))(q)
+    scale = fj.MU / fj.orbit_radius() ** 2 if model == "nonlinear" else np.abs(auto).max()
+    np.testing.assert_allclose(plain.grad_potential(q), auto, rtol=0, atol=1e-14 * scale)
+    m = np.linspace(0.8, 1.2, 200)
+    heavy = fj.hill(model, mass=m)
+    auto = jax.vmap(jax.grad(heavy.potential))(q, jnp.asarray(m))
+    np.testing.assert_allclose(heavy.grad_potential(q), auto, rtol=0, atol=1e-14 * scale)
+    assert hasattr(heavy.potential, "gradient") and hasattr(plain.potential, "gradient")
+
+
 def test_spd_inverse_is_the_inverse_and_its_derivative():
     """The elementwise SPD inverse of the mass matrices (shared and per agent) against LAPACK's,
     with its derivative, and it lowers without a LAPACK call."""
