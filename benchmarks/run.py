@@ -74,6 +74,25 @@ inside one process, alternating the variants.
 - Tried and dropped: the notebooks first in the queue (389 s, no better); XLA backend optimisation
   level 0 for the notebooks (the sweep cell 25.6 -> 36.3 s: slower programs cost more than the
   compiles save).
+- 2026-12-17: measured where the suite's CPU time goes (a pytest plugin listening to
+  `jax.monitoring`'s compile events in every worker): of 742 CPU seconds, XLA backend compiles take
+  300 s in the workers alone (1639 programs, 1229 of them missed by the session cache), tracing and
+  lowering 95 s; the notebooks' kernels and the command subprocesses compile on top of that. The
+  largest programs are the adaptive solve (`_run`, 79 s), the gradients (63 s), the fixed-step
+  rollout (50 s) and diffrax's own solve (24 s).
+- 2026-12-17: XLA CPU's elemental emitters instead of its fusion emitters in the test session
+  (`--xla_cpu_use_fusion_emitters=false`, tests/conftest.py): the backend compile of a delayed and an
+  estimated 8x8 program 1.18 -> 0.82 s, of two adaptive ones 3.15 -> 2.03 s; the suite 380 -> 325 s
+  in the repository, 331.9 s on a fresh clone (`.ci/run`, 339.9 s with the install). The two code
+  generators round differently in the last bit (delayed, sampled, drop and saturated 8x8 runs and a
+  loss gradient differ by 1 ulp here and there; adaptive ideal, estimated and per-agent runs are
+  equal bit for bit); every test passes unchanged. Not for users: at 128x128 the programs it builds
+  run at about the same speed off the ideal network (delayed 3.2 / 3.8 -> 3.0 / 3.4 s) but 20 %
+  slower in the paper's setting (1.21 / 1.26 -> 1.45 / 1.46 s, two alternated runs each).
+- Tried and dropped 2026-12-17: caching only programs that take 0.3 s or more to compile
+  (`jax_persistent_cache_min_compile_time_secs`; 1229 cache writes -> 81): no faster, 376 -> 415 s
+  in one run (the hits went from 356 to 9; the workers' compile time also rose, 300 -> 352 s, so
+  part of that is the machine's noise).
 
 * Closed-form loop solution (third session): with the controller's model equal to the plant and a
   shared mass and gains, `(I - W)^-1 b = -K (q - Z - r q_r) + F M0^-1 (p - r p_r) + r pdot_r` with two
@@ -449,6 +468,39 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   (after the materialised arguments): the compiled solve 18.7x the peer delayed, 24.0x sampled,
   12.9x estimated, 6.8x drops (18.7 s, 32.0 s at 04:32), 12.5x saturation (9.97 s, 14.5 s),
   8.9x delayed + saturation + noise; the whole process 5.0x to 7.8x in every row.
+
+### The explicit loop: per-agent gains, masses, model mismatch (2026-12-17)
+
+- The peer (`benchmarks.peer.PeerNetwork`) gained per-agent gains and masses and the CW controller
+  on the nonlinear truth (`PeerNetwork.hetero`, `--gain-spread`, `--mass-spread`, `--model cw`); a
+  test holds its accelerations and controls equal to the network's in all of them
+  (`test_explicit_loop_accelerations_match_the_numpy_peer`), and both runs end at the same final
+  error to 9 digits (the section above). The CW controller at 128x128 ends 333 km off: the mesh's
+  formation spans 1270 x 2540 km, where the linearisation no longer holds; both implementations
+  agree on it.
+- Found while writing that test: `Gains` with per-agent K and Rbar but a shared Jbar raised in
+  `Jbar - Rbar` under `jax_numpy_rank_promotion='raise'`; `Gains.F` broadcasts them now.
+- Where an evaluation's time goes, per-agent gains at 128x128 (standalone jitted pieces, best of 30):
+  the whole vector field 0.95-1.2 ms, of which the wavefront loop solve 0.42 ms (1.6 us for each of
+  its 255 rows) and the right-hand side b 0.6 ms (two per-agent 3 x 3 products 0.13 ms each, two
+  neighbour means 0.065 ms each); inside the adaptive solve 1.46 ms per evaluation. The peer takes
+  4.9 ms per evaluation, and RK45 needs 24 % more steps than Tsit5 at rtol 1e-8.
+- Tried, not kept:
+  - unrolling the wavefront scan (2, 4, 8, 16 rows per iteration): 0.45 -> 0.41, 1.09, 1.11, 2.46 ms
+    per solve;
+  - the per-agent 3 x 3 products as column updates (elementwise, as the fixed-step simulator does)
+    instead of a batched `einsum`: alone 0.13-0.16 -> 0.09-0.13 ms, but in the adaptive solve slower
+    (alternated with the previous commit: masses 9.8 / 10.2 -> 11.7 / 11.9 s, gains 6.7 / 7.4 ->
+    7.3 / 7.7 s).
+- Kept: closed-form gradients of the CW, Schweighart-Sedwick and mass-scaled potentials (autodiff per
+  agent before): the CW controller on the nonlinear truth 9.8 / 9.8 -> 9.2 / 9.4 s in the same
+  alternated runs.
+- What would meet the issue's 10x: with the controller's model equal to the plant, per-agent gains
+  and masses still leave every agent's error on its own in the coordinates ((I - W) q, (I - W) M^-1 p)
+  (the loop's (I - W) cancels as in the closed form; only M_i, K_i, F_i act per agent), so the loop
+  solve would be needed once per step (for the error estimate in the state's own coordinates), not
+  at every stage. Not started. The mismatched model has no such structure: there the evaluation
+  itself (0.6 ms of b) has to get cheaper.
 """
 
 
