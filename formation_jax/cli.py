@@ -26,6 +26,7 @@ __all__ = [
     "plant_kwargs",
     "setting_to_json",
     "enable_compilation_cache",
+    "use_elemental_codegen",
     "atomic_write",
     "add_resource_args",
     "check_fits",
@@ -71,6 +72,35 @@ def enable_compilation_cache() -> str | None:
     # to 0.3-0.5 s per run, and each entry is a few kB.
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return path
+
+
+#: The XLA CPU flag `use_elemental_codegen` sets (its older elemental code generator).
+ELEMENTAL_FLAG = "--xla_cpu_use_fusion_emitters=false"
+
+
+def use_elemental_codegen() -> bool:
+    """Have XLA's CPU backend generate code with its elemental emitters instead of its fusion
+    emitters, for the commands whose programs are the fixed-step simulator's; returns whether set.
+
+    Measured on 2 cores (benchmarks/RESULTS.md): the default SAS sweep 121.1 -> 96.9 s whole
+    process with every c_N equal to round-off (within 2.7e-16), its programs compiling about a
+    third faster and running as fast or faster.  The two code generators compile the same
+    program and round differently only in the last bit.  Not for the adaptive solve of the
+    paper's setting, which it makes 20 % slower.
+
+    It is an XLA flag, read when JAX creates its CPU backend: this adds it to ``XLA_FLAGS``
+    before that, and does nothing if the backend already exists or ``XLA_FLAGS`` already says
+    which emitters to use (``--xla_cpu_use_fusion_emitters=true`` keeps XLA's default).
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_use_fusion_emitters" in flags:
+        return False
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        return False
+    os.environ["XLA_FLAGS"] = (flags + " " + ELEMENTAL_FLAG).strip()
+    return True
 
 
 def add_setting_args(ap: argparse.ArgumentParser, comm_default: str = "ideal"):

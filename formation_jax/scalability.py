@@ -367,6 +367,7 @@ def _write(args, rows, plant) -> int:
 
 def main():
     _cli.enable_compilation_cache()
+    _cli.use_elemental_codegen()  # every run of the sweep is the fixed-step simulator's
     with _progress.stop_on_signals():
         status = distributed.guard(run)
     distributed.exit(status)

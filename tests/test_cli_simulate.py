@@ -160,3 +160,32 @@ def test_cli_runs_noncontractive_gains_with_warning(tmp_path, capsys):
     with pytest.warns(UserWarning, match="contractivity check fails"):
         code = run(["--gains", str(tmp_path / "weak.json"), "--t-final", "0.5", "--num-saves", "5", "--out", str(out)])
     assert code == 0 and out.exists()
+
+
+_CODEGEN = """
+import os, sys
+from formation_jax import cli
+first = cli.use_elemental_codegen()
+flags = os.environ.get("XLA_FLAGS", "")
+import jax.numpy as jnp
+jnp.ones(2).block_until_ready()  # the backend now exists: too late for an XLA flag
+os.environ["XLA_FLAGS"] = ""
+late = cli.use_elemental_codegen()
+print(first, repr(flags), late, repr(os.environ["XLA_FLAGS"]))
+"""
+
+
+@pytest.mark.parametrize("given", ["", "--xla_cpu_use_fusion_emitters=true"])
+def test_the_sweep_command_sets_the_elemental_codegen_before_jax_starts(given):
+    """`cli.use_elemental_codegen` (called by the sweep command) adds its XLA flag before JAX creates
+    its backend, keeps a choice already in XLA_FLAGS, and does nothing once the backend exists."""
+    env = dict(os.environ, PYTHONPATH=ROOT, XLA_FLAGS=given)
+    out = subprocess.run([sys.executable, "-c", _CODEGEN], capture_output=True, text=True, env=env, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    first, flags, late, after = out.stdout.split()
+    if given:
+        assert (first, flags) == ("False", repr(given))
+    else:
+        assert (first, flags) == ("True", repr("--xla_cpu_use_fusion_emitters=false"))
+    assert (late, after) == ("False", "''")
+    assert "_cli.use_elemental_codegen()" in open(os.path.join(ROOT, "formation_jax", "scalability.py")).read()

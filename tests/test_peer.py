@@ -72,7 +72,12 @@ def test_packets_on_the_step_grid_give_consistent_gradients():
 
 @pytest.mark.parametrize(
     "kw",
-    [dict(gain_spread=0.2), dict(mass_spread=0.3), dict(model="cw"), dict(gain_spread=0.2, mass_spread=0.3, model="cw")],
+    [
+        dict(gain_spread=0.2),
+        dict(mass_spread=0.3),
+        dict(model="cw"),
+        dict(gain_spread=0.2, mass_spread=0.3, model="cw"),
+    ],
     ids=["gains", "masses", "cw model", "all three"],
 )
 def test_explicit_loop_accelerations_match_the_numpy_peer(kw):
