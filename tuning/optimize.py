@@ -224,8 +224,6 @@ def run(argv=None) -> int:
     except SystemExit as exc:
         return int(exc.code or 0)
     try:
-        fj.distributed.initialize_from_args(args)
-        main = fj.distributed.is_main()  # process 0 writes every file; the others only compute
         if args.resume:
             out_dir = args.resume
             cfg_path = os.path.join(out_dir, "config.json")
@@ -234,16 +232,20 @@ def run(argv=None) -> int:
             with open(cfg_path) as fh:
                 stored = json.load(fh)
             cfg = TuneConfig.from_json(stored["config"])
-            size_up(cfg, args)
             start = stored.get("start")
         else:
             cfg = _config_from_args(args, argv)
-            size_up(cfg, args)  # before anything is written
+            out_dir = args.out or os.path.join("runs", time.strftime("%Y%m%d-%H%M%S"))
+            start = args.start
+        if cfg.robust:  # the fixed-step simulator's programs compile and run faster (set before JAX starts)
+            fj.cli.use_elemental_codegen()
+        fj.distributed.initialize_from_args(args)
+        main = fj.distributed.is_main()  # process 0 writes every file; the others only compute
+        size_up(cfg, args)  # before anything is written
+        if not args.resume:
             # Batches must divide over the devices (refused here, before anything is written).
             batch_sharding(cfg.batch, "batch (--batch)")
             batch_sharding(cfg.val_batch, "val_batch (--val-batch)")
-            out_dir = args.out or os.path.join("runs", time.strftime("%Y%m%d-%H%M%S"))
-            start = args.start
             if main:
                 os.makedirs(out_dir, exist_ok=True)
                 with open(os.path.join(out_dir, "config.json"), "w") as fh:
