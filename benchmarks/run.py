@@ -501,6 +501,29 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   solve would be needed once per step (for the error estimate in the state's own coordinates), not
   at every stage. Not started. The mismatched model has no such structure: there the evaluation
   itself (0.6 ms of b) has to get cheaper.
+
+### XLA CPU's elemental emitters for the fixed-step commands (2026-12-17)
+
+- `--xla_cpu_use_fusion_emitters=false` (XLA's older elemental code generator for loop fusions),
+  first tried for the test suite (above). At 128x128, one orbit, compiled solve, two alternated
+  processes each: delayed 3.21 / 3.81 -> 3.02 / 3.42 s, drops 18.7 / 20.4 -> 17.1 / 19.8 s,
+  per-agent gains (adaptive, explicit loop) 6.96 / 7.91 -> 6.53 / 7.94 s, but the paper's setting
+  (adaptive, `AffineTsit5`) 1.21 / 1.26 -> 1.45 / 1.46 s.
+- The default SAS sweep (`FORMATION_JAX_CACHE_DIR=off /usr/bin/time python -m
+  formation_jax.scalability --out DIR`), two pairs in alternating order: 121.1 / 118.0 s with XLA's
+  default, 96.9 / 96.4 s with the flag, every c_N equal within 2.7e-16 (relative); the runs' own
+  times add up to 116.0 against 92.1 s, lower at every size (e.g. the chain of 4096, delayed,
+  3.1 -> 2.2 s), so it is faster to compile and to run. The sweep command sets it
+  (`formation_jax.cli.use_elemental_codegen`, before JAX starts); it is now under the performance
+  issue's 2 minutes (127.8 s in the last session, 7 minutes when the issue was written).
+- Robust tuning `python -m tuning.optimize --agents 64 --comm estimated --filter-tau 0.05 --no-plot`
+  (cold cache): 145.0 s with XLA's default, 110.3 s with the flag, one run each, the same 96 steps,
+  validation loss 0.047965 and c_N 1.723 -> 1.63. The tuning command sets it when the setting is not
+  ideal. Still over the issue's 60 s. `python -m benchmarks.run --only tuning` after the change
+  (08:01 UTC, the section above): estimated 119.8 s (126.7 s in the last session), delayed 95.1 s
+  (110.1 s), the same steps and losses; the machine's speed moved by about 1.3x during the day.
+- Not set for library users (it would have to be in `XLA_FLAGS` before their process starts JAX) nor
+  for the simulate command, whose default adaptive run in the paper's setting it makes slower.
 """
 
 
