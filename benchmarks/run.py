@@ -522,8 +522,13 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   ideal. Still over the issue's 60 s. `python -m benchmarks.run --only tuning` after the change
   (08:01 UTC, the section above): estimated 119.8 s (126.7 s in the last session), delayed 95.1 s
   (110.1 s), the same steps and losses; the machine's speed moved by about 1.3x during the day.
+- `python -m formation_jax.simulate --mesh 128x128 FLAGS --num-saves 201 --out F` (cold cache), the
+  simulate command setting it in a non-ideal setting against `XLA_FLAGS=--xla_cpu_use_fusion_emitters=true`
+  (XLA's default kept), alternated, two runs each: `--drop-prob 0.1` 28.6 / 29.3 -> 25.4 / 24.8 s,
+  `--comm delayed --delay 0.05` 10.0 / 9.8 -> 11.3 / 9.1 s (no difference within the noise); the
+  trajectories agree to 4e-16 relative (q), 3e-14 (u). The command sets it in non-ideal settings.
 - Not set for library users (it would have to be in `XLA_FLAGS` before their process starts JAX) nor
-  for the simulate command, whose default adaptive run in the paper's setting it makes slower.
+  for the commands on the ideal network, whose adaptive run in the paper's setting it makes slower.
 """
 
 

@@ -171,6 +171,8 @@ def run(argv=None) -> int:
         if args.max_steps is not None and args.max_steps < 1:
             raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
         discrete = fj.needs_discrete(comm, saturation, noise)
+        if discrete:  # the fixed-step simulator's programs compile and run faster (set before JAX starts)
+            _cli.use_elemental_codegen()
         size_up(args, comm, noise, discrete)  # before anything is built or compiled
         sc, gains = scenario_from_args(args)
         x0 = sc.initial_state(args.seed) if args.x0 is None else load_state(args.x0, sc.graph.num_agents, 3)
