@@ -532,6 +532,21 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
 """
 
 
+def _compiled_best(fn, args, repeats):
+    """Compile ``jax.jit(fn)`` for ``args``, run it ``repeats`` times: (compile s, best run s, output)."""
+    import jax
+
+    t = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t
+    times = []
+    for _ in range(int(repeats)):
+        t = time.perf_counter()
+        out = jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - t)
+    return compile_s, min(times), out
+
+
 def _peak_mb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
@@ -693,7 +708,6 @@ def _setting_kwargs(name):
 
 def worker_fixed_jax(mesh, setting, repeats):
     """The compiled fixed-step solve of ``fj.simulate`` (201 saves, one orbit) in one setting."""
-    import jax
     import jax.numpy as jnp
 
     import formation_jax as fj
@@ -712,17 +726,10 @@ def worker_fixed_jax(mesh, setting, repeats):
         r = _discrete.rollout(sc.network, sc.gains, q0, p0, comm, plan, loop, sat, noise, save=True)
         return r["q"][-1]
 
-    t = time.perf_counter()
-    compiled = jax.jit(run).lower(q0, p0).compile()
-    compile_s = time.perf_counter() - t
-    times = []
-    for _ in range(int(repeats)):
-        t = time.perf_counter()
-        qf = jax.block_until_ready(compiled(q0, p0))
-        times.append(time.perf_counter() - t)
+    compile_s, run_s, qf = _compiled_best(run, (q0, p0), repeats)
     return dict(
         compile_s=compile_s,
-        run_s=min(times),
+        run_s=run_s,
         steps=plan.num_steps,
         N=sc.graph.num_agents,
         final=np.asarray(qf[-1]).tolist(),
@@ -906,7 +913,6 @@ def _explicit_kwargs(setting):
 def worker_explicit_jax(mesh, setting, repeats):
     """The compiled adaptive solve (201 saves, one orbit, Tsit5) of a setting that needs the loop
     solved explicitly at every evaluation (per-agent gains or masses, a model that is not the plant)."""
-    import jax
     import jax.numpy as jnp
 
     import formation_jax as fj
@@ -923,19 +929,12 @@ def worker_explicit_jax(mesh, setting, repeats):
         q, p, result, steps = fj.solve(sc.network, sc.gains, q0, p0, ts, rtol=tol, atol=tol, max_steps=100_000)
         return q[-1], result, steps
 
-    t = time.perf_counter()
-    compiled = jax.jit(run).lower(q0, p0).compile()
-    compile_s = time.perf_counter() - t
-    times = []
-    for _ in range(int(repeats)):
-        t = time.perf_counter()
-        qf, _, steps = jax.block_until_ready(compiled(q0, p0))
-        times.append(time.perf_counter() - t)
+    compile_s, run_s, (qf, _, steps) = _compiled_best(run, (q0, p0), repeats)
     q_ref, _ = sc.network.reference(sc.t_final)
     err = float(jnp.abs(qf - q_ref).max())
     return dict(
         compile_s=compile_s,
-        run_s=min(times),
+        run_s=run_s,
         steps=int(steps),
         N=sc.graph.num_agents,
         final_err=err,
@@ -958,6 +957,30 @@ def worker_explicit_peer(mesh, setting):
     return dict(run_s=run_s, steps=steps, nfev=nfev, N=net.N, final_err=err, peak_mb=_peak_mb())
 
 
+def _side_by_side(lines, kind, mesh, settings):
+    """Run the ``{kind}-jax`` and ``{kind}-peer`` workers of each setting in fresh processes; yield
+    (name, flags, ours, peer), or add an error row to ``lines`` for a setting where one failed."""
+    for name, flags in settings.items():
+        key = name.replace(" ", "_")
+        ours = _spawn(f"{kind}-jax", mesh, key, 2)
+        peer = _spawn(f"{kind}-peer", mesh, key)
+        print(kind, name, ours, peer, flush=True)
+        if "error" in ours or "error" in peer:
+            lines.append(f"| {name} | error: {ours.get('error', '')} {peer.get('error', '')} |")
+            continue
+        yield name, flags, ours, peer
+
+
+def _whole_pair(mesh, flags, peer_flags, tmp, name):
+    """Wall times of the whole simulate command (cold compilation cache of its own) and of the
+    peer's command, or NaN for both if either failed."""
+    sim = [sys.executable, "-m", "formation_jax.simulate", "--mesh", mesh, *flags, "--num-saves", "201"]
+    cache = os.path.join(tmp, "xla-" + name.replace(" ", "_").replace(",", ""))
+    w, rc, _ = _wall([*sim, "--out", os.path.join(tmp, "out.npz")], env={CACHE_ENV: cache})
+    wp, rcp, _ = _wall([sys.executable, "-m", "benchmarks.peer", "--mesh", mesh, *peer_flags])
+    return (float("nan"), float("nan")) if rc or rcp else (w, wp)
+
+
 def _explicit_section(lines, mesh):
     """Per-agent gains, masses and a mismatched model: the loop solved at every evaluation."""
     lines += [
@@ -975,33 +998,10 @@ def _explicit_section(lines, mesh):
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     with tempfile.TemporaryDirectory() as tmp:
-        for name, flags in EXPLICIT.items():
-            key = name.replace(" ", "_")
-            ours = _spawn("explicit-jax", mesh, key, 2)
-            peer = _spawn("explicit-peer", mesh, key)
-            print("explicit", name, ours, peer, flush=True)
-            if "error" in ours or "error" in peer:
-                lines.append(f"| {name} | error: {ours.get('error', '')} {peer.get('error', '')} |")
-                continue
-            sim = [sys.executable, "-m", "formation_jax.simulate", "--mesh", mesh, *flags, "--num-saves", "201"]
-            w, rc, _ = _wall([*sim, "--out", os.path.join(tmp, "out.npz")], env={CACHE_ENV: os.path.join(tmp, key)})
+        for name, flags, ours, peer in _side_by_side(lines, "explicit", mesh, EXPLICIT):
             peer_flags = [f for f in flags if f not in ("--truth", "nonlinear")]
-            wp, rcp, _ = _wall(
-                [
-                    sys.executable,
-                    "-m",
-                    "benchmarks.peer",
-                    "--mesh",
-                    mesh,
-                    *peer_flags,
-                    "--rtol",
-                    str(EXPLICIT_TOL),
-                    "--atol",
-                    str(EXPLICIT_TOL),
-                ]
-            )
-            if rc or rcp:
-                w = wp = float("nan")
+            peer_flags += ["--rtol", str(EXPLICIT_TOL), "--atol", str(EXPLICIT_TOL)]
+            w, wp = _whole_pair(mesh, flags, peer_flags, tmp, name)
             rate = ours["N"] * ours["steps"] / ours["run_s"]
             lines.append(
                 f"| {name} | `{' '.join(flags)}` | {ours['steps']} | {ours['compile_s']:.1f} | {ours['run_s']:.2f} | "
@@ -1028,22 +1028,8 @@ def _fixed_step(lines, mesh, whole=True):
     ]
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for name, flags in SETTINGS.items():
-            key = name.replace(" ", "_")
-            ours = _spawn("fixed-jax", mesh, key, 2)
-            peer = _spawn("fixed-peer", mesh, key)
-            print("fixed", name, ours, peer, flush=True)
-            if "error" in ours or "error" in peer:
-                lines.append(f"| {name} | error: {ours.get('error', '')} {peer.get('error', '')} |")
-                continue
-            w = wp = float("nan")
-            if whole:
-                sim = [sys.executable, "-m", "formation_jax.simulate", "--mesh", mesh, *flags, "--num-saves", "201"]
-                sim += ["--out", os.path.join(tmp, "out.npz")]
-                w, rc, _ = _wall(sim, env={CACHE_ENV: os.path.join(tmp, "xla-" + key)})
-                wp, rcp, _ = _wall([sys.executable, "-m", "benchmarks.peer", "--mesh", mesh, *flags])
-                if rc or rcp:
-                    w = wp = float("nan")
+        for name, flags, ours, peer in _side_by_side(lines, "fixed", mesh, SETTINGS):
+            w, wp = _whole_pair(mesh, flags, flags, tmp, name) if whole else (float("nan"), float("nan"))
             rate = ours["N"] * ours["steps"] / ours["run_s"]
             lines.append(
                 f"| {name} | `{' '.join(flags)}` | {ours['steps']} | {ours['compile_s']:.1f} | {ours['run_s']:.2f} | "

@@ -34,13 +34,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _budget, _progress
-from ._loop import WavefrontSolver
+from ._loop import LevelSolver, WavefrontSolver, level_solver
 from .agents import N0, orbit_period
 from .comm import Comm, Noise, Saturation, _values
 from .control import Gains
 from .network import Network
 
-__all__ = ["Plan", "make_plan", "rollout", "edge_levels", "FixedStep", "estimate"]
+__all__ = ["Plan", "make_plan", "rollout", "FixedStep", "estimate"]
 
 
 class Plan(eqx.Module):
@@ -184,81 +184,6 @@ def check_settings(comm: Comm, plan: Plan, noise: Noise | None = None):
     return wrap
 
 
-class EdgeLevels(eqx.Module):
-    """Forward substitution by topological levels with per-edge weights given at call time."""
-
-    nodes: jax.Array  # (L, W) agents per level, padded with N
-    src: jax.Array  # (L, W, Q) their in-neighbours, padded with N
-    edge: jax.Array  # (L, W, Q) the edge ids, padded with E
-
-    def __call__(self, b, edge_w, post=None, args=()):
-        """Solve ``a_i = b_i + sum_e w_e a_src(e)``, or ``a_i = post(m_i, *args_i)`` with
-        ``m_i = sum_e w_e a_src(e)`` (nonlinear), level by level.
-
-        ``b`` (N, n), ``edge_w`` (E,); ``args``: (N, ...) per-agent arrays handed to ``post`` for
-        the agents of each level (zero on padding)."""
-        N, n = b.shape
-        a0 = jnp.zeros((N + 1, n), b.dtype)
-        w_pad = jnp.concatenate([edge_w, jnp.zeros((1,), edge_w.dtype)])
-        pad = lambda x: jnp.concatenate([x, jnp.zeros((1,) + x.shape[1:], x.dtype)], axis=0)  # noqa: E731
-        b_pad, args_pad = pad(b), tuple(pad(x) for x in args)
-
-        def step(a, xs):
-            nodes, src, edge = xs
-            m = jnp.sum(w_pad[edge][..., None] * a[src], axis=1)
-            val = b_pad[nodes] + m if post is None else post(m, *(x[nodes] for x in args_pad))
-            return a.at[nodes].set(val, mode="drop"), None
-
-        a, _ = jax.lax.scan(step, a0, (self.nodes, self.src, self.edge))
-        return a[:N]
-
-
-def edge_levels(net: Network) -> EdgeLevels | None:
-    """Level structure of the network's graph, or None when followers form a directed cycle."""
-    N = net.num_agents
-    dst = np.asarray(net.dst)
-    src = np.asarray(net.src)
-    E = dst.size
-    indeg = np.bincount(dst, minlength=N)
-    level = np.full(N, -1)
-    level[indeg == 0] = 0
-    order = np.argsort(dst, kind="stable")
-    starts = np.searchsorted(dst[order], np.arange(N + 1))
-    # Longest-path levels by repeated relaxation (Kahn's algorithm on the reversed view).
-    remaining = indeg.copy()
-    frontier = list(np.nonzero(indeg == 0)[0])
-    out_order = np.argsort(src, kind="stable")
-    out_starts = np.searchsorted(src[out_order], np.arange(N + 1))
-    while frontier:
-        nxt = []
-        for j in frontier:
-            for e in out_order[out_starts[j] : out_starts[j + 1]]:
-                i = dst[e]
-                level[i] = max(level[i], level[j] + 1)
-                remaining[i] -= 1
-                if remaining[i] == 0:
-                    nxt.append(i)
-        frontier = nxt
-    if np.any(remaining > 0):
-        return None
-    L = int(level.max()) + 1
-    counts = np.bincount(level, minlength=L)
-    W = int(counts.max())
-    Q = max(int(indeg.max()), 1)
-    nodes = np.full((L, W), N, np.int64)
-    srcs = np.full((L, W, Q), N, np.int64)
-    edges = np.full((L, W, Q), E, np.int64)
-    fill = np.zeros(L, np.int64)
-    for i in np.argsort(level, kind="stable"):
-        lv, c = level[i], fill[level[i]]
-        nodes[lv, c] = i
-        es = order[starts[i] : starts[i + 1]]
-        srcs[lv, c, : es.size] = src[es]
-        edges[lv, c, : es.size] = es
-        fill[lv] += 1
-    return EdgeLevels(jnp.asarray(nodes), jnp.asarray(srcs), jnp.asarray(edges))
-
-
 def _chain_edges(net: Network) -> jax.Array | None:
     """For a chain in C order (edge i-1 -> i for every i >= 1): the edge id into each agent."""
     dst = np.asarray(net.dst)
@@ -278,7 +203,7 @@ class Loop(eqx.Module):
     a mesh's wavefronts (`formation_jax._loop.WavefrontSolver` with per-edge weights), or
     topological levels for any other acyclic graph."""
 
-    levels: EdgeLevels | None
+    levels: LevelSolver | None
     chain_into: jax.Array | None
     wave: WavefrontSolver | None = None
     into: jax.Array | None = None  # (Q, N) the ids of each agent's in-edges, padded with E (drops)
@@ -305,7 +230,7 @@ class Loop(eqx.Module):
             return a
         if self.wave is not None:
             return self.wave.solve(_materialized(b), edge_w)
-        return self.levels(b, edge_w)
+        return self.levels.solve(b, edge_w)
 
     @property
     def forward_substitution(self) -> bool:
@@ -317,7 +242,7 @@ class Loop(eqx.Module):
         order (wavefronts on a mesh, levels otherwise); ``like`` gives the shape and dtype."""
         if self.wave is not None:
             return self.wave.solve(like, edge_w, post=post, args=tuple(_materialized(x) for x in args))
-        return self.levels(like, edge_w, post=post, args=args)
+        return self.levels.solve(like, edge_w, post=post, args=args)
 
 
 def _materialized(x):
@@ -345,10 +270,16 @@ def make_loop(net: Network, comm: Comm | None = None, saturation: Saturation | N
     if isinstance(net.solver, WavefrontSolver):
         wave = net.solver.with_edges(net.dst, net.src, net.num_agents)
     if comm is None:  # every structure (tests compare them)
-        return Loop(levels=edge_levels(net), chain_into=chain, wave=wave, into=into)
+        return Loop(levels=_levels_of(net), chain_into=chain, wave=wave, into=into)
     if chain is not None and saturation is None:
         return Loop(levels=None, chain_into=chain, into=into)
-    return Loop(levels=None if wave is not None else edge_levels(net), chain_into=None, wave=wave, into=into)
+    return Loop(levels=None if wave is not None else _levels_of(net), chain_into=None, wave=wave, into=into)
+
+
+def _levels_of(net: Network) -> LevelSolver | None:
+    """The level solver of the network's graph with its edge ids, or None when followers form a
+    directed cycle."""
+    return level_solver(net.num_agents, net.dst, net.src)
 
 
 def _in_edges(net: Network) -> jax.Array:

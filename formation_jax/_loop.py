@@ -44,6 +44,7 @@ import numpy as np
 
 from ._checks import device_array
 from .graphs import Graph
+from .graphs import _levels as _graph_levels
 
 
 class ChainSolver(eqx.Module):
@@ -148,18 +149,34 @@ class LevelSolver(eqx.Module):
     nodes: jax.Array  # (L, Wd) agent indices per level, padded with N
     preds: jax.Array  # (L, Wd, Qmax) in-neighbours, padded with N
     weights: jax.Array  # (L, Wd, Qmax) 1 / Q_i, 0 on padding
+    edges: jax.Array  # (L, Wd, Qmax) the ids of those in-edges in the edge list, padded with E
 
     def __call__(self, b):
+        return self.solve(b)
+
+    def solve(self, b, edge_w=None, post=None, args=()):
+        """``a_i = b_i + sum_e w_e a_src(e)``, or ``a_i = post(m_i, *args_i)`` with
+        ``m_i = sum_e w_e a_src(e)`` (nonlinear, e.g. saturated), level by level.
+
+        ``edge_w`` (E,): per-edge weights in the edge list's order (default 1 / Q_i, the loop of
+        ideal links); ``args``: (N, ...) per-agent arrays handed to ``post`` for the agents of
+        each level (``post`` must map zero arguments to finite values: padding sees them)."""
         rest = b.shape[1:]
-        b_pad = jnp.concatenate([b, jnp.zeros((1,) + rest, b.dtype)], axis=0)
+
+        def pad(x):
+            return jnp.concatenate([x, jnp.zeros((1,) + x.shape[1:], x.dtype)], axis=0)
+
+        w = self.weights if edge_w is None else pad(edge_w)[self.edges]
+        b_pad, args_pad = pad(b), tuple(pad(x) for x in args)
         expand = (slice(None), slice(None)) + (None,) * len(rest)
 
         def step(a_pad, xs):
             nodes, preds, w = xs
-            val = b_pad[nodes] + jnp.sum(w[expand] * a_pad[preds], axis=1)
+            m = jnp.sum(w[expand] * a_pad[preds], axis=1)
+            val = b_pad[nodes] + m if post is None else post(m, *(x[nodes] for x in args_pad))
             return a_pad.at[nodes].set(val), None
 
-        a_pad, _ = jax.lax.scan(step, b_pad, (self.nodes, self.preds, self.weights))
+        a_pad, _ = jax.lax.scan(step, jnp.zeros_like(b_pad), (self.nodes, self.preds, w))
         return a_pad[:-1]
 
 
@@ -281,23 +298,37 @@ def _wavefront(shape: tuple[int, ...]) -> WavefrontSolver:
 
 
 def _levels(graph: Graph) -> LevelSolver:
-    N = graph.num_agents
-    lev = graph.levels
+    return level_solver(graph.num_agents, graph.dst, graph.src, graph.levels)
+
+
+def level_solver(num_agents: int, dst, src, levels=None) -> LevelSolver | None:
+    """The `LevelSolver` of the digraph with edges ``src[e] -> dst[e]`` (in any order; the edge
+    ids of per-edge weights are positions in it), or None when it has a directed cycle.
+    ``levels``: the longest-path level of every agent, computed when not given."""
+    N = int(num_agents)
+    dst, src = np.asarray(dst, np.int64), np.asarray(src, np.int64)
+    E = dst.size
+    lev = _graph_levels(N, dst, src, None) if levels is None else np.asarray(levels, np.int64)
+    if lev is None:
+        return None
     L = int(lev.max()) + 1
-    counts = np.bincount(lev, minlength=L)
-    Wd = int(counts.max())
-    qmax = max(int(graph.in_degree.max()), 1)
+    Wd = int(np.bincount(lev, minlength=L).max())
+    indeg = np.bincount(dst, minlength=N)
+    qmax = max(int(indeg.max()) if E else 0, 1)
     nodes = np.full((L, Wd), N, np.int64)
     preds = np.full((L, Wd, qmax), N, np.int64)
     weights = np.zeros((L, Wd, qmax))
+    edges = np.full((L, Wd, qmax), E, np.int64)
+    order = np.argsort(dst, kind="stable")
+    starts = np.searchsorted(dst[order], np.arange(N + 1))
     fill = np.zeros(L, np.int64)
-    starts = np.searchsorted(graph.dst, np.arange(N + 1))
     for i in np.argsort(lev, kind="stable"):
         lv, c = lev[i], fill[lev[i]]
         nodes[lv, c] = i
-        ps = graph.src[starts[i] : starts[i + 1]]
-        preds[lv, c, : ps.size] = ps
-        if ps.size:
-            weights[lv, c, : ps.size] = 1.0 / ps.size
+        es = order[starts[i] : starts[i + 1]]
+        preds[lv, c, : es.size] = src[es]
+        edges[lv, c, : es.size] = es
+        if es.size:
+            weights[lv, c, : es.size] = 1.0 / es.size
         fill[lv] += 1
-    return LevelSolver(device_array(nodes), device_array(preds), device_array(weights))
+    return LevelSolver(device_array(nodes), device_array(preds), device_array(weights), device_array(edges))

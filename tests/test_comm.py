@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import formation_jax as fj
-from formation_jax import _discrete
+from formation_jax import _discrete, _loop
 
 from .helpers import compilations, scenario
 
@@ -203,8 +203,8 @@ def test_masked_loop_is_exact(shape):
     want = _dense_masked(np.asarray(net.dst), np.asarray(net.src), None, b, w)
     np.testing.assert_allclose(np.asarray(loop.masked(jnp.asarray(b), jnp.asarray(w))), want, atol=1e-12)
     # The generic level scan agrees with the chain's associative scan and the mesh's wavefronts.
-    lv = _discrete.edge_levels(net)
-    np.testing.assert_allclose(np.asarray(lv(jnp.asarray(b), jnp.asarray(w))), want, atol=1e-12)
+    lv = _loop.level_solver(net.num_agents, net.dst, net.src)
+    np.testing.assert_allclose(np.asarray(lv.solve(jnp.asarray(b), jnp.asarray(w))), want, atol=1e-12)
     assert (loop.wave is not None) == (shape == MESH)
 
 
@@ -239,7 +239,7 @@ def test_saturated_loop_is_solved_by_forward_substitution(kind):
     assert np.abs(want - drift).max() < np.abs(v).max() - 0.5  # saturation is active
     post = lambda m, dr, vv: dr + sat(vv + m)  # noqa: E731
     args = (jnp.asarray(drift), jnp.asarray(v))
-    for solve in (loop.nonlinear, lambda *a: loop.levels(a[0], a[1], post=a[2], args=a[3])):
+    for solve in (loop.nonlinear, lambda *a: loop.levels.solve(a[0], a[1], post=a[2], args=a[3])):
         got = np.asarray(solve(args[0], jnp.asarray(w), post, args))
         np.testing.assert_allclose(got, want, atol=1e-12)
 
