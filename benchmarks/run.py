@@ -527,6 +527,10 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   (XLA's default kept), alternated, two runs each: `--drop-prob 0.1` 28.6 / 29.3 -> 25.4 / 24.8 s,
   `--comm delayed --delay 0.05` 10.0 / 9.8 -> 11.3 / 9.1 s (no difference within the noise); the
   trajectories agree to 4e-16 relative (q), 3e-14 (u). The command sets it in non-ideal settings.
+- `python -m tuning.montecarlo --agents 64 --samples 256 --comm delayed --delay 0.05` (cold cache),
+  alternated: 10.0 / 9.8 s with the flag against 11.8 / 9.7 s without, no difference within the noise.
+  The command sets it in non-ideal settings all the same, so that the four commands use the same code
+  generator in a given setting (the two generators round differently in the last bit).
 - Not set for library users (it would have to be in `XLA_FLAGS` before their process starts JAX) nor
   for the commands on the ideal network, whose adaptive run in the paper's setting it makes slower.
 """

@@ -81,7 +81,7 @@ ELEMENTAL_FLAG = "--xla_cpu_use_fusion_emitters=false"
 def use_elemental_codegen() -> bool:
     """Have XLA's CPU backend generate code with its elemental emitters instead of its fusion
     emitters, for the commands whose programs are the fixed-step simulator's (the SAS sweep, and
-    simulate and robust tuning in a non-ideal setting); returns whether set.
+    simulate, tuning and Monte Carlo in a non-ideal setting); returns whether set.
 
     Measured on 2 cores (benchmarks/RESULTS.md): the default SAS sweep 121.1 -> 96.9 s whole
     process with every c_N equal to round-off (within 2.7e-16), its programs compiling about a

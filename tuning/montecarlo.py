@@ -298,11 +298,13 @@ def run(argv=None) -> int:
         return int(exc.code or 0)
     t0 = time.perf_counter()
     try:
-        fj.distributed.initialize_from_args(args)
         if args.samples < 2:
             raise ValueError(f"--samples must be >= 2, got {args.samples}")
         shape = fj.graphs.parse_mesh(args.mesh) if args.mesh else most_square_mesh(args.agents)
         comm, saturation, noise = fj.cli.setting_from_args(args)
+        if fj.needs_discrete(comm, saturation, noise):  # fixed-step programs: set before JAX starts
+            fj.cli.use_elemental_codegen()
+        fj.distributed.initialize_from_args(args)
         chunk = _parse_chunk(args.chunk)
         if args.max_steps is not None and args.max_steps < 1:
             raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
