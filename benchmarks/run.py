@@ -495,6 +495,11 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
 - Kept: closed-form gradients of the CW, Schweighart-Sedwick and mass-scaled potentials (autodiff per
   agent before): the CW controller on the nonlinear truth 9.8 / 9.8 -> 9.2 / 9.4 s in the same
   alternated runs.
+- The whole process (`--gain-spread 0.2`, 17.6 s under cProfile): the solve 12.4 s (8.4 s running,
+  2.0 s compiling, 1.6 s tracing), c_N from the trajectory 2.4 s, imports 1.4 s. c_N
+  (`fj.amplification`) is now one compiled program where the arrays are instead of NumPy on host
+  copies: 0.11 s on a first call at 128x128 with 201 saves (0.95 s before), the same value to every
+  digit; the whole process 14.2 / 15.3 s in two runs afterwards (17.2 s in the section above).
 - What would meet the issue's 10x: with the controller's model equal to the plant, per-agent gains
   and masses still leave every agent's error on its own in the coordinates ((I - W) q, (I - W) M^-1 p)
   (the loop's (I - W) cancels as in the closed form; only M_i, K_i, F_i act per agent), so the loop
