@@ -4,7 +4,8 @@ Written from docs/model.md without formation_jax's code: a vectorised NumPy vect
 field of the nonlinear Hill-frame spacecraft on a directed mesh (neighbour
 means by grid shifts), the acceleration loop ``(I - W) pdot = b`` by a sparse
 triangular solve (SuperLU with natural ordering on the lower-triangular
-matrix, factored once), and SciPy's RK45 at the requested tolerance.
+matrix, factored once), and SciPy's RK45 at the requested tolerance; per-agent gains and
+masses and a CW controller on the nonlinear truth too (`PeerNetwork.hetero`).
 
 `PeerFixedStep` is the same network off the paper's ideal links, as docs/model.md
 defines them (delayed, sampled, estimated accelerations, packet drops, actuator
@@ -17,7 +18,8 @@ come from NumPy's generator, so runs with drops or noise agree with formation_ja
 in distribution, not draw for draw.
 
 ``python -m benchmarks.peer --mesh 128x128`` is the peer's whole-process run
-(``--comm delayed --delay 0.05`` and the other flags of `PeerFixedStep` for the
+(``--gain-spread``, ``--mass-spread``, ``--model cw`` for the heterogeneous network;
+``--comm delayed --delay 0.05`` and the other flags of `PeerFixedStep` for the
 fixed-step peer).
 """
 
