@@ -500,6 +500,11 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   (`fj.amplification`) is now one compiled program where the arrays are instead of NumPy on host
   copies: 0.11 s on a first call at 128x128 with 201 saves (0.95 s before), the same value to every
   digit; the whole process 14.2 / 15.3 s in two runs afterwards (17.2 s in the section above).
+- 2026-12-17 08:41 UTC, `python -m benchmarks.run --only explicit` on the session's final code (the section
+  above; the first run, 07:41 UTC, before the potentials' gradients and the compiled c_N): the compiled solve
+  3.9x the peer with per-agent gains (4.3x; the peer took 23.8 s against 29.8 s, ours 6.10 against 6.99 s),
+  3.0x with masses (2.7x), 3.1x with the CW model (2.6x; 8.51 -> 6.83 s); the whole process 13.0-13.3 s
+  (15.1-17.2 s), 1.5x-2.0x the peer's.
 - What would meet the issue's 10x: with the controller's model equal to the plant, per-agent gains
   and masses still leave every agent's error on its own in the coordinates ((I - W) q, (I - W) M^-1 p)
   (the loop's (I - W) cancels as in the closed form; only M_i, K_i, F_i act per agent), so the loop
