@@ -98,4 +98,4 @@ def test_explicit_loop_accelerations_match_the_numpy_peer(kw):
         ppdot, pu = peer.accelerations(t, q0, p0)
         np.testing.assert_allclose(pdot, ppdot, rtol=0, atol=1e-9 * np.abs(ppdot).max())
         np.testing.assert_allclose(u, pu, rtol=0, atol=1e-9 * np.abs(pu).max())
-    assert not sc.network._closed_form(sc.gains) or not spreads  # these settings use the explicit loop
+    assert not sc.network._closed_form(sc.gains)  # these settings use the explicit loop
