@@ -34,8 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _budget, _progress
-from ._loop import LevelSolver, WavefrontSolver, level_solver
-from .agents import N0, orbit_period
+from ._loop import LevelSolver, WavefrontSolver, level_solver, pad_row
+from .agents import N0, _sq_rows, orbit_period
 from .comm import Comm, Noise, Saturation, _values
 from .control import Gains
 from .network import Network
@@ -212,7 +212,7 @@ class Loop(eqx.Module):
         """``sum_{e: dst(e) = i} R_e`` for every agent, (N, ...), as one gather per in-edge slot (a
         scatter-add, `jax.ops.segment_sum`, costs 2x that on CPU: 0.28 against 0.13 ms for (E, 3) at
         128x128)."""
-        R_pad = jnp.concatenate([R, jnp.zeros((1,) + R.shape[1:], R.dtype)], axis=0)
+        R_pad = pad_row(R)
         out = R_pad[self.into[0]]
         for k in range(1, self.into.shape[0]):
             out = out + R_pad[self.into[k]]
@@ -221,7 +221,7 @@ class Loop(eqx.Module):
     def masked(self, b, edge_w):
         """Exact ``a = b + W_w a`` with edge weights ``edge_w`` (lower triangular after ordering)."""
         if self.chain_into is not None:
-            w = jnp.concatenate([edge_w, jnp.zeros((1,), edge_w.dtype)])[self.chain_into]
+            w = pad_row(edge_w)[self.chain_into]
 
             def combine(x, y):
                 return x[0] * y[0], y[0][..., None] * x[1] + y[1]
@@ -307,15 +307,6 @@ def _mv(mat, x):
     out = x[:, :1] * (mat[None, :, 0] if mat.ndim == 2 else mat[:, :, 0])
     for j in range(1, x.shape[1]):
         out = out + x[:, j : j + 1] * (mat[None, :, j] if mat.ndim == 2 else mat[:, :, j])
-    return out
-
-
-def _sq_rows(x):
-    """|x_i|^2 for every row of x (N, n), as n column products (elementwise, like `_mv`): XLA's CPU
-    reduction over the short axis costs several times the arithmetic (benchmarks/RESULTS.md)."""
-    out = x[:, 0] * x[:, 0]
-    for j in range(1, x.shape[1]):
-        out = out + x[:, j] * x[:, j]
     return out
 
 

@@ -47,6 +47,11 @@ from .graphs import Graph
 from .graphs import _levels as _graph_levels
 
 
+def pad_row(x):
+    """``x`` with one zero row appended along axis 0: the target of the padded indices (N, E)."""
+    return jnp.concatenate([x, jnp.zeros((1,) + x.shape[1:], x.dtype)], axis=0)
+
+
 class ChainSolver(eqx.Module):
     """``a = cumsum(b)``: the loop of a chain (every follower has Q = 1)."""
 
@@ -71,9 +76,7 @@ class WavefrontSolver(eqx.Module):
 
     def skew(self, x):
         """(N, ...) per-agent values in the skewed layout (L, P, ...), zero on padding."""
-        rest = x.shape[1:]
-        x_pad = jnp.concatenate([x, jnp.zeros((1,) + rest, x.dtype)], axis=0)
-        return x_pad[self.skew_index].reshape((self.num_levels, self.width) + rest)
+        return pad_row(x)[self.skew_index].reshape((self.num_levels, self.width) + x.shape[1:])
 
     def unskew(self, rows):
         """The inverse of `skew`: (L, P, ...) -> (N, ...)."""
@@ -97,7 +100,7 @@ class WavefrontSolver(eqx.Module):
         else:
             if self.e_fold is None:
                 raise ValueError("per-edge weights need the solver's edge ids (`with_edges`)")
-            w_pad = jnp.concatenate([edge_w, jnp.zeros((1,), edge_w.dtype)])
+            w_pad = pad_row(edge_w)
             wf, wa = w_pad[self.e_fold], w_pad[self.e_axes]
         expand = (slice(None),) + (None,) * len(rest)
         xs = (wf, wa, self.skew(b) if post is None else tuple(self.skew(x) for x in args))
@@ -162,12 +165,8 @@ class LevelSolver(eqx.Module):
         ideal links); ``args``: (N, ...) per-agent arrays handed to ``post`` for the agents of
         each level (``post`` must map zero arguments to finite values: padding sees them)."""
         rest = b.shape[1:]
-
-        def pad(x):
-            return jnp.concatenate([x, jnp.zeros((1,) + x.shape[1:], x.dtype)], axis=0)
-
-        w = self.weights if edge_w is None else pad(edge_w)[self.edges]
-        b_pad, args_pad = pad(b), tuple(pad(x) for x in args)
+        w = self.weights if edge_w is None else pad_row(edge_w)[self.edges]
+        b_pad, args_pad = pad_row(b), tuple(pad_row(x) for x in args)
         expand = (slice(None), slice(None)) + (None,) * len(rest)
 
         def step(a_pad, xs):

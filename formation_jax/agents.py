@@ -99,6 +99,15 @@ def _matvec(mat, x):
     return jnp.einsum("nij,nj->ni", mat, x)
 
 
+def _sq_rows(x):
+    """|x_i|^2 for every row of x (..., n), as n column products (elementwise): XLA's CPU
+    reduction over the short axis costs several times the arithmetic (benchmarks/RESULTS.md)."""
+    out = x[..., 0] * x[..., 0]
+    for j in range(1, x.shape[-1]):
+        out = out + x[..., j] * x[..., j]
+    return out
+
+
 class Agents(eqx.Module):
     """N port-Hamiltonian mechanical agents with n degrees of freedom each.
 

@@ -7,8 +7,11 @@ matrices are unreliable (DESIGN.md).
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from .agents import _sq_rows
 from .control import Gains
 
 __all__ = [
@@ -57,15 +60,13 @@ def control_deviation_matrix(gains: Gains, agents) -> np.ndarray:
     C = [Hess U - K, (Jb - Rb + G + R) M0^-1], the agents' potential U linearised at the origin
     (exact for the Clohessy-Wiltshire model).  Shared gains and agents (n x n M, G, R; no
     per-agent potential parameters)."""
-    import jax
-
     if gains.per_agent or agents.M.ndim != 2 or agents.G.ndim != 2 or agents.potential_params is not None:
         raise ValueError("`gains` and `agents` must be shared by every agent (n x n matrices)")
     n = gains.n
     K = np.asarray(gains.K, float)
     F = np.asarray(gains.Jbar, float) - np.asarray(gains.Rbar, float)
     Minv = np.linalg.inv(np.asarray(agents.M, float))
-    hess = np.asarray(jax.jit(jax.hessian(agents.potential))(jax.numpy.zeros(n)))  # jitted: 0.3 s, eager 2.5 s
+    hess = np.asarray(jax.jit(jax.hessian(agents.potential))(jnp.zeros(n)))  # jitted: 0.3 s, eager 2.5 s
     G = np.asarray(agents.G, float) + np.asarray(agents.R, float)
     return np.hstack([hess - K, (F + G) @ Minv])
 
@@ -236,18 +237,11 @@ def _golden_max(f, lo: float, hi: float, xatol: float) -> tuple[float, float]:
     return (c, fc) if fc >= fd else (d, fd)
 
 
+@jax.jit
 def _error_peaks(q, q_ref, p, p_ref):
     """(max over t and i, max over i at t = 0) of |(q_i - q_ref_i, p_i - p_ref_i)(t)|^2."""
-    import jax.numpy as jnp
-
-    def sq(x):  # row sums as column products: no reduction kernel over the length-n axis
-        return sum(x[..., k] * x[..., k] for k in range(x.shape[-1]))
-
-    norm_sq = sq(q - q_ref) + sq(p - p_ref)  # (T, N)
+    norm_sq = _sq_rows(q - q_ref) + _sq_rows(p - p_ref)  # (T, N)
     return jnp.max(norm_sq), jnp.max(norm_sq[0])
-
-
-_error_peaks_jit = None
 
 
 def amplification(traj) -> float:
@@ -258,18 +252,11 @@ def amplification(traj) -> float:
     one compiled program where the arrays are, without copies to the host (128 x 128, 201 saves:
     0.11 s on a first call, compilation included, against 0.95 s in NumPy).
     """
-    global _error_peaks_jit
-    import jax
-    import jax.numpy as jnp
-
-    if _error_peaks_jit is None:
-        _error_peaks_jit = jax.jit(_error_peaks)
     if all(hasattr(traj, k) for k in ("q", "q_ref", "p", "p_ref")):
         arrays = (traj.q, traj.q_ref, traj.p, traj.p_ref)
     else:
-        qe, pe = jnp.asarray(traj.q_err), jnp.asarray(traj.p_err)
-        arrays = (qe, jnp.zeros_like(qe), pe, jnp.zeros_like(pe))
-    peak, peak0 = (float(x) for x in _error_peaks_jit(*(jnp.asarray(a) for a in arrays)))
+        arrays = (traj.q_err, 0.0, traj.p_err, 0.0)
+    peak, peak0 = (float(x) for x in _error_peaks(*(jnp.asarray(a) for a in arrays)))
     if peak0 == 0.0:
         raise ValueError("amplification is undefined: the initial errors are all zero")
     return float(np.sqrt(peak) / np.sqrt(peak0))
