@@ -849,12 +849,14 @@ def _contractivity_section(lines, mesh):
     lines.append("")
 
 
-#: The tuning runs users start (the README's), by name: the flags after ``--agents 64``.
+#: The tuning runs users start (the README's), by name: the flags after ``--agents 64``.  Each runs
+#: with the default method (L-BFGS) and with ``--method adam``.
 TUNING_RUNS = {
     "default (ideal)": [],
     "estimated": ["--comm", "estimated", "--filter-tau", "0.05"],
     "delayed": ["--comm", "delayed", "--delay", "0.05"],
 }
+TUNING_METHODS = {"L-BFGS": [], "Adam": ["--method", "adam"]}
 
 
 def _tuning_section(lines, mesh):
@@ -868,19 +870,23 @@ def _tuning_section(lines, mesh):
         "tuner; the target is 60 s each. For the ideal run, the closed-form expected loss of the final gains "
         "against the best identical gains' (`tuning.best_identical_gains`). Measured "
         f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.\n",
-        "| run | flags | wall s | peak MB | stopped | steps | validation loss start -> final | above the optimum |",
-        "|---|---|---|---|---|---|---|---|",
+        "| run | flags | method | wall s | peak MB | stopped | steps | validation loss start -> final "
+        "| above the optimum |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    runs = [
+        (name, method, flags + extra) for name, flags in TUNING_RUNS.items() for method, extra in TUNING_METHODS.items()
     ]
     with tempfile.TemporaryDirectory() as tmp:
-        for name, flags in TUNING_RUNS.items():
-            key = name.split()[0]
+        for name, method, flags in runs:
+            key = name.split()[0] + "-" + method
             out, peak = os.path.join(tmp, key), os.path.join(tmp, key + ".kb")
             cmd = ["/usr/bin/time", "-f", "%M", "-o", peak, sys.executable, "-m", "tuning.optimize", "--agents", "64"]
             cmd += [*flags, "--no-plot", "--out", out]
             wall, rc, stdout = _wall(cmd, env={CACHE_ENV: os.path.join(tmp, "xla-" + key)})
-            print("tuning", name, wall, rc, stdout[-400:], flush=True)
+            print("tuning", name, method, wall, rc, stdout[-400:], flush=True)
             if rc:
-                lines.append(f"| {name} | error: exit {rc} |")
+                lines.append(f"| {name} | | {method} | error: exit {rc} |")
                 continue
             with open(peak) as fh:
                 peak_mb = int(fh.read().split()[-1]) / 1024
@@ -890,7 +896,7 @@ def _tuning_section(lines, mesh):
             gap = f"{100 * (e['final'] / e['best'] - 1):.2f} %" if e else "-"
             shown = f"`{' '.join(flags)}`" if flags else "(none)"
             lines.append(
-                f"| {name} | {shown} | {wall:.1f} | {peak_mb:.0f} | {meta['stopped']} "
+                f"| {name} | {shown} | {method} | {wall:.1f} | {peak_mb:.0f} | {meta['stopped']} "
                 f"| {meta['steps_run']} | {meta['loss_initial']:.6g} -> {meta['loss_final']:.6g} | {gap} |"
             )
     lines.append("")

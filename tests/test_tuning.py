@@ -136,7 +136,6 @@ def test_best_identical_gains_is_the_minimum():
         best_identical_gains(start=per_agent)
 
 
-@pytest.mark.slow  # ~30 s: the default tuning run
 def test_default_run_ends_within_one_percent_of_the_optimum():
     """The default run (`python -m tuning.optimize --agents 64`: mesh 8 x 8, 4 training draws)
     converges to identical gains whose expected loss is within 1 % of the best identical gains'."""
@@ -279,10 +278,13 @@ def small_run(tmp_path_factory):
 
 def test_every_iterate_feasible_and_outputs(small_run):
     cfg, out, res = small_run
-    assert len(res.history) == cfg.steps + 1
+    assert cfg.method == "lbfgs" and len(res.history) == cfg.steps + 1
     for row in res.history:
         if row["accepted"]:
             assert row["margin"] >= cfg.margin_floor and row["abscissa"] < 0
+    # L-BFGS's line search accepts a step only if it lowers the training loss.
+    losses = [r["loss"] for r in res.history if r["accepted"]]
+    assert all(b < a for a, b in zip(losses, losses[1:]))
     assert res.feasibility.ok
     assert res.loss_final <= res.loss_initial
     assert os.path.exists(os.path.join(out, "history.csv"))
@@ -297,6 +299,67 @@ def test_resume_equals_uninterrupted(small_run, tmp_path):
     np.testing.assert_array_equal(resumed.theta, full.theta)
     assert resumed.loss_final == full.loss_final
     assert [r["loss"] for r in resumed.history] == [r["loss"] for r in full.history]
+
+
+def test_adam_run_resumes_equal_to_uninterrupted(tmp_path):
+    """``method="adam"``: its own checkpoint structure (optax's Adam state) resumes exactly too, and
+    a stored configuration without a method (written before it was a setting) reads as Adam's."""
+    cfg = TuneConfig(**SMALL, method="adam")
+    assert cfg.window == 20 and TuneConfig(**SMALL).window == 5
+    full = tune(cfg)
+    part = tune(cfg, out_dir=str(tmp_path), stop_after=2)
+    assert len(part.history) == 3
+    resumed = tune(cfg, out_dir=str(tmp_path), resume=True)
+    np.testing.assert_array_equal(resumed.theta, full.theta)
+    assert [r["loss"] for r in resumed.history] == [r["loss"] for r in full.history]
+    stored = cfg.to_json()
+    del stored["method"]
+    assert TuneConfig.from_json(stored) == cfg
+    with pytest.raises(ValueError, match="`method` must be 'lbfgs' or 'adam', got 'sgd'"):
+        TuneConfig(method="sgd")
+
+
+def _quadratic(par, theta_star, cond=100.0):
+    """A loss 0.5 (theta - theta*)^T A (theta - theta*) with A of condition number ``cond``."""
+    P = theta_star.size
+    Q, _ = np.linalg.qr(np.random.default_rng(3).normal(size=(P, P)))
+    A = jnp.asarray(Q @ np.diag(np.geomspace(1.0, cond, P)) @ Q.T)
+    return jax.jit(jax.value_and_grad(lambda th: 0.5 * (th - theta_star) @ A @ (th - theta_star)))
+
+
+def test_lbfgs_finds_a_known_minimum_and_keeps_every_iterate_feasible():
+    """guarded_lbfgs on a quadratic whose minimum (feasible gains) is known: it gets there to 1e-6
+    in 60 steps;
+    with the minimum outside the feasible set every accepted iterate stays feasible and the run
+    stalls at the boundary instead of crossing it."""
+    from tuning import stalled
+    from tuning.optimizer import check_feasible, guarded_lbfgs
+
+    par = params.shared(3)
+    g = fj.paper_gains()
+    start = jnp.asarray(par.theta(g))
+    target = jnp.asarray(par.theta(fj.Gains(1.5 * g.K, g.Jbar, 1.3 * g.Rbar)))
+    assert check_feasible(par.gains(target), 1e-3).ok
+    tuner = guarded_lbfgs(_quadratic(par, target), par.gains, margin_floor=1e-3)
+    state, history = tuner.init(start), []
+    for _ in range(60):
+        state, info = tuner.update(state)
+        history.append(dict(step=int(state.step), loss=info.loss, accepted=int(info.accepted), shrinks=info.shrinks))
+        assert info.accepted and (len(history) == 1 or info.loss < history[-2]["loss"])
+    assert float(jnp.max(jnp.abs(state.theta - target))) < 1e-6, state.theta - target
+    # The minimum where Rbar is too small for the contractivity margin: the guard holds the iterate.
+    weak = jnp.asarray(par.theta(fj.Gains(g.K, g.Jbar, 0.3 * g.Rbar)))
+    assert not check_feasible(par.gains(weak), 1e-3).ok
+    tuner = guarded_lbfgs(_quadratic(par, weak), par.gains, margin_floor=1e-3)
+    state, history = tuner.init(start), [dict(step=0, loss=float(tuner.init(start).loss), accepted=1, shrinks=0)]
+    for _ in range(200):
+        state, info = tuner.update(state)
+        history.append(dict(step=int(state.step), loss=info.loss, accepted=int(info.accepted), shrinks=info.shrinks))
+        assert info.feasibility.ok and info.feasibility.margin >= 1e-3
+        if stalled(history):
+            break
+    assert stalled(history) and history[-1]["loss"] < 0.5 * history[0]["loss"]
+    assert check_feasible(par.gains(state.theta), 1e-3).margin < 2e-3  # it went to the boundary
 
 
 def test_convergence_criterion():
@@ -322,6 +385,13 @@ def test_convergence_criterion():
     assert not converged(hist(flat, shrinks=[0, 0, 0, 1, 0, 0]), window=3, tol=1e-3)  # a guard shrank a step
     assert not converged(hist(flat, accepted=[1, 1, 1, 1, 0, 1]), window=3, tol=1e-3)  # one was refused
     assert converged(hist(flat, shrinks=[0, 0, 1, 0, 0, 0]), window=3, tol=1e-3)  # before the window
+    # L-BFGS: its line search shortens steps as a matter of course.
+    assert converged(hist(flat, shrinks=[0, 0, 0, 1, 0, 0]), window=3, tol=1e-3, full_steps=False)
+    assert not converged(hist(flat, accepted=[1, 1, 1, 1, 0, 1]), window=3, tol=1e-3, full_steps=False)
+    from tuning import stalled
+
+    assert stalled(hist(flat, accepted=[1, 1, 1, 1, 0, 0]))  # two refusals in a row
+    assert not stalled(hist(flat, accepted=[1, 1, 1, 0, 1, 0]))
     with pytest.raises(ValueError, match="`tol` must be >= 0"):
         TuneConfig(tol=-1.0)
     # A run that stops before its step limit ends the progress bar's line once.
@@ -407,7 +477,7 @@ def test_cli_writes_gains_and_replays(tmp_path, capsys):
     rows = (out / "history.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + 1 + 4
     assert data["stopped"] == "step limit" and data["steps_run"] == data["step_limit"] == 4
-    assert data["convergence"] == {"tol": 1e-3, "window": 20}
+    assert data["convergence"] == {"tol": 1e-3, "window": 5} and data["method"] == "lbfgs"
     printed = capsys.readouterr().out
     assert "stopped at the step limit (4 steps), not converged" in printed
     # Shared gains in the paper's setting: the closed-form expected loss against the optimum's.
@@ -417,11 +487,13 @@ def test_cli_writes_gains_and_replays(tmp_path, capsys):
     assert f"these are {100 * (e['final'] / best - 1):.2f} % above the optimum" in printed
     # A loose test stops the same run as soon as its window is full: 2 steps of the 4.
     done = tmp_path / "converged"
-    code = optimize_run([*_small_cli(steps=4, val_every=2), "--tol", "10", "--window", "2", "--out", str(done)])
+    args = [*_small_cli(steps=4, val_every=2), "--method", "adam", "--tol", "10", "--window", "2"]
+    code = optimize_run([*args, "--out", str(done)])
     assert code == 0
     assert "converged after 2 steps" in capsys.readouterr().out
     data = json.loads((done / "gains.json").read_text())
     assert data["stopped"] == "converged" and data["steps_run"] == 2 and data["step_limit"] == 4
+    assert data["method"] == "adam"
     assert len((done / "history.csv").read_text().strip().splitlines()) == 1 + 1 + 2
     assert optimize_run([*_small_cli(steps=4, val_every=2), "--window", "0"]) == 2
     assert "`window` must be >= 1, got 0" in capsys.readouterr().err

@@ -5,10 +5,12 @@
 * `tuning.params`: unconstrained theta <-> (K, Jbar, Rbar), PD/skew by construction;
 * `tuning.objective`: docs/model.md's loss over a Monte Carlo batch;
 * `tuning.surrogate`: the smooth contractivity barrier;
-* `tuning.optimizer`: guarded optax steps (pure init / update);
+* `tuning.optimizer`: guarded steps, pure init / update pairs: L-BFGS with a line search
+  (`guarded_lbfgs`, the default) or any optax transformation such as Adam (`guarded`);
 * `expected_loss`: the loss of identical gains in the paper's setting, in closed form, and
   `best_identical_gains`: its minimum, the target the tuner is held to;
-* `tune`: the whole run with validation and checkpoints, stopped by `converged` or the step limit;
+* `tune`: the whole run with validation and checkpoints, stopped by `converged`, `stalled` or the
+  step limit;
 * `tuning.gain_study`: shared, per-agent and field gains tuned off the ideal network at 64 agents,
   evaluated at 4096 (``python -m tuning.gain_study``).
 """
@@ -22,7 +24,9 @@ from ._tune import TuneConfig as TuneConfig
 from ._tune import TuneResult as TuneResult
 from ._tune import converged as converged
 from ._tune import most_square_mesh as most_square_mesh
+from ._tune import stalled as stalled
 from ._tune import tune as tune
 from .objective import Objective as Objective
 from .optimizer import check_feasible as check_feasible
 from .optimizer import guarded as guarded
+from .optimizer import guarded_lbfgs as guarded_lbfgs

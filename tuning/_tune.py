@@ -18,14 +18,27 @@ import formation_jax as fj
 
 from . import params as params_mod
 from .objective import Objective, RobustObjective
-from .optimizer import Feasibility, TunerState, check_feasible, guarded, make_optimizer
+from .optimizer import Feasibility, TunerState, check_feasible, guarded, guarded_lbfgs, make_optimizer
 from .sharding import shard_batch
 from .surrogate import barrier
 
-__all__ = ["TuneConfig", "TuneResult", "tune", "converged", "most_square_mesh", "VALIDATION_SEED_OFFSET"]
+__all__ = [
+    "TuneConfig",
+    "TuneResult",
+    "tune",
+    "converged",
+    "stalled",
+    "most_square_mesh",
+    "VALIDATION_SEED_OFFSET",
+    "METHODS",
+]
 
 #: Validation initial states use seed + this offset (disjoint from training).
 VALIDATION_SEED_OFFSET = 10_000
+
+#: The optimisers (``TuneConfig.method``) and their convergence windows when ``window`` is not given.
+METHODS = ("lbfgs", "adam")
+DEFAULT_WINDOW = {"lbfgs": 5, "adam": 20}
 
 HISTORY_FIELDS = ("step", "loss", "accepted", "shrinks", "margin", "abscissa", "eps", "val_loss", "step_time")
 
@@ -46,8 +59,9 @@ class TuneConfig:
     mesh: tuple[int, ...] = (8, 8)
     model: str = "nonlinear"
     steps: int = 200  # at most; the run stops earlier once `converged`
+    method: str = "lbfgs"  # "lbfgs" (quasi-Newton, line search) or "adam" (learning rate `lr`)
     tol: float = 1e-3  # convergence: relative fall of the training loss over `window` steps
-    window: int = 20
+    window: int | None = None  # None: DEFAULT_WINDOW[method]
     batch: int = 4
     val_batch: int = 8
     lr: float = 0.08
@@ -84,6 +98,10 @@ class TuneConfig:
     command: str = ""
 
     def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"`method` must be 'lbfgs' or 'adam', got {self.method!r}")
+        if self.window is None:
+            object.__setattr__(self, "window", DEFAULT_WINDOW[self.method])
         checks = [
             ("steps", self.steps >= 0, ">= 0"),
             ("tol", self.tol >= 0, ">= 0"),
@@ -147,6 +165,7 @@ class TuneConfig:
     def from_json(cls, d: dict) -> "TuneConfig":
         d = dict(d)
         d["mesh"] = tuple(d["mesh"])
+        d.setdefault("method", "adam")  # runs stored before the method was a setting were Adam's
         return cls(**d)
 
 
@@ -163,7 +182,9 @@ class TuneResult:
     config: TuneConfig
     c_n_start: float | None = None  # robust runs: worst c_N over the validation states, start gains
     c_n_final: float | None = None  # the same for the returned gains
-    stopped: str = "step limit"  # "converged", "step limit" or "interrupted" (stop_after)
+    # "converged", "step limit", "stalled" (no feasible step lowers the loss, L-BFGS) or
+    # "interrupted" (stop_after)
+    stopped: str = "step limit"
     steps_run: int = 0  # optimiser steps taken in all (with a resumed run's earlier ones)
     # shared gains in the paper's setting: `expected_loss` of the start and returned gains and
     # `best_identical_gains`' loss (keys start, final, best); None elsewhere
@@ -223,11 +244,16 @@ class Problem:
 
         self._vg = jax.jit(jax.value_and_grad(train_loss))
         self._val = jax.jit(lambda th, q0, p0: obj(par.gains(th), q0, p0))
-        self.optimizer = make_optimizer(cfg.lr, cfg.schedule, cfg.steps)
         self.link = None if cfg.max_link_gain is None else (cfg.setting()[0], float(cfg.max_link_gain))
-        self.tuner = guarded(
-            self.value_and_grad, self.optimizer, self.gains_of, cfg.margin_floor, cfg.max_shrink, link=self.link
-        )
+        if cfg.method == "adam":
+            self.optimizer = make_optimizer(cfg.lr, cfg.schedule, cfg.steps)
+            self.tuner = guarded(
+                self.value_and_grad, self.optimizer, self.gains_of, cfg.margin_floor, cfg.max_shrink, link=self.link
+            )
+        else:
+            self.tuner = guarded_lbfgs(
+                self.value_and_grad, self.gains_of, cfg.margin_floor, cfg.max_shrink, link=self.link
+            )
 
     def gains_of(self, theta):
         return self.param.gains(theta)
@@ -328,22 +354,41 @@ def _write_history(path, rows):
     os.replace(tmp, path)
 
 
-def converged(history: list, window: int, tol: float) -> bool:
+def converged(history: list, window: int, tol: float, full_steps: bool = True) -> bool:
     """The stop criterion on the run's history (rows as `tune` records them, step 0 first).
 
-    Converged when the last ``window`` steps were all accepted at their full length (no guard
-    shrank or refused one, so the constraints are not what holds the loss) and the training loss
-    fell by at most ``tol`` relative over them: ``L[k - window] - L[k] <= tol * |L[k]|``.  A rise
-    counts as no fall.  Adam's constant steps keep the gradient from vanishing (at the default
-    run's plateau its norm stays at about 0.3 of the first), so the test is on the loss.
+    Converged when the last ``window`` steps were all accepted and the training loss fell by at
+    most ``tol`` relative over them: ``L[k - window] - L[k] <= tol * |L[k]|``.  A rise counts as
+    no fall.  With ``full_steps`` (Adam) the steps must also have been taken at their full
+    length (no guard shrank one, so the constraints are not what holds the loss): Adam's
+    constant steps keep the gradient from vanishing (at the default run's plateau its norm stays
+    at about 0.3 of the first), so the test is on the loss.  L-BFGS's line search shortens steps
+    as a matter of course, so it is run with ``full_steps=False``.
     """
     if len(history) < window + 1:
         return False
     last = history[-window:]
-    if not all(int(r["accepted"]) == 1 and int(r["shrinks"]) == 0 for r in last):
+    if not all(int(r["accepted"]) == 1 and (not full_steps or int(r["shrinks"]) == 0) for r in last):
         return False
     before, now = float(history[-window - 1]["loss"]), float(history[-1]["loss"])
     return before - now <= tol * abs(now)
+
+
+def stalled(history: list) -> bool:
+    """L-BFGS refused two steps in a row: after the first its memory restarted, so the second
+    was steepest descent, and no feasible step along it lowered the loss."""
+    return len(history) >= 3 and not any(int(r["accepted"]) for r in history[-2:])
+
+
+def _stop(cfg: TuneConfig, history: list) -> str | None:
+    """Why the run stops after ``history`` (None: it goes on)."""
+    if converged(history, cfg.window, cfg.tol, full_steps=cfg.method == "adam"):
+        return "converged"
+    if cfg.method == "lbfgs" and stalled(history):
+        return "stalled"
+    if int(history[-1]["step"]) >= cfg.steps:
+        return "step limit"
+    return None
 
 
 # -- the run ----------------------------------------------------------------------------
@@ -370,8 +415,8 @@ def tune(
         max_steps: step budget of a fixed-step (robust) loss (default 1000000).
 
     The run takes at most ``cfg.steps`` steps and stops earlier once `converged` (``cfg.window``,
-    ``cfg.tol``); ``TuneResult.stopped`` says which.  The run is sized first (`estimate`): one
-    that cannot fit or finish raises ``ValueError``.
+    ``cfg.tol``) or, with L-BFGS, `stalled`; ``TuneResult.stopped`` says which.  The run is sized
+    first (`estimate`): one that cannot fit or finish raises ``ValueError``.
     """
     fj.resources.check(estimate(cfg), memory_limit, max_steps)
     prob = _problem(cfg) if start_gains is None else Problem(cfg, start_gains)
@@ -380,10 +425,7 @@ def tune(
     if resume:
         if not (ckpt and os.path.exists(ckpt)):
             raise ValueError(f"--resume: no checkpoint in {out_dir!r}")
-        template = TunerState(
-            prob.theta0(), prob.optimizer.init(prob.theta0()), jnp.zeros(()), prob.theta0(), jnp.asarray(0)
-        )
-        state, extra = _load_checkpoint(ckpt, template)
+        state, extra = _load_checkpoint(ckpt, prob.tuner.template(prob.theta0()))
         history = extra["history"]
         best = (extra["best_val"], extra["best_step"], jnp.asarray(extra["best_theta"]))
         loss_initial = extra["loss_initial"]
@@ -408,7 +450,7 @@ def tune(
         best = (loss_initial, 0, theta0)
     done_here = 0
     interrupted = False
-    while int(state.step) < cfg.steps and not converged(history, cfg.window, cfg.tol):
+    while _stop(cfg, history) is None:
         if stop_after is not None and done_here >= stop_after:
             interrupted = True
             break
@@ -448,10 +490,7 @@ def tune(
             _write_history(os.path.join(out_dir, "history.csv"), history)
         if progress:
             progress(k, cfg.steps, row)
-    if interrupted:
-        stopped = "interrupted"
-    else:
-        stopped = "converged" if converged(history, cfg.window, cfg.tol) else "step limit"
+    stopped = "interrupted" if interrupted else _stop(cfg, history)
     # The final iterate is always validated (it may be the best).
     if not interrupted and history[-1]["val_loss"] == "" and history[-1]["accepted"]:
         val = prob.validation_loss(state.theta)

@@ -182,6 +182,7 @@ def run(argv=None) -> int:
 
 
 def main():
+    fj.cli.use_elemental_codegen()  # every setting studied runs on the fixed-step simulator
     fj.cli.enable_compilation_cache()
     sys.exit(run())
 

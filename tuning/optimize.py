@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 import formation_jax as fj
-from tuning._tune import VALIDATION_SEED_OFFSET, TuneConfig, most_square_mesh, tune
+from tuning._tune import DEFAULT_WINDOW, METHODS, VALIDATION_SEED_OFFSET, TuneConfig, most_square_mesh, tune
 from tuning.sharding import batch_sharding
 
 
@@ -32,16 +32,29 @@ def build_parser():
     ap.add_argument("--truth", default=None, choices=("nonlinear", "cw", "j2"), help="the plant, if not --model")
     ap.add_argument("--steps", type=int, default=d.steps, help=f"at most this many optimiser steps (default {d.steps})")
     ap.add_argument(
+        "--method",
+        default=d.method,
+        choices=METHODS,
+        help="lbfgs: quasi-Newton steps with a line search (default); adam: Adam at --lr",
+    )
+    ap.add_argument(
         "--tol",
         type=float,
         default=d.tol,
         help=f"converged when the training loss falls by at most this, relative, over --window steps ({d.tol:g})",
     )
-    ap.add_argument("--window", type=int, default=d.window, help=f"steps of the convergence test (default {d.window})")
+    ap.add_argument(
+        "--window",
+        type=int,
+        default=None,
+        help="steps of the convergence test (default "
+        + ", ".join(f"{w} with {m}" for m, w in DEFAULT_WINDOW.items())
+        + ")",
+    )
     ap.add_argument("--batch", type=int, default=d.batch, help="Monte Carlo initial states per step")
     ap.add_argument("--val-batch", type=int, default=d.val_batch, help="validation initial states")
-    ap.add_argument("--lr", type=float, default=d.lr, help="Adam learning rate")
-    ap.add_argument("--schedule", default=d.schedule, choices=("constant", "cosine"))
+    ap.add_argument("--lr", type=float, default=d.lr, help="Adam's learning rate (--method adam)")
+    ap.add_argument("--schedule", default=d.schedule, choices=("constant", "cosine"), help="Adam's schedule")
     ap.add_argument("--rho", type=float, default=d.rho, help="control weight of the loss")
     ap.add_argument("--horizon", type=float, default=None, help="loss horizon in hours (default one orbit)")
     ap.add_argument(
@@ -133,6 +146,7 @@ def _config_from_args(args, argv) -> TuneConfig:
         mesh=tuple(shape),
         model=args.model,
         steps=args.steps,
+        method=args.method,
         batch=args.batch,
         val_batch=args.val_batch,
         lr=args.lr,
@@ -169,6 +183,7 @@ def write_outputs(out_dir, result, plot=True):
         stopped=result.stopped,
         steps_run=result.steps_run,
         step_limit=cfg.steps,
+        method=cfg.method,
         convergence={"tol": cfg.tol, "window": cfg.window},
         mesh=list(cfg.mesh),
         model=cfg.model,
@@ -287,6 +302,11 @@ def run(argv=None) -> int:
         print(
             f"converged after {result.steps_run} steps (training loss fell by <= {cfg.tol:g} relative over "
             f"the last {cfg.window})"
+        )
+    elif result.stopped == "stalled":
+        print(
+            f"stalled after {result.steps_run} steps, not converged: no feasible step lowered the training "
+            "loss (a constraint may hold it; try --method adam)"
         )
     else:
         print(f"stopped at the step limit ({cfg.steps} steps), not converged; more --steps may lower the loss")

@@ -5,7 +5,10 @@ Jbar = -Jbar^T (by the parameterisation), F_d Hurwitz and a contractivity
 margin at or above ``margin_floor``.  A proposed step that breaks them, or
 whose loss is not finite, is halved (up to ``max_shrink`` times) and otherwise
 rejected: the iterate stays where it is, so no infeasible point is ever
-accepted.  The eigenvalue checks are hard checks on concrete values (NumPy),
+accepted.  Two tuners share that guard: `guarded` (a first-order optax
+transformation such as Adam, whose steps may raise the loss) and
+`guarded_lbfgs` (quasi-Newton directions with a backtracking line search that
+accepts a step only if it lowers the loss enough).  The eigenvalue checks are hard checks on concrete values (NumPy),
 never differentiated.
 """
 
@@ -20,7 +23,16 @@ import optax
 
 import formation_jax as fj
 
-__all__ = ["TunerState", "StepInfo", "Feasibility", "Tuner", "check_feasible", "guarded", "make_optimizer"]
+__all__ = [
+    "TunerState",
+    "StepInfo",
+    "Feasibility",
+    "Tuner",
+    "check_feasible",
+    "guarded",
+    "guarded_lbfgs",
+    "make_optimizer",
+]
 
 
 class Feasibility(NamedTuple):
@@ -83,10 +95,16 @@ def make_optimizer(lr: float = 0.05, schedule: str = "constant", steps: int = 10
 
 
 class Tuner(NamedTuple):
-    """A pair of pure functions, as optax's GradientTransformation."""
+    """A pair of pure functions, as optax's GradientTransformation, and ``template(theta)``: a
+    `TunerState` of the tuner's structure without evaluating the loss (to read a checkpoint into)."""
 
     init: Callable
     update: Callable
+    template: Callable | None = None
+
+
+def _template(opt_init):
+    return lambda theta: TunerState(theta, opt_init(theta), jnp.zeros(()), theta, jnp.asarray(0))
 
 
 def guarded(
@@ -112,14 +130,7 @@ def guarded(
 
     def init_fn(theta) -> TunerState:
         theta = jnp.asarray(theta)
-        feas = check_feasible(gains_of(theta), margin_floor, M, link)
-        if not feas.ok:
-            extra = "" if link is None else f", peak link gain {feas.link_gain:.4g} (must be <= {link[1]:g})"
-            raise ValueError(
-                f"the starting gains are infeasible: spectral abscissa {feas.abscissa:.4g} "
-                f"(must be < 0), contractivity margin {feas.margin:.4g} (must be >= "
-                f"margin_floor = {margin_floor:g}){extra}"
-            )
+        _check_start(gains_of(theta), margin_floor, M, link)
         loss, grad = value_and_grad(theta)
         if not np.isfinite(float(loss)):
             raise ValueError("the starting gains give a non-finite loss (the solve failed)")
@@ -140,4 +151,91 @@ def guarded(
         new = TunerState(state.theta, opt_state, state.loss, state.grad, state.step + 1)
         return new, StepInfo(False, max_shrink + 1, float(state.loss), feas)
 
-    return Tuner(init_fn, update_fn)
+    return Tuner(init_fn, update_fn, _template(optimizer.init))
+
+
+def guarded_lbfgs(
+    value_and_grad: Callable,
+    gains_of: Callable,
+    margin_floor: float = 1e-3,
+    max_shrink: int = 6,
+    M=None,
+    link=None,
+    memory: int = 10,
+    c1: float = 1e-4,
+) -> Tuner:
+    """L-BFGS with a feasibility-guarded backtracking line search (same `Tuner` pair as `guarded`).
+
+    The direction is optax's `optax.scale_by_lbfgs` (the two-loop recursion over the last
+    ``memory`` pairs ``s = theta_{k+1} - theta_k``, ``y = g_{k+1} - g_k``), ``d = -P_k g_k``; its
+    first step (and every restart) is the gradient scaled to length at most 1.  ``update`` tries
+    ``theta + 2^-k d`` for k = 0..max_shrink and accepts the first candidate that is feasible
+    (`check_feasible`), has a finite loss and gradient, and lowers the loss by Armijo's rule
+
+        L(theta + a d) <= L(theta) + c1 a g^T d.
+
+    So, unlike Adam's, every accepted step lowers the training loss.  A pair with ``s^T y <= 0``
+    (the loss is not convex along the step) would make P_k indefinite: the memory restarts from
+    the new point instead.  When no candidate is accepted the iterate stays, the memory restarts
+    (steepest descent next), and ``StepInfo.accepted`` is False; a second refusal in a row means
+    that no feasible step lowers the loss from here.  ``TunerState.opt_state`` is
+    ``(lbfgs state, d)``.
+    """
+    if memory < 1:
+        raise ValueError(f"`memory` must be >= 1, got {memory!r}")
+    lbfgs = optax.scale_by_lbfgs(memory)
+    direction = jax.jit(lbfgs.update)
+
+    def restart(theta, grad):
+        d, st = direction(grad, lbfgs.init(theta), theta)
+        return st, -d
+
+    def init_fn(theta) -> TunerState:
+        theta = jnp.asarray(theta)
+        _check_start(gains_of(theta), margin_floor, M, link)
+        loss, grad = value_and_grad(theta)
+        if not np.isfinite(float(loss)):
+            raise ValueError("the starting gains give a non-finite loss (the solve failed)")
+        return TunerState(theta, restart(theta, grad), loss, grad, jnp.asarray(0))
+
+    def update_fn(state: TunerState):
+        (st, d), theta, loss0 = state.opt_state, state.theta, float(state.loss)
+        slope = float(jnp.vdot(state.grad, d))
+        if not (np.isfinite(slope) and slope < 0):  # not a descent direction: steepest descent
+            st, d = restart(theta, state.grad)
+            slope = float(jnp.vdot(state.grad, d))
+        for k in range(max_shrink + 1):
+            a = 0.5**k
+            cand = theta + a * d
+            feas = check_feasible(gains_of(cand), margin_floor, M, link)
+            if not feas.ok:
+                continue
+            loss, grad = value_and_grad(cand)
+            loss_f = float(loss)
+            if not (np.isfinite(loss_f) and bool(jnp.all(jnp.isfinite(grad)))):
+                continue
+            if loss_f <= loss0 + c1 * a * slope:
+                curvature = float(jnp.vdot(cand - theta, grad - state.grad))
+                if curvature > 0:
+                    d_new, st = direction(grad, st, cand)
+                    st_d = (st, -d_new)
+                else:
+                    st_d = restart(cand, grad)
+                new = TunerState(cand, st_d, loss, grad, state.step + 1)
+                return new, StepInfo(True, k, loss_f, feas)
+        feas = check_feasible(gains_of(theta), margin_floor, M, link)
+        new = TunerState(theta, restart(theta, state.grad), state.loss, state.grad, state.step + 1)
+        return new, StepInfo(False, max_shrink + 1, loss0, feas)
+
+    return Tuner(init_fn, update_fn, _template(lambda th: (lbfgs.init(th), jnp.zeros_like(th))))
+
+
+def _check_start(gains, margin_floor, M, link):
+    feas = check_feasible(gains, margin_floor, M, link)
+    if not feas.ok:
+        extra = "" if link is None else f", peak link gain {feas.link_gain:.4g} (must be <= {link[1]:g})"
+        raise ValueError(
+            f"the starting gains are infeasible: spectral abscissa {feas.abscissa:.4g} "
+            f"(must be < 0), contractivity margin {feas.margin:.4g} (must be >= "
+            f"margin_floor = {margin_floor:g}){extra}"
+        )
