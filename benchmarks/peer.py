@@ -10,9 +10,10 @@ masses and a CW controller on the nonlinear truth too (`PeerNetwork.hetero`).
 `PeerFixedStep` is the same network off the paper's ideal links, as docs/model.md
 defines them (delayed, sampled, estimated accelerations, packet drops, actuator
 saturation, measurement noise): classical RK4 on the fixed grid formation_jax's
-fixed-step simulator uses (steps split at packets, the delay buffer read by cubic
-Lagrange interpolation), written with NumPy arrays the way a NumPy user would: mesh
-shifts for neighbour means, per-axis arrays for per-edge data, SuperLU for the masked
+fixed-step simulator uses (steps split at packets and at the multiples of the
+delay, the delay buffer read by cubic Lagrange interpolation within one smooth
+piece), written with NumPy arrays the way a NumPy user would: mesh shifts for
+neighbour means, per-axis arrays for per-edge data, SuperLU for the masked
 acceleration loop, a wavefront loop for the saturated one.  Its draws (drops, noise)
 come from NumPy's generator, so runs with drops or noise agree with formation_jax's
 in distribution, not draw for draw.
@@ -238,9 +239,10 @@ class PeerFixedStep:
         self.per_edge = drop_prob > 0
         self.tick = sample_period if mode == "sampled" else packet_period
         self.ticks = mode == "sampled" or self.per_edge or self.noisy
+        self.breaks = mode == "delayed"  # steps split at the multiples of the delay too
         cap = dt_max
         if mode == "delayed":
-            cap = min(cap, delay / 4)
+            cap = min(cap, delay / 5)
         if self.ticks:
             cap = min(cap, self.tick)
         interval = t_final / (num_saves - 1)
@@ -275,7 +277,21 @@ class PeerFixedStep:
     def sat(self, u):
         return u if self.umax is None else np.clip(u, -self.umax, self.umax)
 
-    def evaluate(self, t, y, d, hist):
+    def delayed(self, hist, s, P):
+        """The sent (q, p, pdot) at ``s`` by the cubic through the 4 nodes nearest ``s`` within its
+        smooth piece [P H, (P + 1) H) (the signals jump at the multiples of H; P = -1 before t = 0)."""
+        u_ = s / self.dt
+        J = int(np.floor(u_ + 1e-9))
+        lo = int(np.ceil(P * self.H / self.dt - 1e-9)) if P >= 0 else -(2**30)
+        hi = int(np.ceil((P + 1) * self.H / self.dt - 1e-9)) - 1
+        node0 = min(max(J - 1, lo), hi - 3)
+        w = _lagrange(u_ - node0 - 1)
+        return np.tensordot(w, hist[np.mod(node0 + np.arange(4), self.slots)], axes=1)
+
+    def piece(self, t):
+        return int(np.floor(t / self.H + 1e-9)) - 1
+
+    def evaluate(self, t, y, d, hist, P=None):
         net = self.net
         q, p = y["q"], y["p"]
         qm, pm = (q + d["nu"][:, :3], p + d["nu"][:, 3:]) if self.noisy else (q, p)
@@ -286,11 +302,8 @@ class PeerFixedStep:
         lead = net.leader
         out = {"qm": qm, "pm": pm}
         if self.mode == "delayed":
-            u_ = (t - self.H) / self.dt
-            j0 = np.floor(u_)
-            w = _lagrange(u_ - j0)
-            ids = np.mod(int(j0) + np.arange(-1, 3), self.slots)
-            sig = np.tensordot(w, hist[ids], axes=1)  # (N, 9) sent (q, p, pdot) at t - H
+            P = self.piece(t) if P is None else P
+            sig = self.delayed(hist, t - self.H, P)  # (N, 9) sent (q, p, pdot) at t - H
         elif self.mode in ("estimated", "ideal"):
             sig = np.concatenate([qm, pm, np.zeros_like(q)], axis=1)
         if self.mode == "sampled":
@@ -352,11 +365,28 @@ class PeerFixedStep:
         return dy, out
 
     def rk4(self, t, h, y, d, hist):
-        k1, aux = self.evaluate(t, y, d, hist)
-        k2, _ = self.evaluate(t + h / 2, {k: y[k] + h / 2 * k1[k] for k in y}, d, hist)
-        k3, _ = self.evaluate(t + h / 2, {k: y[k] + h / 2 * k2[k] for k in y}, d, hist)
-        k4, _ = self.evaluate(t + h, {k: y[k] + h * k3[k] for k in y}, d, hist)
+        P = self.piece(t) if self.mode == "delayed" else None  # the stages read the start's piece
+        k1, aux = self.evaluate(t, y, d, hist, P)
+        k2, _ = self.evaluate(t + h / 2, {k: y[k] + h / 2 * k1[k] for k in y}, d, hist, P)
+        k3, _ = self.evaluate(t + h / 2, {k: y[k] + h / 2 * k2[k] for k in y}, d, hist, P)
+        k4, _ = self.evaluate(t + h, {k: y[k] + h * k3[k] for k in y}, d, hist, P)
         return {k: y[k] + h / 6 * (k1[k] + 2 * k2[k] + 2 * k3[k] + k4[k]) for k in y}, aux
+
+    def advance(self, k, a, b, y, d, hist):
+        """RK4 from t_k + a dt to t_k + b dt, split where it crosses the next multiple of the delay."""
+        dt = self.dt
+        t = k * dt
+        m = b
+        if self.breaks:
+            fb = self.next_break * (self.H / dt) - k
+            if fb <= b + 1e-9:
+                self.next_break += 1
+                if fb < b - 1e-9:
+                    m = min(max(fb, a), b)
+        y1, aux = self.rk4(t + a * dt, (m - a) * dt, y, d, hist)
+        if m < b:
+            y1 = self.rk4(t + m * dt, (b - m) * dt, y1, d, hist)[0]
+        return y1, aux
 
     def masked_lu(self, live):
         net = self.net
@@ -417,23 +447,23 @@ class PeerFixedStep:
         hist = np.broadcast_to(sig0, (self.slots,) + sig0.shape).copy() if self.mode == "delayed" else None
         qs, ps, us = [], [], []
         k, ti = 0, 1
+        self.next_break = 1
         for _ in range(self.num_saves - 1):
             for j in range(self.stride):
                 t = k * dt
                 if self.ticks:
                     frac = ti * (self.tick / dt) - k
                     inside = frac <= 1.0 + 1e-9
-                    h1 = dt if frac >= 1.0 - 1e-9 else min(max(frac, 0.0), 1.0) * dt
-                    y1, aux = self.rk4(t, h1, y, d, hist)
+                    f1 = 1.0 if frac >= 1.0 - 1e-9 else min(max(frac, 0.0), 1.0)
+                    y2, aux = self.advance(k, 0.0, f1, y, d, hist)
                     if inside:
-                        _, out = self.evaluate(t + h1, y1, d, hist)
+                        _, out = self.evaluate(t + f1 * dt, y2, d, hist)
                         d = self.on_tick(d, out)
                         ti += 1
-                        y2 = self.rk4(t + h1, dt - h1, y1, d, hist)[0] if h1 < dt else y1
-                    else:
-                        y2 = y1
+                        if f1 < 1.0:
+                            y2 = self.advance(k, f1, 1.0, y2, d, hist)[0]
                 else:
-                    y2, aux = self.rk4(t, dt, y, d, hist)
+                    y2, aux = self.advance(k, 0.0, 1.0, y, d, hist)
                 if j == 0:
                     qs.append(y["q"])
                     ps.append(y["p"])

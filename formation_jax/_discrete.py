@@ -7,13 +7,16 @@ the wrong tool for that, so these runs use classical RK4 on a fixed grid
 inside one ``lax.scan`` (differentiable, vmappable, jit-compiled once per shape):
 
 * the step ``dt`` divides the save interval and is at most ``dt_max``,
-  ``delay / 4`` and the packet period;
+  ``delay / 5`` and the packet period;
 * packets ("ticks") fall at k * tick, independent of ``dt``: a step that
   contains a tick is split there into two RK4 sub-steps, so the integration
   never crosses a jump of the held data (the result converges at RK4 order
   as ``dt -> 0``; the tick schedule does not move with ``dt``);
 * delayed signals are read from a ring buffer of the senders' transmitted
-  (q, p, pdot) at the step grid by 4-point (cubic) Lagrange interpolation;
+  (q, p, pdot) at the step grid by 4-point (cubic) Lagrange interpolation
+  within one smooth piece (the signals jump at the multiples of the delay),
+  and the steps are split at those multiples too, so delayed runs without
+  packets converge at RK4 order as well;
 * with ideal communication the acceleration loop is still solved exactly:
   its closed form in the paper's setting (exact model, shared mass and gains, no noise), the
   network's loop solver when nothing else changes, a masked forward
@@ -93,7 +96,7 @@ def _bound(name, value, pick):
 def make_plan(
     comm: Comm, t_final: float, num_saves: int, dt_max: float | None = None, noise: Noise | None = None
 ) -> Plan:
-    """Choose ``dt``: the largest step <= ``dt_max`` (default 0.005 h), ``delay / 4`` and (with
+    """Choose ``dt``: the largest step <= ``dt_max`` (default 0.005 h), ``delay / 5`` and (with
     packets: drops, sampling or noise) the packet period that divides ``t_final / (num_saves - 1)``,
     so at most one packet falls in a step.  With settings given as arrays (a sweep), the smallest
     delay and packet period set the step and the largest delay the delay buffer."""
@@ -104,7 +107,7 @@ def make_plan(
         raise ValueError(f"`num_saves` must be >= 2, got {num_saves!r}")
     caps = [(float(dt_max), "`dt`")]
     if comm.mode == "delayed":
-        caps.append((_bound("delay", comm.delay, np.min) / 4.0, "`delay`"))
+        caps.append((_bound("delay", comm.delay, np.min) / MIN_DELAY_STEPS, "`delay`"))
     if _has_packets(comm, noise):
         tick = "`sample_period`" if comm.mode == "sampled" else "`packet_period`"
         caps.append((_bound("packet period", comm.tick, np.min), tick))
@@ -155,12 +158,12 @@ def estimate(
 
 def check_settings(comm: Comm, plan: Plan, noise: Noise | None = None):
     """Raise (concrete values) or attach a runtime error (traced values) when settings leave what
-    ``plan`` was built for: a delay outside [4 dt, the delay buffer], or packets closer than dt.
+    ``plan`` was built for: a delay outside [5 dt, the delay buffer], or packets closer than dt.
     Returns a function that wraps a result with the traced checks."""
     checks = []
     if comm.mode == "delayed":
         hi = (plan.slots - 5) * plan.dt
-        checks.append(("delay", comm.delay, 4.0 * plan.dt * (1 - 1e-9), hi, "the step and delay buffer"))
+        checks.append(("delay", comm.delay, MIN_DELAY_STEPS * plan.dt * (1 - 1e-9), hi, "the step and delay buffer"))
     if _has_packets(comm, noise):
         name = "sample_period" if comm.mode == "sampled" else "packet_period"
         checks.append((name, comm.tick, plan.dt * (1 - 1e-9), math.inf, "the step (one packet per step)"))
@@ -327,6 +330,11 @@ def _mass_maps(net: Network):
     return (lambda x: _mv(net.model.M_inv, x)), (lambda x: _mv(net.model.M, x))
 
 
+#: The delay spans at least this many steps, so that a cubic through 4 nodes of one smooth piece of
+#: the sent signals (between two multiples of the delay) is always on rows already written.
+MIN_DELAY_STEPS = 5
+
+
 def _lagrange(theta):
     """Weights of the 4-point Lagrange interpolant on nodes -1, 0, 1, 2 at ``theta``."""
     t = theta
@@ -385,6 +393,9 @@ def rollout(
     guard = check_settings(comm, plan, noise)
     ticks = _has_packets(comm, noise)
     tick = comm.tick
+    # A delayed run's steps are also split at the multiples of the delay, where what the agents
+    # receive jumps (see `delayed` and `advance`).
+    breaks = mode == "delayed"
     E = int(net.dst.shape[0])
     lead = net.leaders[:, None]
     sat = saturation
@@ -447,21 +458,38 @@ def rollout(
         return q + d["nu"][:, :n], p + d["nu"][:, n:]
 
     def window(hist, t):
-        """The 5 buffer rows a step from ``t`` reads (delayed reads in [t - H, t + dt - H]), with the
-        index of the first.  Gathered once per step, so the RK4 stages never hold the whole buffer
-        (XLA then copied it twice per step to update it in place: 12.6 MB per step at 128x128)."""
+        """The 10 buffer rows a step from ``t`` can read (delayed reads in [t - H, t + dt - H], by
+        cubics through 4 nodes of one piece, see `delayed`), with the index of the first.  Gathered
+        once per step, so the RK4 stages never hold the whole buffer (XLA then copied it twice per
+        step to update it in place: 12.6 MB per step at 128x128)."""
         if hist is None:
             return None
-        base = jnp.floor((t - comm.delay) / dt + 1e-9).astype(jnp.int32) - 1
-        idx = jnp.mod(base + jnp.arange(5), plan.slots)
+        base = jnp.floor((t - comm.delay) / dt + 1e-9).astype(jnp.int32) - 4
+        idx = jnp.mod(base + jnp.arange(10), plan.slots)
         return base, tuple(h[idx] for h in hist)
 
-    def delayed(win, s):
+    def piece(t):
+        """The piece of the sent signals that reads from a (sub)step starting at ``t`` fall in:
+        P with t - H in [P H, (P + 1) H).  P = -1 is what was "sent" before t = 0."""
+        return (jnp.floor(t / comm.delay + 1e-9) - 1).astype(jnp.int32)
+
+    def delayed(win, s, P):
+        """The sent signals at ``s`` (in piece ``P``) by the cubic through 4 consecutive buffer nodes.
+
+        The sent acceleration jumps at t = 0 (nothing was sent before) and, passed on from link to
+        link, at every multiple of the delay H, so the signals are smooth only between multiples of H.
+        The 4 nodes are the ones nearest the read that lie in its piece [P H, (P + 1) H) (the node on
+        a multiple holds the value after the jump), one-sided next to its ends; with the steps split
+        at the multiples (`advance`) the run converges at RK4's fourth order.  H >= 5 dt keeps the
+        nodes on rows written before the step."""
         base, rows = win
         u = s / dt
-        j0 = jnp.floor(u + 1e-9)  # a read on the step grid takes that node, however u rounds
-        w = _lagrange(u - j0)
-        start = j0.astype(jnp.int32) - base - 1  # 0 or 1: the 4 nodes are consecutive rows
+        J = jnp.floor(u + 1e-9).astype(jnp.int32)
+        lo = jnp.where(P >= 0, jnp.ceil(P * comm.delay / dt - 1e-9), -(2**30)).astype(jnp.int32)
+        hi = (jnp.ceil((P + 1) * comm.delay / dt - 1e-9) - 1).astype(jnp.int32)  # the piece's last node
+        node0 = jnp.clip(J - 1, lo, hi - 3)
+        w = _lagrange(u - node0 - 1)
+        start = node0 - base  # 0 ... 6
         out = []
         for h in rows:  # a weighted sum of 4 slices, elementwise (a gather and a dot cost 2x)
             blk = jax.lax.dynamic_slice_in_dim(h, start, 4, axis=0)
@@ -473,8 +501,11 @@ def rollout(
         v_lead = jnp.broadcast_to(vr[None, :], (N, n))
         return _mv(K, q_lead) - _mv(F, v_lead) + _mv(Mm, jnp.broadcast_to(ar[None, :], (N, n)))
 
-    def evaluate(t, y, d, win):
-        """Right-hand side and what the ticks need, at one instant."""
+    def evaluate(t, y, d, win, P=None):
+        """Right-hand side and what the ticks need, at one instant (delayed reads in piece ``P``,
+        by default the one a step starting at ``t`` reads)."""
+        if mode == "delayed" and P is None:
+            P = piece(t)
         q, p = y["q"], y["p"]
         qm, pm = measured(q, p, d)
         vm = _mv(model.M_inv, pm)
@@ -485,11 +516,11 @@ def rollout(
             a, u, recv = _ideal(t, q, p, qm, pm, vm, qr, vr, ar, d)
         else:
             if per_edge:
-                f = _received_per_edge(y, d, win, t, qm, pm, out)
+                f = _received_per_edge(y, d, win, t, qm, pm, out, P)
                 if mode == "estimated":
                     dw = out.pop("dw")
             elif mode == "delayed":
-                (f,) = delayed(win, t - comm.delay)
+                (f,) = delayed(win, t - comm.delay, P)
             elif mode == "sampled":
                 f = d["f"]
             else:  # estimated
@@ -530,13 +561,13 @@ def rollout(
         rp = jnp.where(live, sp[src], held[:, n : 2 * n])
         return rq, rp, (None if sa is None else jnp.where(live, sa[src], held[:, 2 * n :]))
 
-    def _received_per_edge(y, d, win, t, qm, pm, out):
+    def _received_per_edge(y, d, win, t, qm, pm, out, P):
         """Packet drops in the delayed, sampled and estimated modes: per-edge held values."""
         if mode == "sampled":
             held = d["held"]
             rq, rp, ra = held[:, :n], held[:, n : 2 * n], held[:, 2 * n :]
         elif mode == "delayed":
-            rq, rp, ra = over_edges(d, *delayed(win, t - comm.delay))
+            rq, rp, ra = over_edges(d, *delayed(win, t - comm.delay, P))
         else:
             rq, rp, ra = over_edges(d, qm, to_v(pm))
         if mode == "estimated":
@@ -608,13 +639,14 @@ def rollout(
         then materialised once.  Unrolled, XLA on CPU fuses the cheap elementwise vector field
         into every later stage and the final combination, recomputing it (7x slower at N = 16384).
         """
-        k1, aux = evaluate(t, y, d, win)
+        P = piece(t) if mode == "delayed" else None  # every stage reads the piece of the step's start
+        k1, aux = evaluate(t, y, d, win, P)
         tree = jax.tree_util.tree_map
 
         def stage(carry, coef):
             acc, k = carry
             c_in, w = coef[0], coef[1]
-            k, _ = evaluate(t + c_in * h, tree(lambda a, b: a + (c_in * h) * b, y, k), d, win)
+            k, _ = evaluate(t + c_in * h, tree(lambda a, b: a + (c_in * h) * b, y, k), d, win, P)
             return (tree(lambda a, b: a + w * b, acc, k), k), None
 
         coefs = jnp.asarray([[0.5, 2.0], [0.5, 2.0], [1.0, 1.0]], dtype=jnp.result_type(h))
@@ -676,8 +708,25 @@ def rollout(
         else:
             hist0 = (jnp.broadcast_to(sent_forcing(qm0, pm0, zero)[None], (plan.slots, N, n)),)
 
+    def advance(k, a, b, y, d, win, bi):
+        """RK4 from t_k + a dt to t_k + b dt (fractions of step k), split in two where it crosses
+        the next multiple of the delay (``bi`` counts those passed), so no RK4 step straddles a
+        jump of what the agents receive.  Returns (y, the first stage's aux, bi).  The second part
+        runs under `lax.cond`: most steps cross none (one in H / dt)."""
+        t = k * dt
+        if not breaks:
+            y1, aux = rk4(t + a * dt, (b - a) * dt, y, d, win)
+            return y1, aux, bi
+        fb = bi * (comm.delay / dt) - k  # the next multiple, in steps from t_k (> a: earlier ones counted)
+        within = fb <= b + 1e-9  # within 1e-9 steps of the end: taken at the end, no split
+        split = within & (fb < b - 1e-9)
+        m = jnp.where(split, jnp.clip(fb, a, b), b)
+        y1, aux = rk4(t + a * dt, (m - a) * dt, y, d, win)
+        y2 = jax.lax.cond(split, lambda: rk4(t + m * dt, (b - m) * dt, y1, d, win)[0], lambda: y1)
+        return y2, aux, bi + within.astype(bi.dtype)
+
     def step(carry, _):
-        y, d, hist, k, ti, peak = carry
+        y, d, hist, k, ti, peak, bi = carry
         t = k * dt
         win = window(hist, t)
         if ticks:
@@ -689,19 +738,19 @@ def rollout(
             # end one evaluation more (under vmap both branches run, as selects).
             frac = ti * (tick / dt) - k
             inside = frac <= 1.0 + 1e-9
-            h1 = jnp.where(frac >= 1.0 - 1e-9, dt, jnp.clip(frac, 0.0, 1.0) * dt)
-            y1, aux = rk4(t, h1, y, d, win)
+            f1 = jnp.where(frac >= 1.0 - 1e-9, 1.0, jnp.clip(frac, 0.0, 1.0))
+            y1, aux, bi = advance(k, 0.0, f1, y, d, win, bi)
 
             def packet(args):
-                y1, d, ti = args
-                _, out = evaluate(t + h1, y1, d, win)
+                y1, d, ti, bi = args
+                _, out = evaluate(t + f1 * dt, y1, d, win)
                 d = on_tick(d, out, ti)
-                y2 = jax.lax.cond(h1 < dt, lambda: rk4(t + h1, dt - h1, y1, d, win)[0], lambda: y1)
-                return y2, d, ti + 1
+                y2, bi = jax.lax.cond(f1 < 1.0, lambda: advance(k, f1, 1.0, y1, d, win, bi)[::2], lambda: (y1, bi))
+                return y2, d, ti + 1, bi
 
-            y2, d, ti = jax.lax.cond(inside, packet, lambda args: args, (y1, d, ti))
+            y2, d, ti, bi = jax.lax.cond(inside, packet, lambda args: args, (y1, d, ti, bi))
         else:
-            y2, aux = rk4(t, dt, y, d, win)
+            y2, aux, bi = advance(k, 0.0, 1.0, y, d, win, bi)
         if hist is not None:
             slot = jnp.mod(k, plan.slots)
             if per_edge:
@@ -712,11 +761,12 @@ def rollout(
         # Each agent's own running max (elementwise, fused into the step): one reduction over the
         # agents at the end instead of one per step.
         peak = jnp.maximum(peak, err_sq(t + dt, y2))
-        return (y2, d, hist, k + 1, ti, peak), None
+        return (y2, d, hist, k + 1, ti, peak, bi), None
 
     sq0 = err_sq(0.0, y0)
     peak0 = jnp.sqrt(jnp.max(sq0))
-    carry = (y0, d0, hist0, jnp.zeros((), jnp.int32), jnp.ones((), jnp.int32), sq0)
+    one = jnp.ones((), jnp.int32)  # the first packet and the first multiple of the delay ahead
+    carry = (y0, d0, hist0, jnp.zeros((), jnp.int32), one, sq0, one)
     result = {"peak0": peak0}
     if save:
 

@@ -42,7 +42,7 @@ def test_a_mesh_too_big_for_memory_is_refused_naming_the_mesh(tmp_path, capsys):
 @pytest.mark.parametrize(
     "flags, named",
     [
-        (("--comm", "delayed", "--delay", "1e-9"), "--delay"),  # the step is capped at delay / 4
+        (("--comm", "delayed", "--delay", "1e-9"), "--delay"),  # the step is capped at delay / 5
         (("--comm", "delayed", "--delay", "0.05", "--dt", "1e-9"), "--dt"),
         (("--drop-prob", "0.1", "--packet-period", "1e-9"), "--packet-period"),
         (("--comm", "sampled", "--sample-period", "1e-9"), "--sample-period"),
@@ -82,7 +82,7 @@ def test_the_python_api_raises_the_same_errors():
     x0 = sc.initial_state(0)
     with pytest.raises(ValueError, match=r"^`num_saves`: the run needs about .* more than the 1 MiB of `memory_limit`"):
         fj.simulate(sc.network, x0, sc.gains, num_saves=100_000, memory_limit="1MiB")
-    with pytest.raises(ValueError, match=r"^`delay`: this fixed-step run takes 4\.7\d*e\+10 steps"):
+    with pytest.raises(ValueError, match=r"^`delay`: this fixed-step run takes 5\.9\d*e\+10 steps"):
         fj.simulate(sc.network, x0, sc.gains, comm=fj.Comm("delayed", delay=1e-9))
     with pytest.raises(ValueError, match=r"^`dt`: .* more than the step budget of 100"):
         fj.simulate(sc.network, x0, sc.gains, comm=fj.Comm("delayed", delay=0.05), max_steps=100)

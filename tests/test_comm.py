@@ -55,6 +55,23 @@ def test_delayed_chain_follows_the_delayed_link_response():
     np.testing.assert_allclose(amp[1:], want[1:], rtol=2e-2)
 
 
+def test_delayed_runs_converge_at_fourth_order():
+    """What the agents receive jumps at every multiple of the delay (the sent acceleration at t = 0,
+    passed on from link to link).  Steps split there and cubics within one smooth piece make the
+    delayed run converge at RK4's order: halving dt divides the change of the final state by about
+    16 (by 2 when the interpolation and the steps crossed the jumps).  The horizon is not a multiple
+    of the delay, so the step grid does not line up with the jumps by chance."""
+    comm = fj.Comm("delayed", delay=0.05)
+    sc = scenario(MESH, "nonlinear")
+    x0 = sc.initial_state(0)
+    finals = []
+    for dt in (0.01, 0.005, 0.0025):
+        traj = fj.simulate(sc.network, x0, sc.gains, t_final=1.9737, num_saves=2, comm=comm, dt=dt)
+        finals.append(np.concatenate([np.asarray(traj.q[-1]), np.asarray(traj.p[-1])]))
+    d1, d2 = (float(np.abs(b - a).max()) for a, b in zip(finals, finals[1:]))
+    assert d2 < 1e-7 and d1 / d2 > 12, (d1, d2)  # the old scheme: 5e-4, ratio 2
+
+
 def test_estimated_chain_follows_the_filter_link_response():
     """No acceleration sent; the receiver filters s / (tau s + 1) p_j.  Then one link maps
     its neighbour's trajectory through T(s) = (s^2 I - F s + K)^-1 (s^2/(tau s + 1) I - F s + K),
@@ -365,7 +382,7 @@ def test_a_sweep_of_delays_compiles_once_and_matches_separate_runs():
     one program and give the numbers of 8 separately built runs on the same step."""
     sc = scenario(MESH, "nonlinear")
     q0, p0 = (jnp.asarray(x) for x in sc.initial_state(1))
-    delays = np.linspace(0.02, 0.09, 8)
+    delays = np.linspace(0.025, 0.09, 8)
     model = fj.FixedStep(sc.network, fj.Comm("delayed", delay=jnp.asarray(delays)), 1.0, dt=0.005)
     traces = []
 
@@ -389,7 +406,7 @@ def test_a_sweep_of_delays_compiles_once_and_matches_separate_runs():
     np.testing.assert_allclose(got2, want[::-1], rtol=1e-12)
     assert np.ptp(got) > 1e-3 * got.mean()  # the delays matter
     # Outside the range the model was built for: a one-line error, concrete or traced.
-    with pytest.raises(ValueError, match=r"`delay` 0.2 is outside \[0.02, 0.095\) h"):
+    with pytest.raises(ValueError, match=r"`delay` 0.2 is outside \[0.025, 0.095\) h"):
         model(sc.gains, q0, p0, comm=fj.Comm("delayed", delay=0.2))
     with pytest.raises(ValueError, match="changes the run's structure"):
         model(sc.gains, q0, p0, comm=fj.Comm("delayed", delay=0.05, drop_prob=0.1))
