@@ -243,6 +243,8 @@ class PeerFixedStep:
         cap = dt_max
         if mode == "delayed":
             cap = min(cap, delay / 5)
+        if mode == "estimated":
+            cap = min(cap, filter_tau / 2)
         if self.ticks:
             cap = min(cap, self.tick)
         interval = t_final / (num_saves - 1)

@@ -7,7 +7,7 @@ the wrong tool for that, so these runs use classical RK4 on a fixed grid
 inside one ``lax.scan`` (differentiable, vmappable, jit-compiled once per shape):
 
 * the step ``dt`` divides the save interval and is at most ``dt_max``,
-  ``delay / 5`` and the packet period;
+  ``delay / 5``, ``filter_tau / 2`` and the packet period;
 * packets ("ticks") fall at k * tick, independent of ``dt``: a step that
   contains a tick is split there into two RK4 sub-steps, so the integration
   never crosses a jump of the held data (the result converges at RK4 order
@@ -96,7 +96,7 @@ def _bound(name, value, pick):
 def make_plan(
     comm: Comm, t_final: float, num_saves: int, dt_max: float | None = None, noise: Noise | None = None
 ) -> Plan:
-    """Choose ``dt``: the largest step <= ``dt_max`` (default 0.005 h), ``delay / 5`` and (with
+    """Choose ``dt``: the largest step <= ``dt_max`` (default 0.005 h), ``delay / 5``, ``filter_tau / 2`` and (with
     packets: drops, sampling or noise) the packet period that divides ``t_final / (num_saves - 1)``,
     so at most one packet falls in a step.  With settings given as arrays (a sweep), the smallest
     delay and packet period set the step and the largest delay the delay buffer."""
@@ -108,6 +108,8 @@ def make_plan(
     caps = [(float(dt_max), "`dt`")]
     if comm.mode == "delayed":
         caps.append((_bound("delay", comm.delay, np.min) / MIN_DELAY_STEPS, "`delay`"))
+    if comm.mode == "estimated":  # the filter's pole -1 / tau: RK4 is unstable beyond |lambda dt| = 2.79
+        caps.append((_bound("filter_tau", comm.filter_tau, np.min) / 2.0, "`filter_tau`"))
     if _has_packets(comm, noise):
         tick = "`sample_period`" if comm.mode == "sampled" else "`packet_period`"
         caps.append((_bound("packet period", comm.tick, np.min), tick))
@@ -158,12 +160,17 @@ def estimate(
 
 def check_settings(comm: Comm, plan: Plan, noise: Noise | None = None):
     """Raise (concrete values) or attach a runtime error (traced values) when settings leave what
-    ``plan`` was built for: a delay outside [5 dt, the delay buffer], or packets closer than dt.
+    ``plan`` was built for: a delay outside [5 dt, the delay buffer], a filter time constant below
+    2 dt, or packets closer than dt.
     Returns a function that wraps a result with the traced checks."""
     checks = []
     if comm.mode == "delayed":
         hi = (plan.slots - 5) * plan.dt
         checks.append(("delay", comm.delay, MIN_DELAY_STEPS * plan.dt * (1 - 1e-9), hi, "the step and delay buffer"))
+    if comm.mode == "estimated":
+        checks.append(
+            ("filter_tau", comm.filter_tau, 2.0 * plan.dt * (1 - 1e-9), math.inf, "the step (RK4's stability)")
+        )
     if _has_packets(comm, noise):
         name = "sample_period" if comm.mode == "sampled" else "packet_period"
         checks.append((name, comm.tick, plan.dt * (1 - 1e-9), math.inf, "the step (one packet per step)"))

@@ -72,6 +72,23 @@ def test_delayed_runs_converge_at_fourth_order():
     assert d2 < 1e-7 and d1 / d2 > 12, (d1, d2)  # the old scheme: 5e-4, ratio 2
 
 
+def test_a_fast_filter_caps_the_step():
+    """The estimate's filter has its pole at -1 / tau: with tau = 0.001 h and the default step
+    (0.005 h) RK4 diverged (|q err| 1e228 km after 1 h).  The step is capped at tau / 2, where the
+    run agrees with one on a 4x finer grid; a model built for a slower filter refuses a faster one."""
+    sc = scenario((3, 2), "nonlinear")
+    x0 = sc.initial_state(0)
+    comm = fj.Comm("estimated", filter_tau=0.001)
+    runs = [fj.simulate(sc.network, x0, sc.gains, t_final=0.5, num_saves=3, comm=comm, dt=d) for d in (None, 1.25e-4)]
+    a, b = (np.asarray(r.q_err[-1]) for r in runs)
+    assert np.all(np.isfinite(a)) and np.abs(a).max() < 2.0
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-8)
+    q0, p0 = (jnp.asarray(x) for x in x0)
+    model = fj.FixedStep(sc.network, fj.Comm("estimated", filter_tau=0.05), 0.5)
+    with pytest.raises(ValueError, match=r"`filter_tau` 0.001 is outside \[0.01, inf\) h"):
+        model(sc.gains, q0, p0, comm=comm)
+
+
 def test_estimated_chain_follows_the_filter_link_response():
     """No acceleration sent; the receiver filters s / (tau s + 1) p_j.  Then one link maps
     its neighbour's trajectory through T(s) = (s^2 I - F s + K)^-1 (s^2/(tau s + 1) I - F s + K),
