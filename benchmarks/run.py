@@ -468,6 +468,16 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   (after the materialised arguments): the compiled solve 18.7x the peer delayed, 24.0x sampled,
   12.9x estimated, 6.8x drops (18.7 s, 32.0 s at 04:32), 12.5x saturation (9.97 s, 14.5 s),
   8.9x delayed + saturation + noise; the whole process 5.0x to 7.8x in every row.
+* 2026-12-17 10:15 UTC, `python -m benchmarks.run --only fixed` after the delayed mode became fourth
+  order (its steps split at the multiples of the delay, a 10-row window), and with the solve's worker
+  now setting XLA's elemental emitters as the commands do (it measured XLA's default before): the
+  compiled solve 19.5x the peer delayed (3.57 s), 29.0x sampled, 13.0x estimated, 8.0x drops, 12.1x
+  saturation, 8.8x delayed + saturation + noise; the whole process 6.2x to 8.9x. The peer's times
+  were 10-27 % longer than at 05:44 in every row (61.9-158.7 s), a slower spell of the machine or
+  its own extra split steps (delayed). A first run of the new delayed code under XLA's default
+  emitters (stopped after three rows) took 4.84 s for delayed against 62.7 s for the peer (13.0x):
+  the new delayed step is +14 % with the elemental emitters (above) but about +50 % with the
+  fusion emitters, which library users get unless they set the flag.
 
 ### The explicit loop: per-agent gains, masses, model mismatch (2026-12-17)
 
@@ -543,6 +553,51 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   generator in a given setting (the two generators round differently in the last bit).
 - Not set for library users (it would have to be in `XLA_FLAGS` before their process starts JAX) nor
   for the commands on the ideal network, whose adaptive run in the paper's setting it makes slower.
+
+### The tuner's optimiser: L-BFGS with a guarded line search (2026-12-17)
+
+- Adam (`--method adam`) took 71-96 steps and needed a 20-step window to tell a plateau. The
+  training loss is deterministic (a fixed batch of initial states), so quasi-Newton steps with a
+  line search fit it: `optax.scale_by_lbfgs` gives the direction, the guard (Hurwitz and contractivity
+  checks, up to six halvings) now also requires Armijo's decrease, and the window is 5 steps.
+- First tried by hand on the estimated setting (one process, 60 iterations): 87 loss evaluations,
+  the training loss within 1e-3 of its plateau after about 24 iterations; the validation loss 0.04812
+  against Adam's 0.04797. Kept as the default; the whole runs are in the section above (ideal 29.2 ->
+  20.6 s, estimated 102.1 -> 43.4 s).
+- On a quadratic with condition number 100 in the 15 shared-gain parameters, unit L-BFGS steps from
+  optax and from a hand-written two-loop recursion gave the same iterates (1.2e-5 after 30 steps):
+  L-BFGS with a backtracking (not exact) line search does not end in 15 steps there; a test holds
+  the guarded version to 1e-6 in 60.
+- Delayed links (old delay scheme, first order): L-BFGS stalled after 88 steps at validation loss
+  0.717 (Adam had converged at 0.852). At the stall, along steepest descent the loss's slope is
+  -4.82 (the gradient's, checked by differences to 2.5 % at a step of 1e-5), but a step of 0.01
+  already raises it and 0.1 makes the run diverge: the iterate sits where the loss rises steeply,
+  and the guard's smallest step (2^-6 of a unit step) cannot follow.
+- Tried and not kept: training the robust loss on a coarser grid (`--dt 0.01`) with the new delay
+  scheme: converged after 145 steps in 142 s against 158 steps and 274 s at 0.005 h (one run each),
+  but then the loss the run reports is the coarse grid's; not the default.
+
+### Delayed links at fourth order (2026-12-17)
+
+- The sent acceleration jumps at t = 0 and, link by link, at every multiple of the delay; RK4 steps
+  crossed those jumps and the buffer's cubic reached across them, so delayed runs converged at first
+  order. Prototyped in the NumPy peer first (3x2 mesh, a sixth of an orbit): the final state changed
+  by 4.9e-4, 2.5e-4, 1.2e-4, 6.2e-5 km as dt halved from 0.01 (old) against 5.3e-9, 3.3e-10, 2.0e-11,
+  1.3e-12 with steps split at the multiples of the delay and cubics within one piece. The pieces
+  without the split stay first order (4x3 mesh, 1.9737 h: 1.1e-3, 5.6e-4, 2.7e-4).
+- Kept in both implementations. The 8x8 tuning loss (paper gains) now moves by 3.6e-5, 2.0e-6,
+  1.2e-7, 7.1e-9 as dt halves from 0.01 (3.2e-3, 1.6e-3, 7.9e-4, 3.9e-4 before); it changed by
+  0.27 % at the default step (1.06602 -> 1.06888, the old scheme's error). The robust tuner with
+  delayed links then runs 158 steps (88 before) to a lower loss (0.581 against 0.717).
+- With packets (drops, noise) a delayed run stays first order: drops every 0.03 h with probability
+  0.2 changed the final state by 1.6e-2 and 8.4e-3 km as dt halved.
+- A fast filter diverged silently: `--comm estimated --filter-tau 0.001` at the default step
+  (|lambda dt| = 5 for the filter's pole) ended 2e228 km off. The step is now capped at tau / 2.
+- The cost at 128x128, one orbit, 201 saves (`fj.simulate` compiled, three calls, two processes of each
+  alternated): old scheme 3.17 / 3.19 and 3.08 / 3.11 s, the new one 3.52 / 3.62 and 3.57 / 3.52 s
+  (+14 %: a split step every 10 steps runs a second RK4 step, and the window is 10 rows instead of 5).
+  Tried, not kept: each RK4 (sub)step gathering its own 5-row window at the node its piece starts
+  from: 4.24 / 4.33 and 4.41 / 4.30 s, slower.
 """
 
 
@@ -721,12 +776,15 @@ def _setting_kwargs(name):
 
 
 def worker_fixed_jax(mesh, setting, repeats):
-    """The compiled fixed-step solve of ``fj.simulate`` (201 saves, one orbit) in one setting."""
+    """The compiled fixed-step solve of ``fj.simulate`` (201 saves, one orbit) in one setting, with
+    XLA's elemental emitters as the commands set them for these settings."""
+    from formation_jax import cli as _cli
+
+    _cli.use_elemental_codegen()  # before JAX's backend starts
     import jax.numpy as jnp
 
     import formation_jax as fj
     from formation_jax import _discrete
-    from formation_jax import cli as _cli
 
     sc = fj.paper_sff(_shape(mesh))
     ap = argparse.ArgumentParser()
@@ -1036,9 +1094,11 @@ def _fixed_step(lines, mesh, whole=True):
     """The off-ideal section: every setting, ours and the peer side by side."""
     lines += [
         f"## Off the ideal network: fixed-step RK4 ({mesh}, one orbit, 201 saves)\n",
-        "`formation_jax.simulate` with a non-ideal setting (the compiled solve: second call, best of 2) "
+        "`formation_jax.simulate` with a non-ideal setting (the compiled solve: second call, best of 2, with "
+        "XLA's elemental emitters as the commands set them, `formation_jax.cli.use_elemental_codegen`) "
         "against `benchmarks.peer.PeerFixedStep`, a NumPy RK4 of the same semantics on the same grid "
-        "(dt = 0.005 h or less, steps split at packets; drops and noise from NumPy's generator). Whole "
+        "(dt = 0.005 h or less, steps split at packets and at the multiples of the delay; drops and noise from "
+        "NumPy's generator). Whole "
         "process: `python -m formation_jax.simulate --mesh M FLAGS --num-saves 201 --out F` (cold "
         "compilation cache) against `python -m benchmarks.peer --mesh M FLAGS`. Measured "
         f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.\n",

@@ -305,8 +305,8 @@ def run(argv=None) -> int:
         )
     elif result.stopped == "stalled":
         print(
-            f"stalled after {result.steps_run} steps, not converged: no feasible step lowered the training "
-            "loss (a constraint may hold it; try --method adam)"
+            f"stalled after {result.steps_run} steps, not converged: no feasible step along the line search "
+            "lowered the training loss (the loss rises steeply there, as at the edge of the stable gains)"
         )
     else:
         print(f"stopped at the step limit ({cfg.steps} steps), not converged; more --steps may lower the loss")
