@@ -136,6 +136,7 @@ def test_best_identical_gains_is_the_minimum():
         best_identical_gains(start=per_agent)
 
 
+@pytest.mark.slow  # ~10 s: the default tuning run
 def test_default_run_ends_within_one_percent_of_the_optimum():
     """The default run (`python -m tuning.optimize --agents 64`: mesh 8 x 8, 4 training draws)
     converges to identical gains whose expected loss is within 1 % of the best identical gains'."""
