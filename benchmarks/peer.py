@@ -10,8 +10,8 @@ masses and a CW controller on the nonlinear truth too (`PeerNetwork.hetero`).
 `PeerFixedStep` is the same network off the paper's ideal links, as docs/model.md
 defines them (delayed, sampled, estimated accelerations, packet drops, actuator
 saturation, measurement noise): classical RK4 on the fixed grid formation_jax's
-fixed-step simulator uses (steps split at packets and at the multiples of the
-delay, the delay buffer read by cubic Lagrange interpolation within one smooth
+fixed-step simulator uses (steps split at packets, or at the multiples of the
+delay without packets, the delay buffer read by cubic Lagrange interpolation within one smooth
 piece), written with NumPy arrays the way a NumPy user would: mesh shifts for
 neighbour means, per-axis arrays for per-edge data, SuperLU for the masked
 acceleration loop, a wavefront loop for the saturated one.  Its draws (drops, noise)
@@ -239,7 +239,7 @@ class PeerFixedStep:
         self.per_edge = drop_prob > 0
         self.tick = sample_period if mode == "sampled" else packet_period
         self.ticks = mode == "sampled" or self.per_edge or self.noisy
-        self.breaks = mode == "delayed"  # steps split at the multiples of the delay too
+        self.breaks = mode == "delayed" and not self.ticks  # steps split at the multiples of the delay
         cap = dt_max
         if mode == "delayed":
             cap = min(cap, delay / 5)

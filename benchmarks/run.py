@@ -601,9 +601,10 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
 - The split costs compile time: an 8x8 delayed `FixedStep` loss compiles in 1.05 s (0.54 s before)
   and its gradient in 6.44 s (2.92 s); with noise (packets: the split at the packet and at the
   delay's multiples, four RK4 copies in the program instead of two) 3.30 s (1.67 s) and 17.6 s
-  (9.3 s). One RK4 copy per step (the sub-steps as a two-iteration loop) would restore it; not done
-  yet. The test suite's delayed tests are compile-bound, so they got slower too (the sweep of 8
-  delays 8.2 -> 13.8 s, serial).
+  (9.3 s). With packets the steps are now split at the packets only (such runs stay first order
+  anyway): 2.64 s and 12.1 s. One RK4 copy per step (the sub-steps as a two-iteration loop) would
+  restore the rest; not done yet. The test suite's delayed tests are compile-bound, so they got
+  slower too (the sweep of 8 delays 8.2 -> 13.8 s, serial).
 """
 
 

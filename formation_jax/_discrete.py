@@ -15,8 +15,8 @@ inside one ``lax.scan`` (differentiable, vmappable, jit-compiled once per shape)
 * delayed signals are read from a ring buffer of the senders' transmitted
   (q, p, pdot) at the step grid by 4-point (cubic) Lagrange interpolation
   within one smooth piece (the signals jump at the multiples of the delay),
-  and the steps are split at those multiples too, so delayed runs without
-  packets converge at RK4 order as well;
+  and without packets the steps are split at those multiples too, so those
+  runs converge at RK4 order as well;
 * with ideal communication the acceleration loop is still solved exactly:
   its closed form in the paper's setting (exact model, shared mass and gains, no noise), the
   network's loop solver when nothing else changes, a masked forward
@@ -401,8 +401,10 @@ def rollout(
     ticks = _has_packets(comm, noise)
     tick = comm.tick
     # A delayed run's steps are also split at the multiples of the delay, where what the agents
-    # receive jumps (see `delayed` and `advance`).
-    breaks = mode == "delayed"
+    # receive jumps (see `delayed` and `advance`).  Not with packets: their held data's jumps reach
+    # the receivers at packet instants plus multiples of the delay, so such runs stay first order
+    # anyway, and the split would double the RK4 copies in the program (its compile time).
+    breaks = mode == "delayed" and not ticks
     E = int(net.dst.shape[0])
     lead = net.leaders[:, None]
     sat = saturation
