@@ -602,9 +602,12 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   and its gradient in 6.44 s (2.92 s); with noise (packets: the split at the packet and at the
   delay's multiples, four RK4 copies in the program instead of two) 3.30 s (1.67 s) and 17.6 s
   (9.3 s). With packets the steps are now split at the packets only (such runs stay first order
-  anyway): 2.64 s and 12.1 s. One RK4 copy per step (the sub-steps as a two-iteration loop) would
-  restore the rest; not done yet. The test suite's delayed tests are compile-bound, so they got
-  slower too (the sweep of 8 delays 8.2 -> 13.8 s, serial).
+  anyway): 2.64 s and 12.1 s in one measurement, 1.94 s and 9.40 s in another a few minutes later
+  (compile times vary by about 30 % here). Tried: the two parts as a two-iteration `lax.scan` over
+  one RK4 step (one copy in the program instead of two): 0.90 s and 5.47 s against 0.86 s and
+  5.46 s for the two copies, measured back to back, so the second copy is not what costs; the
+  cause of the longer compile is not found yet. The test suite's delayed tests are compile-bound,
+  so they got slower too (the sweep of 8 delays 8.2 -> 13.8 s, serial).
 """
 
 
