@@ -605,8 +605,10 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   anyway): 2.64 s and 12.1 s in one measurement, 1.94 s and 9.40 s in another a few minutes later
   (compile times vary by about 30 % here). Tried: the two parts as a two-iteration `lax.scan` over
   one RK4 step (one copy in the program instead of two): 0.90 s and 5.47 s against 0.86 s and
-  5.46 s for the two copies, measured back to back, so the second copy is not what costs; the
-  cause of the longer compile is not found yet. The test suite's delayed tests are compile-bound,
+  5.46 s for the two copies, measured back to back, so the second copy is not what costs. Without
+  the split (the same program with `breaks` off) it compiles in 0.62 s and 2.88 s, as before the
+  change (0.56 s and 3.11 s in the same minute): what costs is an RK4 step under `lax.cond` in the
+  differentiated step, in either form. Not solved yet. The test suite's delayed tests are compile-bound,
   so they got slower too (the sweep of 8 delays 8.2 -> 13.8 s, serial).
 """
 
