@@ -129,11 +129,7 @@ def guarded(
     opt_update = jax.jit(optimizer.update)
 
     def init_fn(theta) -> TunerState:
-        theta = jnp.asarray(theta)
-        _check_start(gains_of(theta), margin_floor, M, link)
-        loss, grad = value_and_grad(theta)
-        if not np.isfinite(float(loss)):
-            raise ValueError("the starting gains give a non-finite loss (the solve failed)")
+        theta, loss, grad = _start(theta, value_and_grad, gains_of, margin_floor, M, link)
         return TunerState(theta, optimizer.init(theta), loss, grad, jnp.asarray(0))
 
     def update_fn(state: TunerState):
@@ -191,11 +187,7 @@ def guarded_lbfgs(
         return st, -d
 
     def init_fn(theta) -> TunerState:
-        theta = jnp.asarray(theta)
-        _check_start(gains_of(theta), margin_floor, M, link)
-        loss, grad = value_and_grad(theta)
-        if not np.isfinite(float(loss)):
-            raise ValueError("the starting gains give a non-finite loss (the solve failed)")
+        theta, loss, grad = _start(theta, value_and_grad, gains_of, margin_floor, M, link)
         return TunerState(theta, restart(theta, grad), loss, grad, jnp.asarray(0))
 
     def update_fn(state: TunerState):
@@ -228,6 +220,16 @@ def guarded_lbfgs(
         return new, StepInfo(False, max_shrink + 1, loss0, feas)
 
     return Tuner(init_fn, update_fn, _template(lambda th: (lbfgs.init(th), jnp.zeros_like(th))))
+
+
+def _start(theta, value_and_grad, gains_of, margin_floor, M, link):
+    """``(theta, loss, grad)`` at a feasible start with a finite loss, else a ValueError."""
+    theta = jnp.asarray(theta)
+    _check_start(gains_of(theta), margin_floor, M, link)
+    loss, grad = value_and_grad(theta)
+    if not np.isfinite(float(loss)):
+        raise ValueError("the starting gains give a non-finite loss (the solve failed)")
+    return theta, loss, grad
 
 
 def _check_start(gains, margin_floor, M, link):
