@@ -374,20 +374,19 @@ class PeerFixedStep:
         k4, _ = self.evaluate(t + h, {k: y[k] + h * k3[k] for k in y}, d, hist, P)
         return {k: y[k] + h / 6 * (k1[k] + 2 * k2[k] + 2 * k3[k] + k4[k]) for k in y}, aux
 
-    def advance(self, k, a, b, y, d, hist):
-        """RK4 from t_k + a dt to t_k + b dt, split where it crosses the next multiple of the delay."""
+    def split_at_delay(self, k, y, d, hist):
+        """RK4 over step k, split where it crosses the next multiple of the delay."""
         dt = self.dt
         t = k * dt
-        m = b
-        if self.breaks:
-            fb = self.next_break * (self.H / dt) - k
-            if fb <= b + 1e-9:
-                self.next_break += 1
-                if fb < b - 1e-9:
-                    m = min(max(fb, a), b)
-        y1, aux = self.rk4(t + a * dt, (m - a) * dt, y, d, hist)
-        if m < b:
-            y1 = self.rk4(t + m * dt, (b - m) * dt, y1, d, hist)[0]
+        m = 1.0
+        fb = self.next_break * (self.H / dt) - k
+        if fb <= 1.0 + 1e-9:
+            self.next_break += 1
+            if fb < 1.0 - 1e-9:
+                m = min(max(fb, 0.0), 1.0)
+        y1, aux = self.rk4(t, m * dt, y, d, hist)
+        if m < 1.0:
+            y1 = self.rk4(t + m * dt, (1.0 - m) * dt, y1, d, hist)[0]
         return y1, aux
 
     def masked_lu(self, live):
@@ -457,15 +456,17 @@ class PeerFixedStep:
                     frac = ti * (self.tick / dt) - k
                     inside = frac <= 1.0 + 1e-9
                     f1 = 1.0 if frac >= 1.0 - 1e-9 else min(max(frac, 0.0), 1.0)
-                    y2, aux = self.advance(k, 0.0, f1, y, d, hist)
+                    y2, aux = self.rk4(t, f1 * dt, y, d, hist)
                     if inside:
                         _, out = self.evaluate(t + f1 * dt, y2, d, hist)
                         d = self.on_tick(d, out)
                         ti += 1
                         if f1 < 1.0:
-                            y2 = self.advance(k, f1, 1.0, y2, d, hist)[0]
+                            y2 = self.rk4(t + f1 * dt, (1.0 - f1) * dt, y2, d, hist)[0]
+                elif self.breaks:
+                    y2, aux = self.split_at_delay(k, y, d, hist)
                 else:
-                    y2, aux = self.advance(k, 0.0, 1.0, y, d, hist)
+                    y2, aux = self.rk4(t, dt, y, d, hist)
                 if j == 0:
                     qs.append(y["q"])
                     ps.append(y["p"])

@@ -401,7 +401,7 @@ def rollout(
     ticks = _has_packets(comm, noise)
     tick = comm.tick
     # A delayed run's steps are also split at the multiples of the delay, where what the agents
-    # receive jumps (see `delayed` and `advance`).  Not with packets: their held data's jumps reach
+    # receive jumps (see `delayed` and `split_at_delay`).  Not with packets: their held data's jumps reach
     # the receivers at packet instants plus multiples of the delay, so such runs stay first order
     # anyway, and the split would double the RK4 copies in the program (its compile time).
     breaks = mode == "delayed" and not ticks
@@ -489,7 +489,7 @@ def rollout(
         link, at every multiple of the delay H, so the signals are smooth only between multiples of H.
         The 4 nodes are the ones nearest the read that lie in its piece [P H, (P + 1) H) (the node on
         a multiple holds the value after the jump), one-sided next to its ends; with the steps split
-        at the multiples (`advance`) the run converges at RK4's fourth order.  H >= 5 dt keeps the
+        at the multiples (`split_at_delay`) the run converges at RK4's fourth order.  H >= 5 dt keeps the
         nodes on rows written before the step."""
         base, rows = win
         u = s / dt
@@ -717,21 +717,18 @@ def rollout(
         else:
             hist0 = (jnp.broadcast_to(sent_forcing(qm0, pm0, zero)[None], (plan.slots, N, n)),)
 
-    def advance(k, a, b, y, d, win, bi):
-        """RK4 from t_k + a dt to t_k + b dt (fractions of step k), split in two where it crosses
-        the next multiple of the delay (``bi`` counts those passed), so no RK4 step straddles a
-        jump of what the agents receive.  Returns (y, the first stage's aux, bi).  The second part
-        runs under `lax.cond`: most steps cross none (one in H / dt)."""
+    def split_at_delay(k, y, d, win, bi):
+        """RK4 over step k, split in two where it crosses the next multiple of the delay (``bi``
+        counts those passed), so no RK4 step straddles a jump of what the agents receive.  Returns
+        (y, the first stage's aux, bi).  The second part runs under `lax.cond`: most steps cross
+        none (one in H / dt)."""
         t = k * dt
-        if not breaks:
-            y1, aux = rk4(t + a * dt, (b - a) * dt, y, d, win)
-            return y1, aux, bi
-        fb = bi * (comm.delay / dt) - k  # the next multiple, in steps from t_k (> a: earlier ones counted)
-        within = fb <= b + 1e-9  # within 1e-9 steps of the end: taken at the end, no split
-        split = within & (fb < b - 1e-9)
-        m = jnp.where(split, jnp.clip(fb, a, b), b)
-        y1, aux = rk4(t + a * dt, (m - a) * dt, y, d, win)
-        y2 = jax.lax.cond(split, lambda: rk4(t + m * dt, (b - m) * dt, y1, d, win)[0], lambda: y1)
+        fb = bi * (comm.delay / dt) - k  # the next multiple, in steps from t_k (> 0: earlier ones counted)
+        within = fb <= 1.0 + 1e-9  # within 1e-9 steps of the end: taken at the end, no split
+        split = within & (fb < 1.0 - 1e-9)
+        m = jnp.where(split, jnp.clip(fb, 0.0, 1.0), 1.0)
+        y1, aux = rk4(t, m * dt, y, d, win)
+        y2 = jax.lax.cond(split, lambda: rk4(t + m * dt, (1.0 - m) * dt, y1, d, win)[0], lambda: y1)
         return y2, aux, bi + within.astype(bi.dtype)
 
     def step(carry, _):
@@ -748,18 +745,20 @@ def rollout(
             frac = ti * (tick / dt) - k
             inside = frac <= 1.0 + 1e-9
             f1 = jnp.where(frac >= 1.0 - 1e-9, 1.0, jnp.clip(frac, 0.0, 1.0))
-            y1, aux, bi = advance(k, 0.0, f1, y, d, win, bi)
+            y1, aux = rk4(t, f1 * dt, y, d, win)
 
             def packet(args):
-                y1, d, ti, bi = args
+                y1, d, ti = args
                 _, out = evaluate(t + f1 * dt, y1, d, win)
                 d = on_tick(d, out, ti)
-                y2, bi = jax.lax.cond(f1 < 1.0, lambda: advance(k, f1, 1.0, y1, d, win, bi)[::2], lambda: (y1, bi))
-                return y2, d, ti + 1, bi
+                y2 = jax.lax.cond(f1 < 1.0, lambda: rk4(t + f1 * dt, (1.0 - f1) * dt, y1, d, win)[0], lambda: y1)
+                return y2, d, ti + 1
 
-            y2, d, ti, bi = jax.lax.cond(inside, packet, lambda args: args, (y1, d, ti, bi))
+            y2, d, ti = jax.lax.cond(inside, packet, lambda args: args, (y1, d, ti))
+        elif breaks:
+            y2, aux, bi = split_at_delay(k, y, d, win, bi)
         else:
-            y2, aux, bi = advance(k, 0.0, 1.0, y, d, win, bi)
+            y2, aux = rk4(t, dt, y, d, win)
         if hist is not None:
             slot = jnp.mod(k, plan.slots)
             if per_edge:

@@ -8,8 +8,8 @@ rejected: the iterate stays where it is, so no infeasible point is ever
 accepted.  Two tuners share that guard: `guarded` (a first-order optax
 transformation such as Adam, whose steps may raise the loss) and
 `guarded_lbfgs` (quasi-Newton directions with a backtracking line search that
-accepts a step only if it lowers the loss enough).  The eigenvalue checks are hard checks on concrete values (NumPy),
-never differentiated.
+accepts a step only if it lowers the loss enough).  The eigenvalue checks are
+hard checks on concrete values (NumPy), never differentiated.
 """
 
 from __future__ import annotations
@@ -225,15 +225,7 @@ def guarded_lbfgs(
 def _start(theta, value_and_grad, gains_of, margin_floor, M, link):
     """``(theta, loss, grad)`` at a feasible start with a finite loss, else a ValueError."""
     theta = jnp.asarray(theta)
-    _check_start(gains_of(theta), margin_floor, M, link)
-    loss, grad = value_and_grad(theta)
-    if not np.isfinite(float(loss)):
-        raise ValueError("the starting gains give a non-finite loss (the solve failed)")
-    return theta, loss, grad
-
-
-def _check_start(gains, margin_floor, M, link):
-    feas = check_feasible(gains, margin_floor, M, link)
+    feas = check_feasible(gains_of(theta), margin_floor, M, link)
     if not feas.ok:
         extra = "" if link is None else f", peak link gain {feas.link_gain:.4g} (must be <= {link[1]:g})"
         raise ValueError(
@@ -241,3 +233,7 @@ def _check_start(gains, margin_floor, M, link):
             f"(must be < 0), contractivity margin {feas.margin:.4g} (must be >= "
             f"margin_floor = {margin_floor:g}){extra}"
         )
+    loss, grad = value_and_grad(theta)
+    if not np.isfinite(float(loss)):
+        raise ValueError("the starting gains give a non-finite loss (the solve failed)")
+    return theta, loss, grad
