@@ -11,7 +11,9 @@ inside one ``lax.scan`` (differentiable, vmappable, jit-compiled once per shape)
 * packets ("ticks") fall at k * tick, independent of ``dt``: a step that
   contains a tick is split there into two RK4 sub-steps, so the integration
   never crosses a jump of the held data (the result converges at RK4 order
-  as ``dt -> 0``; the tick schedule does not move with ``dt``);
+  as ``dt -> 0``; the tick schedule does not move with ``dt``); without saves
+  the sub-steps are the iterations of one flat scan (`Plan.splits` counts the
+  split steps);
 * delayed signals are read from a ring buffer of the senders' transmitted
   (q, p, pdot) at the step grid by 4-point (cubic) Lagrange interpolation
   within one smooth piece (the signals jump at the multiples of the delay),
@@ -54,10 +56,18 @@ class Plan(eqx.Module):
     stride: int = eqx.field(static=True)  # steps between saves
     slots: int = eqx.field(static=True)  # delay-buffer slots (0: no delay)
     limited_by: str = eqx.field(static=True, default="`dt`")  # the setting that caps the step
+    # The steps split at a packet or (delayed runs without packets) a multiple of the delay: a run
+    # without saves (`FixedStep`) takes ``num_steps + splits`` RK4 sub-steps.
+    splits: int = eqx.field(static=True, default=0)
 
     @property
     def num_steps(self) -> int:
         return (self.num_saves - 1) * self.stride
+
+    @property
+    def num_substeps(self) -> int:
+        """RK4 steps the run takes, the splits included."""
+        return self.num_steps + self.splits
 
     @property
     def t_final(self) -> float:
@@ -118,7 +128,38 @@ def make_plan(
     stride = max(1, math.ceil(interval / cap - 1e-9))
     dt = interval / stride
     slots = int(math.floor(_bound("delay", comm.delay, np.max) / dt)) + 6 if comm.mode == "delayed" else 0
-    return Plan(dt=dt, num_saves=int(num_saves), stride=stride, slots=slots, limited_by=limited_by)
+    splits = _splits(comm, noise, dt, stride * (int(num_saves) - 1))
+    return Plan(dt=dt, num_saves=int(num_saves), stride=stride, slots=slots, limited_by=limited_by, splits=splits)
+
+
+def _events(comm: Comm, noise: Noise | None):
+    """(name, period) of the instants a run's steps are split at, or None: the packets (sampling,
+    drops or noise), else in a delayed run the multiples of the delay (`rollout`)."""
+    if _has_packets(comm, noise):
+        return ("sample_period" if comm.mode == "sampled" else "packet_period"), comm.tick
+    if comm.mode == "delayed":
+        return "delay", comm.delay
+    return None
+
+
+def _splits(comm: Comm, noise: Noise | None, dt: float, num_steps: int) -> int:
+    """How many of the run's steps contain one of its events (`_events`) strictly inside (`Plan.splits`).
+
+    A single period T is counted exactly: the event b T falls at x = b T / dt steps, and the step
+    floor(x) is split unless x is within 1e-12 of the grid (the run itself takes 1e-9, so an event
+    in between is counted here and not split there: one idle sub-step, never one missing).  Several
+    periods (a sweep), or more than a million events, are bounded for any period in their range:
+    ceil(num_steps dt / min T) + 1."""
+    events = _events(comm, noise)
+    if events is None:
+        return 0
+    values = np.unique(_values(events[1]))
+    h = float(values.min())
+    count = math.ceil(num_steps * dt / h - 1e-9) + 1
+    if values.size > 1 or count > 10**6:
+        return min(num_steps, count)
+    x = np.arange(1, count + 1) * (h / dt)
+    return int(np.count_nonzero((np.abs(x - np.round(x)) > 1e-12) & (x < num_steps)))
 
 
 def estimate(
@@ -154,14 +195,15 @@ def estimate(
     if save:
         est.add("saves", _budget.SAVED_ARRAYS * plan.num_saves * N * n * f, "`num_saves`")
     if gradient:
-        est.add("gradient checkpoints", plan.num_steps * carry, "`dt`")
+        est.add("gradient checkpoints", plan.num_substeps * carry, "`dt`")
     return est
 
 
 def check_settings(comm: Comm, plan: Plan, noise: Noise | None = None):
     """Raise (concrete values) or attach a runtime error (traced values) when settings leave what
     ``plan`` was built for: a delay outside [5 dt, the delay buffer], a filter time constant below
-    2 dt, or packets closer than dt.
+    2 dt, packets closer than dt, or more packets (or multiples of the delay) off the step grid than
+    the plan's ``splits``.
     Returns a function that wraps a result with the traced checks."""
     checks = []
     if comm.mode == "delayed":
@@ -183,6 +225,14 @@ def check_settings(comm: Comm, plan: Plan, noise: Noise | None = None):
             raise ValueError(
                 f"`{name}` {value!r} is outside [{lo:.6g}, {hi:.6g}) h, the range {what} of this run were built "
                 f"for (dt = {plan.dt:.6g} h); build the FixedStep with this value or range"
+            )
+    events = _events(comm, noise)
+    if events is not None and _values(events[1]) is not None:
+        need = _splits(comm, noise, plan.dt, plan.num_steps)
+        if need > plan.splits:
+            raise ValueError(
+                f"`{events[0]}` {events[1]!r} splits {need} steps at its multiples, more than the {plan.splits} "
+                f"this run was built for (dt = {plan.dt:.6g} h); build the FixedStep with this value or range"
             )
 
     def wrap(x):
@@ -399,12 +449,12 @@ def rollout(
     noisy = noise is not None and noise.active
     guard = check_settings(comm, plan, noise)
     ticks = _has_packets(comm, noise)
-    tick = comm.tick
-    # A delayed run's steps are also split at the multiples of the delay, where what the agents
-    # receive jumps (see `delayed` and `split_at_delay`).  Not with packets: their held data's jumps reach
-    # the receivers at packet instants plus multiples of the delay, so such runs stay first order
-    # anyway, and the split would double the RK4 copies in the program (its compile time).
-    breaks = mode == "delayed" and not ticks
+    # Steps are split at the packets, and in a delayed run without packets at the multiples of the
+    # delay, where what the agents receive jumps (see `delayed` and `step`).  Not at both: with
+    # packets the held data's jumps reach the receivers at packet instants plus multiples of the
+    # delay, so such runs stay first order anyway.
+    events = _events(comm, noise)
+    period = None if events is None else events[1]
     E = int(net.dst.shape[0])
     lead = net.leaders[:, None]
     sat = saturation
@@ -489,7 +539,7 @@ def rollout(
         link, at every multiple of the delay H, so the signals are smooth only between multiples of H.
         The 4 nodes are the ones nearest the read that lie in its piece [P H, (P + 1) H) (the node on
         a multiple holds the value after the jump), one-sided next to its ends; with the steps split
-        at the multiples (`split_at_delay`) the run converges at RK4's fourth order.  H >= 5 dt keeps the
+        at the multiples (`step`) the run converges at RK4's fourth order.  H >= 5 dt keeps the
         nodes on rows written before the step."""
         base, rows = win
         u = s / dt
@@ -717,64 +767,73 @@ def rollout(
         else:
             hist0 = (jnp.broadcast_to(sent_forcing(qm0, pm0, zero)[None], (plan.slots, N, n)),)
 
-    def split_at_delay(k, y, d, win, bi):
-        """RK4 over step k, split in two where it crosses the next multiple of the delay (``bi``
-        counts those passed), so no RK4 step straddles a jump of what the agents receive.  Returns
-        (y, the first stage's aux, bi).  The second part runs under `lax.cond`: most steps cross
-        none (one in H / dt)."""
-        t = k * dt
-        fb = bi * (comm.delay / dt) - k  # the next multiple, in steps from t_k (> 0: earlier ones counted)
-        within = fb <= 1.0 + 1e-9  # within 1e-9 steps of the end: taken at the end, no split
-        split = within & (fb < 1.0 - 1e-9)
-        m = jnp.where(split, jnp.clip(fb, 0.0, 1.0), 1.0)
-        y1, aux = rk4(t, m * dt, y, d, win)
-        y2 = jax.lax.cond(split, lambda: rk4(t + m * dt, (1.0 - m) * dt, y1, d, win)[0], lambda: y1)
-        return y2, aux, bi + within.astype(bi.dtype)
-
     def step(carry, _):
-        y, d, hist, k, ti, peak, bi = carry
+        y, d, hist, k, ei, peak, off = carry
         t = k * dt
-        win = window(hist, t)
-        if ticks:
-            # Where the next packet falls in this step, in steps.  A packet within 1e-9 steps of the
-            # step's end is taken at that end (so a save there reports the control after it),
-            # decided the same way however XLA rounds k * dt and ti * tick: packets on the step
-            # grid are the common case.  The packet and the second part of a split step run under
-            # `lax.cond`, so a step without a packet costs one RK4 step, and a packet at a step's
-            # end one evaluation more (under vmap both branches run, as selects).
-            frac = ti * (tick / dt) - k
-            inside = frac <= 1.0 + 1e-9
-            f1 = jnp.where(frac >= 1.0 - 1e-9, 1.0, jnp.clip(frac, 0.0, 1.0))
-            y1, aux = rk4(t, f1 * dt, y, d, win)
+        written = reached = True  # the buffer row of t_k is written; the step reaches t_{k + 1}
+        if period is not None:
+            # One sub-step: from t_k + off dt to the next event (a packet or a multiple of the delay;
+            # ``ei`` counts those passed) or to t_{k + 1}, whichever comes first, so no RK4 step
+            # straddles a jump of what the agents hold or receive.  An event within 1e-9 steps of a
+            # step's end is taken at that end (so a save there reports the control after a packet),
+            # decided the same way however XLA rounds k * dt and ei * period: events on the step grid
+            # are the common case.  A split step takes two calls (see `grid_step` and the scans
+            # below).  Past the run's end a call is idle: a step of length 0.
+            active = k < plan.num_steps
+            nxt = ei * (period / dt) - k  # the next event, in steps from t_k (> off: earlier ones counted)
+            within = active & (nxt <= 1.0 + 1e-9)
+            split = within & (nxt < 1.0 - 1e-9)
+            end = jnp.where(split, jnp.clip(nxt, 0.0, 1.0), 1.0)
+            s = t + off * dt
+            win = window(hist, s)
+            y2, aux = rk4(s, jnp.where(active, (end - off) * dt, 0.0), y, d, win)
+            if ticks:  # the packet under `lax.cond`: one evaluation more in a step that has one
 
-            def packet(args):
-                y1, d, ti = args
-                _, out = evaluate(t + f1 * dt, y1, d, win)
-                d = on_tick(d, out, ti)
-                y2 = jax.lax.cond(f1 < 1.0, lambda: rk4(t + f1 * dt, (1.0 - f1) * dt, y1, d, win)[0], lambda: y1)
-                return y2, d, ti + 1
+                def packet(d):
+                    _, out = evaluate(t + end * dt, y2, d, win)
+                    return on_tick(d, out, ei)
 
-            y2, d, ti = jax.lax.cond(inside, packet, lambda args: args, (y1, d, ti))
-        elif breaks:
-            y2, aux, bi = split_at_delay(k, y, d, win, bi)
+                d = jax.lax.cond(within, packet, lambda d: d, d)
+            written, reached = off == 0.0, active & ~split
+            ei, off = ei + within.astype(ei.dtype), jnp.where(split, end, 0.0)
         else:
-            y2, aux = rk4(t, dt, y, d, win)
+            y2, aux = rk4(t, dt, y, d, window(hist, t))
         if hist is not None:
             slot = jnp.mod(k, plan.slots)
             if per_edge:
                 sent = (aux["qm"], to_v(aux["pm"]), to_v(aux["a"]))
             else:
                 sent = (sent_forcing(aux["qm"], aux["pm"], aux["a"]),)
+            if period is not None:  # only a sub-step from t_k has what was sent at t_k
+                sent = tuple(jnp.where(written, x, h[slot]) for h, x in zip(hist, sent))
             hist = tuple(h.at[slot].set(x) for h, x in zip(hist, sent))
         # Each agent's own running max (elementwise, fused into the step): one reduction over the
         # agents at the end instead of one per step.
-        peak = jnp.maximum(peak, err_sq(t + dt, y2))
-        return (y2, d, hist, k + 1, ti, peak, bi), None
+        peak = jnp.where(reached, jnp.maximum(peak, err_sq(t + dt, y2)), peak)
+        return (y2, d, hist, k + jnp.asarray(reached, k.dtype), ei, peak, off), None
+
+    def grid_step(carry, _):
+        """One step of the grid: `step`, and where it stopped at an event, the rest of the step
+        under `lax.cond` (so the scan between saves has a fixed length)."""
+        carry, _ = step(carry, None)
+        if period is not None:
+            carry = jax.lax.cond(carry[6] > 0.0, lambda c: step(c, None)[0], lambda c: c, carry)
+        return carry, None
+
+    def completed(carry):
+        """The final carry, checked to have reached the end (traced delays off the grid more often
+        than the plan counted would leave it short)."""
+        if period is None:
+            return carry
+        short = carry[3] != plan.num_steps
+        msg = f"`{events[0]}` has more multiples off the step grid than the run was built for"
+        y = eqx.error_if(carry[0], short, msg)
+        return (y,) + carry[1:]
 
     sq0 = err_sq(0.0, y0)
     peak0 = jnp.sqrt(jnp.max(sq0))
-    one = jnp.ones((), jnp.int32)  # the first packet and the first multiple of the delay ahead
-    carry = (y0, d0, hist0, jnp.zeros((), jnp.int32), one, sq0, one)
+    one = jnp.ones((), jnp.int32)  # the first event ahead (packet 0 is at t = 0)
+    carry = (y0, d0, hist0, jnp.zeros((), jnp.int32), one, sq0, jnp.zeros((), q0.dtype))
     result = {"peak0": peak0}
     if save:
 
@@ -783,10 +842,11 @@ def rollout(
             if progress:
                 _progress.report_at(k // plan.stride, plan.num_saves, k / plan.num_steps)
             _, out = evaluate(k * dt, y, d, window(hist, k * dt))
-            carry, _ = jax.lax.scan(step, carry, None, length=plan.stride)
+            carry, _ = jax.lax.scan(grid_step, carry, None, length=plan.stride)
             return carry, (y["q"], y["p"], out["u"])
 
         carry, (qs, ps, us) = jax.lax.scan(block, carry, None, length=plan.num_saves - 1)
+        carry = completed(carry)
         y, d, hist = carry[0], carry[1], carry[2]
         _, out = evaluate(carry[3] * dt, y, d, window(hist, carry[3] * dt))
         result.update(
@@ -796,7 +856,10 @@ def rollout(
         )
     else:
         # Reverse mode keeps only the carry per step and recomputes the stages (memory O(steps * N)).
-        carry, _ = jax.lax.scan(jax.checkpoint(step), carry, None, length=plan.num_steps)
+        # The split steps' second parts are iterations of their own (`Plan.splits` of them), not a
+        # `lax.cond`: an RK4 step under `cond` doubled the gradient's compile time.
+        carry, _ = jax.lax.scan(jax.checkpoint(step), carry, None, length=plan.num_substeps)
+        carry = completed(carry)
         result["cost"] = jnp.sum(carry[0]["c"])
     result["peak"] = jnp.sqrt(jnp.max(carry[5]))
     result["final"] = err_norm(plan.t_final, carry[0])

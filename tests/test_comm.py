@@ -429,3 +429,20 @@ def test_a_sweep_of_delays_compiles_once_and_matches_separate_runs():
         model(sc.gains, q0, p0, comm=fj.Comm("delayed", delay=0.05, drop_prob=0.1))
     with pytest.raises(Exception, match="`delay` is outside the range"):
         jax.block_until_ready(sweep(model, fj.Comm("delayed", delay=jnp.full(8, 0.01))))
+    # The steps split at a multiple of the delay are extra scan iterations, counted when the model
+    # is built: exactly for one delay (0.0525 h = 10.5 steps: the odd multiples, 10 in 1 h), bounded
+    # for a range.  A delay with more of them is refused, concrete or traced.
+    assert fj.FixedStep(sc.network, fj.Comm("delayed", delay=0.0525), 1.0, dt=0.005).plan.splits == 10
+    assert model.plan.splits == 41  # ceil(1 h / 0.025 h) + 1
+    on_grid = fj.FixedStep(sc.network, fj.Comm("delayed", delay=0.05), 1.0, dt=0.005)
+    assert on_grid.plan.splits == 0
+    with pytest.raises(ValueError, match=r"`delay` 0.0525 splits 10 steps at its multiples, more than the 0"):
+        on_grid(sc.gains, q0, p0, comm=fj.Comm("delayed", delay=0.0525))
+    with pytest.raises(Exception, match="more multiples off the step grid"):
+        jax.block_until_ready(sweep(on_grid, fj.Comm("delayed", delay=jnp.full(8, 0.0525))))
+    # Packets likewise: 0.0075 h = 1.5 steps, the odd ones of 133 in 1 h.
+    sampled = fj.FixedStep(sc.network, fj.Comm("sampled", sample_period=0.01), 1.0, dt=0.005)
+    assert sampled.plan.splits == 0
+    assert fj.FixedStep(sc.network, fj.Comm("sampled", sample_period=0.0075), 1.0, dt=0.005).plan.splits == 67
+    with pytest.raises(ValueError, match=r"`sample_period` 0.0075 splits 67 steps at its multiples, more than the 0"):
+        sampled(sc.gains, q0, p0, comm=fj.Comm("sampled", sample_period=0.0075))
