@@ -84,6 +84,11 @@ def _vector_field(net, t, y, gains):
 
 
 @eqx.filter_jit
+def _error_field(t, e, A):
+    return jnp.einsum("nij,nj->ni", A, e)
+
+
+@eqx.filter_jit
 def _row_linear(net, t, e, gains):
     return net._row_linear(e, gains)
 
@@ -147,7 +152,17 @@ def solve(
     else `FusedTsit5` (diffrax's Tsit5 tableau with fused stages); ``stepsize_controller`` to
     ``diffrax.PIDController(rtol, atol, norm=formation_jax.rms_norm)``; for a fixed-step run pass
     ``diffrax.ConstantStepSize()`` and ``dt0``.
+
+    With an exact model and per-agent gains or masses (`Network.decoupled`) the solve
+    integrates every agent's error against what it follows, ``d/dt e_i = A_i e_i``
+    (`Network.error_state`), instead of the state with a loop solve at every evaluation, and
+    brings the saved points back by two loop solves each (`Network.from_error`); ``rtol`` and
+    ``atol`` then apply to those errors.
     """
+    if net.decoupled(gains):
+        return _solve_errors(
+            net, gains, q0, p0, ts, solver, rtol, atol, stepsize_controller, dt0, max_steps, adjoint, throw, progress
+        )
     term = _term(net, gains)
     if solver is None:
         solver = AffineTsit5() if isinstance(term, RowAffineTerm) else FusedTsit5()
@@ -156,19 +171,6 @@ def solve(
     kwargs = {}
     if adjoint is not None:
         kwargs["adjoint"] = adjoint
-    # Only the endpoints: SaveAt(t0, t1) needs no dense output, so XLA drops the (stages, N, n)
-    # interpolation coefficients every step builds for SaveAt(ts) (measured 14 % of a Tsit5 step
-    # at 128x128).  The saved values are the same states (t1's is y1 itself, not interpolated).
-    saveat = diffrax.SaveAt(t0=True, t1=True) if np.shape(ts)[0] == 2 else diffrax.SaveAt(ts=ts)
-    if progress:  # formation_jax._progress.report at about 50 save points: a progress bar
-
-        def tell(t, y, args):
-            frac = (t - ts[0]) / (ts[-1] - ts[0])
-            count = np.shape(ts)[0]
-            _progress.report_at(jnp.round(frac * (count - 1)).astype(int), count, frac)
-            return y
-
-        saveat = diffrax.SaveAt(ts=ts, fn=tell)
     sol = diffrax.diffeqsolve(
         term,
         solver,
@@ -177,13 +179,55 @@ def solve(
         dt0=dt0,
         y0=(q0, p0),
         args=gains,
-        saveat=saveat,
+        saveat=_saveat(ts, progress),
         stepsize_controller=stepsize_controller,
         max_steps=max_steps,
         throw=throw,
         **kwargs,
     )
     return sol.ys[0], sol.ys[1], sol.result, sol.stats["num_accepted_steps"]
+
+
+def _saveat(ts, progress):
+    """Only the endpoints when ``ts`` has two points: SaveAt(t0, t1) needs no dense output, so XLA
+    drops the (stages, N, n) interpolation coefficients every step builds for SaveAt(ts) (measured
+    14 % of a Tsit5 step at 128x128); the saved values are the same states (t1's is y1 itself)."""
+    if progress:  # formation_jax._progress.report at about 50 save points: a progress bar
+
+        def tell(t, y, args):
+            frac = (t - ts[0]) / (ts[-1] - ts[0])
+            count = np.shape(ts)[0]
+            _progress.report_at(jnp.round(frac * (count - 1)).astype(int), count, frac)
+            return y
+
+        return diffrax.SaveAt(ts=ts, fn=tell)
+    return diffrax.SaveAt(t0=True, t1=True) if np.shape(ts)[0] == 2 else diffrax.SaveAt(ts=ts)
+
+
+def _solve_errors(
+    net, gains, q0, p0, ts, solver, rtol, atol, stepsize_controller, dt0, max_steps, adjoint, throw, progress
+):
+    """`solve` for a `Network.decoupled` network: the agents' errors, one linear map each."""
+    net = net.with_mass_inverse()
+    if stepsize_controller is None:
+        stepsize_controller = pid_controller(rtol, atol)
+    kwargs = {} if adjoint is None else {"adjoint": adjoint}
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(_error_field),
+        FusedTsit5() if solver is None else solver,
+        t0=ts[0],
+        t1=ts[-1],
+        dt0=dt0,
+        y0=net.error_state(ts[0], q0, p0),
+        args=net.error_matrix(gains),
+        saveat=_saveat(ts, progress),
+        stepsize_controller=stepsize_controller,
+        max_steps=max_steps,
+        throw=throw,
+        **kwargs,
+    )
+    q, p = jax.vmap(net.from_error)(jnp.asarray(ts, sol.ys.dtype), sol.ys)
+    return q, p, sol.result, sol.stats["num_accepted_steps"]
 
 
 @eqx.filter_jit

@@ -69,6 +69,7 @@ class Network(eqx.Module):
     exact_model: bool = eqx.field(static=True, default=False)
     loop_target: jax.Array | None = None  # (N, n) (I - W)^-1 (mean offsets + leader offsets), see `reduced`
     reach: jax.Array | None = None  # (N,) (I - W)^-1 1_leaders (1 where a leader is reachable)
+    reduce: bool = eqx.field(static=True, default=True)  # `network(..., reduce=)`: closed forms allowed
 
     @property
     def n(self) -> int:
@@ -194,6 +195,56 @@ class Network(eqx.Module):
         """The closed form applies: built reduced, and shared gains (per-agent K_i do not commute with W)."""
         return self.reduced and not gains.per_agent
 
+    def decoupled(self, gains: Gains) -> bool:
+        """Every agent's error evolves on its own, but not by one shared map: an exact model with
+        per-agent gains or masses (see `error_state`).  `formation_jax.solve` then integrates the
+        errors."""
+        return self.reduce and self.exact_model and not self._closed_form(gains)
+
+    def _error_targets(self, t):
+        """``c_q(t) = mean offsets + 1_leaders (q_r(t) + f)`` and ``1_leaders qdot_r(t)``, each (N, n)."""
+        qr, vr, _ = self.leader_state(t)
+        lead = self.leaders[:, None]
+        cq = self.mean_offsets + jnp.where(lead, qr[None, :] + self.formation, 0.0)
+        cv = jnp.where(lead, vr[None, :], 0.0)
+        return cq, cv
+
+    def error_state(self, t, q, p):
+        """Every agent's error against what it follows, (N, 2n): ``[q - q*, v - v*]``.
+
+        ``e_q = (I - W) q - c_q(t)`` and ``e_v = (I - W) v - 1_leaders qdot_r(t)`` with
+        ``v = M^-1 p``, ``c_q`` the mean offsets plus, on leaders, ``q_r(t) + f``.  With the
+        controller's model equal to the plant the loop gives ``M_i (a_i - a*_i) = -K_i e_q,i +
+        F_i e_v,i`` (the plant's grad U and (G + R) v cancel, and with per-agent masses agents
+        exchange velocities and accelerations), and ``d/dt e_q = e_v``, so
+
+            d/dt [e_q, e_v]_i = A_i [e_q, e_v]_i,   A_i = [[0, I], [-M_i^-1 K_i, M_i^-1 F_i]],
+
+        one linear map per agent, whatever the gains and masses (`error_matrix`); the state
+        comes back by two loop solves (`from_error`)."""
+        v = self.model.velocity(p)
+        cq, cv = self._error_targets(t)
+        return jnp.concatenate([q - self.neighbour_mean(q) - cq, v - self.neighbour_mean(v) - cv], axis=1)
+
+    def from_error(self, t, e):
+        """(q, p) from `error_state`'s ``e`` at ``t``: ``q = (I - W)^-1 (e_q + c_q)``,
+        ``v = (I - W)^-1 (e_v + 1_leaders qdot_r)``, ``p = M v``; both solves in one call."""
+        n = self.n
+        cq, cv = self._error_targets(t)
+        x = self.solver(jnp.concatenate([e[:, :n] + cq, e[:, n:] + cv], axis=1))
+        return x[:, :n], _matvec(self.model.M, x[:, n:])
+
+    def error_matrix(self, gains: Gains):
+        """`error_state`'s ``A_i`` for every agent, (N, 2n, 2n)."""
+        N, n = self.num_agents, self.n
+        Minv = self.model.M_inv
+        K, F = gains.K, gains.F
+        MK = Minv @ K  # (n, n) or (N, n, n), broadcast below
+        MF = Minv @ F
+        top = jnp.broadcast_to(jnp.concatenate([jnp.zeros((n, n)), jnp.eye(n)], axis=1), (N, n, 2 * n))
+        bottom = jnp.broadcast_to(jnp.concatenate([-MK, MF], axis=-1), (N, n, 2 * n))
+        return jnp.concatenate([top, bottom], axis=1)
+
     def _accelerations_reduced(self, t, q, p, gains: Gains, controls: bool):
         """The exact loop solution in closed form, for an exact model, one shared mass and gains.
 
@@ -293,8 +344,9 @@ def network(
         loop: acceleration-loop solver, see `formation_jax._loop.make_solver`.
         reduce: when the controller's model is the plant and the mass matrix is shared, solve
             the loop in closed form (`Network._accelerations_reduced`, exact, O(N) per
-            evaluation); ``False`` runs the explicit forward substitution at every evaluation.
-            Per-agent gains always use the explicit solve.
+            evaluation); with per-agent gains or masses `formation_jax.solve` integrates every
+            agent's error on its own instead (`Network.error_state`, two loop solves per saved
+            point); ``False`` runs the explicit forward substitution at every evaluation.
     """
     if not isinstance(graph, Graph):
         raise ValueError(f"`graph` must be a formation_jax Graph, got {type(graph).__name__}")
@@ -340,6 +392,7 @@ def network(
         exact_model=model is agents,
         loop_target=target,
         reach=reach,
+        reduce=bool(reduce),
     )
 
 

@@ -75,7 +75,7 @@ def test_affine_tsit5_needs_a_row_affine_term():
 def test_network_default_solver_is_affine_in_closed_form_and_fused_otherwise():
     """The paper's network (closed form) solves with AffineTsit5 by default: the same steps and
     states (dense grid) as FusedTsit5, and the same gradient with respect to the gains; per-agent
-    gains (no closed form) keep FusedTsit5."""
+    gains on the explicit loop (no closed form) keep FusedTsit5."""
     sc = scenario((3, 2), "nonlinear")
     net, gains = sc.network, sc.gains
     assert isinstance(_term(net, gains), fj.RowAffineTerm)
@@ -108,8 +108,11 @@ def test_network_default_solver_is_affine_in_closed_form_and_fused_otherwise():
     N = net.num_agents
     per_agent = fj.Gains(*(jnp.broadcast_to(getattr(gains, k), (N, 3, 3)) for k in ("K", "Jbar", "Rbar")))
     assert not isinstance(_term(net, per_agent), fj.RowAffineTerm)
-    pa = fj.solve(net, per_agent, q0, p0, ts)
-    pf = fj.solve(net, per_agent, q0, p0, ts, solver=fj.FusedTsit5())
+    # (With the exact model per-agent gains integrate the agents' errors, tests/test_decoupled.py;
+    # the explicit loop steps the state.)
+    expl = fj.network(sc.graph, net.plant, net.ref, reduce=False)
+    pa = fj.solve(expl, per_agent, q0, p0, ts)
+    pf = fj.solve(expl, per_agent, q0, p0, ts, solver=fj.FusedTsit5())
     np.testing.assert_array_equal(pa[0], pf[0])
     np.testing.assert_allclose(pa[0], fused[0], rtol=0, atol=1e-10)
 
