@@ -610,6 +610,74 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   change (0.56 s and 3.11 s in the same minute): what costs is an RK4 step under `lax.cond` in the
   differentiated step, in either form. Not solved yet. The test suite's delayed tests are compile-bound,
   so they got slower too (the sweep of 8 delays 8.2 -> 13.8 s, serial).
+
+### Split steps as scan iterations (2026-12-17, afternoon)
+
+- The RK4 step under `lax.cond` (previous entry) is gone from runs without saves: `FixedStep`'s
+  scan now runs `num_steps + Plan.splits` sub-steps, each one RK4 step from the carry's position
+  (`k`, the fraction `off` of step k already done) to the next event or the next grid point. The
+  plan counts the split steps when it is built (exactly for one period, bounded by
+  ceil(T / min period) + 1 for a range); past the end an iteration is idle (a step of length 0,
+  bit-exact). Packets take the same path, their update (one evaluation) still under `lax.cond`.
+  Between saves (`fj.simulate`) the second part of a split step still runs under `lax.cond`:
+  forward only, where a step without a split costs one RK4 step.
+- Compile times, 8x8, one orbit (`/tmp` script: `jax.jit(loss).lower(gains).compile()` and the same
+  for `jax.grad(loss)`), the previous commit and this one alternated, two processes each:
+  delayed 0.92-0.94 / 5.5-5.9 s -> 0.59-0.69 / 3.0-3.4 s (loss / gradient); delayed with drops
+  (packets every 0.03 h) 1.6-1.9 / 11.0-12.5 s -> 1.0-1.3 / 5.7-6.9 s; sampled 0.75-0.87 /
+  5.3-5.5 s -> 0.53 / 3.0 s. Run times unchanged within the noise (the 8x8 delayed gradient
+  350-450 ms either way, the 128x128 delayed and sampled `fj.simulate` 3.7-4.9 s and 2.5-3.3 s
+  either way, best of two calls, alternated). Results move by round-off (1e-15 relative).
+- The default suite: 357.6 s -> 313.3 s (`pytest --durations`, 231 passed).
+- `--only tuning` afterwards (12:49 UTC, the table above): the ideal and estimated runs took the
+  same steps to the same losses as in the morning, 15.8-38.9 s; the delayed ones took other paths
+  from round-off changes: L-BFGS stalled after 130 steps at 0.661 (158 steps, 0.581 in the
+  morning), Adam converged after 117 steps at 0.834 (200 steps, 0.796). Near the edge of the stable
+  gains the delayed runs are that sensitive. 170.7 and 138.3 s: still over the 60 s target.
+
+### The gradient of the fixed-step loss: where its cost goes (2026-12-17)
+
+- At N = 1024 (32x32, 2 h, delayed 0.05 h) the gradient costs 9.5-12.5x its forward solve, at 8x8
+  with a batch of 4 (the tuner's) 12x; the issue asks for 3x.
+- Not the recomputation: without `jax.checkpoint` on the step the ratio is the same (12.5x).
+- Profiled (`jax.profiler` trace, estimated 0.05 h at 32x32): the forward runs 86 kernels per step,
+  the reverse pass 786, each about 1 us, at about the same time per kernel. The column slices of
+  the elementwise 3 x 3 products (`_mv`) and of `_sq_rows` transpose into pads (143 per step, the
+  largest group), the stage loop's residuals into dynamic-update-slices (118), plus copies (104).
+- Tried, not kept:
+  - a `custom_jvp` for `_mv` whose tangent is a dot (so its transpose is a dot, not pads): 786 ->
+    543 kernels per step, but the 8x8 batch-4 gradient 1.05-1.30 s against 1.07-1.17 s, alternated;
+  - RK4's stages unrolled instead of a 3-iteration scan: gradient 590 -> 960 ms (delayed), 544 ->
+    1021 ms (estimated);
+  - forward mode (the 15 shared parameters as 15 vmapped tangents): 17.8-19.9x the forward, worse
+    than reverse mode.
+- What would reach 3x: a hand-written adjoint of the linear closed loop (with an exact model the
+  fixed-step dynamics are linear in the state for given gains) rather than the transposed
+  elementwise program XLA gets from autodiff. Not started.
+
+### Per-agent gains and masses with the exact model: the agents' errors (2026-12-17, afternoon)
+
+- The remedy named in the explicit-loop entry above, done: with the controller's model equal to
+  the plant every agent's error `[(I - W) q - c_q, (I - W) v - 1 qdot_r]` evolves by its own
+  linear map A_i, per-agent gains and masses included, so `fj.solve` integrates the errors (one
+  batched 6 x 6 product per evaluation, 0.40 ms at 128x128, against 0.95-1.2 ms for the explicit
+  vector field) and solves the loop only at the saved points (`Network.from_error`, q and v in one
+  call). The error control now applies to the errors rather than to positions of thousands of km,
+  so the solve takes 208 steps instead of 757 (per-agent gains) and ends within 2e-10 km of the
+  explicit loop's final error.
+- `--only explicit` (13:13 UTC, the table above): compiled solve 1.39 s against the peer's 27.5 s
+  (19.8x) with per-agent gains, 1.33 s against 22.3 s (16.8x) with masses; the model mismatch row
+  keeps the explicit loop (2.6x; 3.1x in the morning, the same code). Where the 1.4 s go (gains,
+  standalone pieces): the error solve 0.84 s, the back-transform of 201 points 0.50 s; the
+  controls of the saved points (`net.control`, the explicit loop) 0.53 s more inside `simulate`.
+- The back-transform vmapped over the 201 points held 1265 MB peak against 559 MB for the explicit
+  loop; one point at a time (`lax.map`) 590 MB, and no slower (1.87 against 1.96 s for the whole
+  `fj.simulate`).
+- The whole process is 9.9-10.2 s against the peer's 24.9-26.2 s (2.5-2.6x, the target is 3x).
+  cProfile of `python -m formation_jax.simulate --mesh 128x128 --gain-spread 0.2 --num-saves 201`
+  (10.4 s): imports 1.4 s, `simulate` 4.1 s (compiling and running), writing out.npz 3.4 s (five
+  arrays of 201 x 16384 x 3 doubles, 400 MB, at about 120 MB/s). The peer's command writes no file
+  and keeps no saved points, so the two processes do not do the same work there.
 """
 
 
@@ -1075,8 +1143,10 @@ def _explicit_section(lines, mesh):
     """Per-agent gains, masses and a mismatched model: the loop solved at every evaluation."""
     lines += [
         f"## The explicit loop: per-agent gains, masses, model mismatch ({mesh}, one orbit, 201 saves)\n",
-        "Where the loop has no closed form the acceleration loop is solved at every evaluation of the "
-        "vector field (wavefronts on a mesh). formation_jax's compiled adaptive solve (Tsit5, second call, "
+        "Where the loop has no closed form: with the exact model (per-agent gains, masses) formation_jax "
+        "integrates every agent's error and solves the loop at the saved points only; with a mismatched "
+        "model it solves the loop at every evaluation (wavefronts on a mesh), as the peer does in every row. "
+        "formation_jax's compiled adaptive solve (Tsit5, second call, "
         f"best of 2) against `benchmarks.peer.PeerNetwork` (SciPy RK45, SuperLU solve of the loop), both at "
         f"rtol = atol = {EXPLICIT_TOL:g} (the simulate command's default). Whole process: "
         "`python -m formation_jax.simulate --mesh M FLAGS --num-saves 201 --out F` (cold compilation cache, "

@@ -226,7 +226,9 @@ def _solve_errors(
         throw=throw,
         **kwargs,
     )
-    q, p = jax.vmap(net.from_error)(jnp.asarray(ts, sol.ys.dtype), sol.ys)
+    # One saved point at a time (`lax.map`): vmapped, the wavefront solves of all points at once
+    # held 0.6 GB more at 128x128 with 201 saves, and were no faster.
+    q, p = jax.lax.map(lambda a: net.from_error(*a), (jnp.asarray(ts, sol.ys.dtype), sol.ys))
     return q, p, sol.result, sol.stats["num_accepted_steps"]
 
 
