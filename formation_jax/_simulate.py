@@ -85,7 +85,14 @@ def _vector_field(net, t, y, gains):
 
 @eqx.filter_jit
 def _error_field(t, e, A):
-    return jnp.einsum("nij,nj->ni", A, e)
+    return e @ A.T if A.ndim == 2 else jnp.einsum("nij,nj->ni", A, e)
+
+
+@eqx.filter_jit
+def _error_field_residual(net, t, e, A):
+    n = net.n
+    rate = _error_field(t, e, A)
+    return jnp.concatenate([rate[:, :n], rate[:, n:] + net.error_residual(t, e)], axis=1)
 
 
 @eqx.filter_jit
@@ -157,7 +164,9 @@ def solve(
     integrates every agent's error against what it follows, ``d/dt e_i = A_i e_i``
     (`Network.error_state`), instead of the state with a loop solve at every evaluation, and
     brings the saved points back by two loop solves each (`Network.from_error`); ``rtol`` and
-    ``atol`` then apply to those errors.
+    ``atol`` then apply to those errors.  A controller model that differs from the plant in its
+    potential only adds the potentials' difference (`Network.error_residual`, one loop solve
+    per evaluation); the reference's own motion stays out of the integration either way.
     """
     if net.decoupled(gains):
         return _solve_errors(
@@ -212,8 +221,9 @@ def _solve_errors(
     if stepsize_controller is None:
         stepsize_controller = pid_controller(rtol, atol)
     kwargs = {} if adjoint is None else {"adjoint": adjoint}
+    field = _error_field if net.exact_model else Partial(_error_field_residual, net)
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(_error_field),
+        diffrax.ODETerm(field),
         FusedTsit5() if solver is None else solver,
         t0=ts[0],
         t1=ts[-1],

@@ -70,6 +70,8 @@ class Network(eqx.Module):
     loop_target: jax.Array | None = None  # (N, n) (I - W)^-1 (mean offsets + leader offsets), see `reduced`
     reach: jax.Array | None = None  # (N,) (I - W)^-1 1_leaders (1 where a leader is reachable)
     reduce: bool = eqx.field(static=True, default=True)  # `network(..., reduce=)`: closed forms allowed
+    # The controller's model has the plant's M, G and R (it may differ in the potential): see `decoupled`.
+    same_inertia: bool = eqx.field(static=True, default=False)
 
     @property
     def n(self) -> int:
@@ -196,10 +198,21 @@ class Network(eqx.Module):
         return self.reduced and not gains.per_agent
 
     def decoupled(self, gains: Gains) -> bool:
-        """Every agent's error evolves on its own, but not by one shared map: an exact model with
-        per-agent gains or masses (see `error_state`).  `formation_jax.solve` then integrates the
-        errors."""
-        return self.reduce and self.exact_model and not self._closed_form(gains)
+        """`formation_jax.solve` integrates the agents' errors (`error_state`) rather than the state:
+        an exact model with per-agent gains or masses (every error on its own), or a model that
+        differs from the plant in its potential only (the errors then feel the potentials'
+        difference at positions that come back by one loop solve per evaluation)."""
+        if not self.reduce:
+            return False
+        return (self.exact_model and not self._closed_form(gains)) or (not self.exact_model and self.same_inertia)
+
+    def error_residual(self, t, e):
+        """``M^-1 (grad U_model - grad U_plant)(q)`` at the positions of errors ``e``, (N, n): what a
+        model that differs from the plant in its potential only adds to d/dt e_v (zero for an exact
+        model).  One loop solve for q."""
+        cq, _ = self._error_targets(t)
+        q = self.solver(e[:, : self.n] + cq)
+        return self.model.velocity(self.model.grad_potential(q) - self.plant.grad_potential(q))
 
     def _error_targets(self, t):
         """``c_q(t) = mean offsets + 1_leaders (q_r(t) + f)`` and ``1_leaders qdot_r(t)``, each (N, n)."""
@@ -221,7 +234,9 @@ class Network(eqx.Module):
             d/dt [e_q, e_v]_i = A_i [e_q, e_v]_i,   A_i = [[0, I], [-M_i^-1 K_i, M_i^-1 F_i]],
 
         one linear map per agent, whatever the gains and masses (`error_matrix`); the state
-        comes back by two loop solves (`from_error`)."""
+        comes back by two loop solves (`from_error`).  A controller model with the plant's M, G
+        and R but another potential adds ``M_i^-1 (grad U_model - grad U_plant)(q_i)`` to d/dt e_v
+        (`error_residual`)."""
         v = self.model.velocity(p)
         cq, cv = self._error_targets(t)
         return jnp.concatenate([q - self.neighbour_mean(q) - cq, v - self.neighbour_mean(v) - cv], axis=1)
@@ -235,15 +250,16 @@ class Network(eqx.Module):
         return x[:, :n], _matvec(self.model.M, x[:, n:])
 
     def error_matrix(self, gains: Gains):
-        """`error_state`'s ``A_i`` for every agent, (N, 2n, 2n)."""
-        N, n = self.num_agents, self.n
+        """`error_state`'s ``A_i``: (N, 2n, 2n), or one (2n, 2n) when the gains and mass are shared."""
+        n = self.n
         Minv = self.model.M_inv
         K, F = gains.K, gains.F
-        MK = Minv @ K  # (n, n) or (N, n, n), broadcast below
+        MK = Minv @ K  # (n, n), or (N, n, n) when any of them is per agent
         MF = Minv @ F
-        top = jnp.broadcast_to(jnp.concatenate([jnp.zeros((n, n)), jnp.eye(n)], axis=1), (N, n, 2 * n))
-        bottom = jnp.broadcast_to(jnp.concatenate([-MK, MF], axis=-1), (N, n, 2 * n))
-        return jnp.concatenate([top, bottom], axis=1)
+        lead = MK.shape[:-2] if MK.ndim >= MF.ndim else MF.shape[:-2]
+        top = jnp.broadcast_to(jnp.concatenate([jnp.zeros((n, n)), jnp.eye(n)], axis=1), lead + (n, 2 * n))
+        bottom = jnp.concatenate(jnp.broadcast_arrays(-MK, MF), axis=-1)
+        return jnp.concatenate([top, bottom], axis=-2)
 
     def _accelerations_reduced(self, t, q, p, gains: Gains, controls: bool):
         """The exact loop solution in closed form, for an exact model, one shared mass and gains.
@@ -393,7 +409,17 @@ def network(
         loop_target=target,
         reach=reach,
         reduce=bool(reduce),
+        same_inertia=model is agents or _same_inertia(model, agents),
     )
+
+
+def _same_inertia(a: Agents, b: Agents) -> bool:
+    """Concrete M, G and R equal (a model that may differ from the plant in its potential only)."""
+    for name in ("M", "G", "R"):
+        x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+        if x.shape != y.shape or not np.array_equal(x, y):
+            return False
+    return True
 
 
 def _segment_sum_np(vals, idx, N):

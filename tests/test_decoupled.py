@@ -112,3 +112,35 @@ def test_identical_per_agent_gains_on_a_long_chain_keep_the_shared_amplification
     np.testing.assert_allclose(b.q_err, a.q_err, rtol=0, atol=1e-7 * scale)
     np.testing.assert_allclose(fj.amplification(b), fj.amplification(a), rtol=1e-7)
     np.testing.assert_allclose(b.u, a.u, rtol=0, atol=1e-7 * np.abs(np.asarray(a.u)).max())
+
+
+@pytest.mark.parametrize("kind", ["mesh 6x5", "cyclic"])
+def test_a_model_differing_in_its_potential_only_adds_the_potentials_difference(kind):
+    """The CW controller on the nonlinear truth: the errors' rates along the explicit vector field
+    are A_i e_i plus M_i^-1 (grad U_cw - grad U_nonlinear)(q_i), and the solve follows the explicit
+    loop.  A model with other masses keeps the explicit loop."""
+    graph = GRAPHS[kind]()
+    N = graph.num_agents
+    sc = fj.paper_sff((3, 2))
+    gains = _per_agent(sc.gains, N) if kind == "cyclic" else sc.gains
+    truth, cw = fj.hill("nonlinear"), fj.hill("cw")
+    net = fj.network(graph, truth, sc.network.ref, model=cw)
+    expl = fj.network(graph, truth, sc.network.ref, model=cw, reduce=False)
+    assert net.decoupled(gains) and not expl.decoupled(gains)
+    heavier = fj.hill("cw", mass=np.full(N, 1.1))
+    assert not fj.network(graph, truth, sc.network.ref, model=heavier).decoupled(gains)
+    rng = np.random.default_rng(4)
+    q = jnp.asarray(graph.formation + 10 * rng.normal(size=(N, 3)))
+    p = jnp.asarray(rng.normal(size=(N, 3)))
+    A = net.with_mass_inverse().error_matrix(gains)
+    t = jnp.asarray(1.7)
+    qdot, pdot = expl.vector_field(t, (q, p), gains)
+    e, de = jax.jvp(net.error_state, (t, q, p), (jnp.ones_like(t), qdot, pdot))
+    want = (e @ A.T if A.ndim == 2 else jnp.einsum("nij,nj->ni", A, e)).at[:, 3:].add(net.error_residual(t, e))
+    np.testing.assert_allclose(de, want, rtol=0, atol=1e-12 * np.abs(want).max())
+    q0 = q - jnp.asarray(graph.formation) + net.reference(0.0)[0]
+    ts = jnp.linspace(0.0, 2.0, 5)
+    a = fj.solve(net, gains, q0, p, ts, rtol=1e-11, atol=1e-11)
+    b = fj.solve(expl, gains, q0, p, ts, rtol=1e-11, atol=1e-11)
+    for k in (0, 1):
+        np.testing.assert_allclose(a[k], b[k], rtol=0, atol=1e-8 * np.abs(b[k]).max())
