@@ -678,6 +678,15 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   (10.4 s): imports 1.4 s, `simulate` 4.1 s (compiling and running), writing out.npz 3.4 s (five
   arrays of 201 x 16384 x 3 doubles, 400 MB, at about 120 MB/s). The peer's command writes no file
   and keeps no saved points, so the two processes do not do the same work there.
+- Then the same for a controller model that differs from the plant in its potential only (the CW
+  controller on the nonlinear truth): the errors feel M^-1 (grad U_model - grad U_plant)(q), which
+  needs q, one loop solve per evaluation (0.58 ms of the field's 0.8-1.0 ms at 128x128, against
+  1.22 ms for the explicit vector field). The reference's motion no longer sets the steps: 269
+  instead of 694, the same final error to 2e-10 km. With shared gains and mass the map is one
+  (6, 6) matrix (a dot instead of the batched einsum).
+- `--only explicit` (13:41 UTC, the table above): 20.7x with per-agent gains, 15.9x with masses,
+  7.8x with the CW model (3.12 s against 24.3 s; 2.6x with the explicit loop). Whole process
+  2.2-2.6x against the 3x target; out.npz's 3.4 s of writing is in ours and not in the peer's.
 """
 
 
@@ -1143,9 +1152,10 @@ def _explicit_section(lines, mesh):
     """Per-agent gains, masses and a mismatched model: the loop solved at every evaluation."""
     lines += [
         f"## The explicit loop: per-agent gains, masses, model mismatch ({mesh}, one orbit, 201 saves)\n",
-        "Where the loop has no closed form: with the exact model (per-agent gains, masses) formation_jax "
-        "integrates every agent's error and solves the loop at the saved points only; with a mismatched "
-        "model it solves the loop at every evaluation (wavefronts on a mesh), as the peer does in every row. "
+        "Where the loop has no closed form formation_jax integrates every agent's error: with the exact model "
+        "(per-agent gains, masses) it solves the loop at the saved points only, with a model that differs in "
+        "its potential (CW on the nonlinear truth) once per evaluation as well (wavefronts on a mesh); the "
+        "peer solves it at every evaluation in every row. "
         "formation_jax's compiled adaptive solve (Tsit5, second call, "
         f"best of 2) against `benchmarks.peer.PeerNetwork` (SciPy RK45, SuperLU solve of the loop), both at "
         f"rtol = atol = {EXPLICIT_TOL:g} (the simulate command's default). Whole process: "
