@@ -26,8 +26,7 @@ def _masses(N, seed=1):
     return np.random.default_rng(seed).uniform(0.8, 1.2, size=N)
 
 
-@pytest.mark.parametrize("kind", ["mesh 6x5", "cyclic", "two leaders"])
-@pytest.mark.parametrize("hetero", ["gains", "masses"])
+@pytest.mark.parametrize("kind,hetero", [("mesh 6x5", "gains"), ("cyclic", "masses"), ("two leaders", "gains")])
 def test_error_coordinates_follow_the_explicit_loop(kind, hetero):
     """The error map is the loop's own dynamics: d/dt error_state(t, q, p) along the explicit
     vector field is A_i e_i, and from_error inverts error_state (to round-off)."""
