@@ -687,6 +687,21 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
 - `--only explicit` (13:41 UTC, the table above): 20.7x with per-agent gains, 15.9x with masses,
   7.8x with the CW model (3.12 s against 24.3 s; 2.6x with the explicit loop). Whole process
   2.2-2.6x against the 3x target; out.npz's 3.4 s of writing is in ours and not in the peer's.
+
+### Saved points of the closed form's solve (2026-12-17, afternoon)
+
+- Found while profiling `fj.simulate` in the paper's setting at 128x128 (one orbit, 699 steps): the
+  forward rows above save two points (`SaveAt(t0, t1)`, no dense output), but any other save grid
+  made `AffineTsit5` build Tsit5's seven per-agent stage increments (7, N, 6) at every step for the
+  interpolation: `fj.solve` took 0.372 s with 2 saves, 0.874 s with 3, 1.015 s with 201 and 1.347 s
+  with 801 (`/tmp` script, best of 3, one process).
+- Kept: the dense output on the basis (`_RowTsit5Interpolation`: the 7 basis rows' increments and the
+  rows x; a saved point is y0 + x @ (sum_s b_s kb_s)). The same solve: 0.369, 0.429, 0.523 and
+  0.846 s. States on a dense grid equal `FusedTsit5`'s to 1e-10, gradients too
+  (`test_network_default_solver_is_affine_in_closed_form_and_fused_otherwise`).
+- The saved controls (`net.control` at every saved point) by `lax.map` instead of `vmap`, tried: with
+  per-agent gains 2.0 -> 1.8 s and 1784 -> 1362 MB RSS for the whole `fj.simulate`, but the paper's
+  setting 1.22 -> 1.31-1.36 s. Not kept (one path for both).
 """
 
 

@@ -149,6 +149,32 @@ class RowAffineTerm(diffrax.ODETerm):
     weight: jax.Array
 
 
+class _RowTsit5Interpolation(diffrax.AbstractLocalInterpolation):
+    """Tsit5's dense output of an `AffineTsit5` step: ``y(t) = y0 + x @ sum_s b_s(t) kb_s``, with
+    ``b_s`` Tsit5's interpolation weights (`_Tsit5Interpolation` applied to the basis rows)."""
+
+    t0: Any
+    t1: Any
+    y0: Any
+    x: jax.Array
+    kb: Any
+
+    def __init__(self, *, t0, t1, y0, y1, x, kb):
+        del y1
+        self.t0, self.t1, self.y0, self.x, self.kb = t0, t1, y0, x, kb
+
+    def evaluate(self, t0, t1=None, left=True):
+        del left
+        if t1 is not None:
+            return jax.tree_util.tree_map(lambda a, b: a - b, self.evaluate(t1), self.evaluate(t0))
+        zero = jax.tree_util.tree_map(lambda k: jnp.zeros_like(k[0]), self.kb)
+        basis = _Tsit5Interpolation(t0=self.t0, t1=self.t1, y0=zero, y1=zero, k=self.kb).evaluate(t0)
+        leaves, treedef = jax.tree_util.tree_flatten(self.y0)
+        out = self.x @ jnp.concatenate(jax.tree_util.tree_leaves(basis), axis=1)
+        cuts = np.cumsum([0] + [int(y.shape[1]) for y in leaves])
+        return jax.tree_util.tree_unflatten(treedef, [y + out[:, a:b] for y, a, b in zip(leaves, cuts[:-1], cuts[1:])])
+
+
 class AffineTsit5(FusedTsit5):
     """Tsit5 for a `RowAffineTerm`: the stages of one step on a basis, one product for all rows.
 
@@ -163,6 +189,7 @@ class AffineTsit5(FusedTsit5):
     """
 
     term_structure: ClassVar = RowAffineTerm
+    interpolation_cls: ClassVar = _RowTsit5Interpolation
 
     def init(self, terms, t0, t1, y0, args):
         return None  # the basis stages are recomputed every step (cheaper than carrying rates)
@@ -200,9 +227,11 @@ class AffineTsit5(FusedTsit5):
         out = x @ jnp.concatenate(inc + err, axis=1)
         y1 = jax.tree_util.tree_unflatten(treedef, [y + out[:, a:b] for y, a, b in zip(leaves, cuts[:-1], cuts[1:])])
         y_error = jax.tree_util.tree_unflatten(treedef, [out[:, D + a : D + b] for a, b in zip(cuts[:-1], cuts[1:])])
-        # Dense output (only computed when a SaveAt needs it): every stage's dt * rate, per row.
-        k = jax.tree_util.tree_map(lambda *f: jnp.einsum("rm,smd->srd", x, dt * jnp.stack(f)), *fs)
-        dense_info = dict(y0=y0, y1=y1, k=k)
+        # Dense output on the basis too: the basis rows' dt * rates (7, m, w) and the rows x, so a
+        # saved point is one (R, m) x (m, D) product instead of seven (R, D) stage increments built
+        # at every step (at 128x128 with SaveAt(ts) the whole solve went 0.87 -> 0.42 s, 699 steps).
+        kb = jax.tree_util.tree_map(lambda *f: dt * jnp.stack(f), *fs)
+        dense_info = dict(y0=y0, y1=y1, x=x, kb=kb)
         return y1, y_error, dense_info, None, diffrax.RESULTS.successful
 
 
