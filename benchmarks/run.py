@@ -1093,8 +1093,9 @@ def _explicit_kwargs(setting):
 
 
 def worker_explicit_jax(mesh, setting, repeats):
-    """The compiled adaptive solve (201 saves, one orbit, Tsit5) of a setting that needs the loop
-    solved explicitly at every evaluation (per-agent gains or masses, a model that is not the plant)."""
+    """The compiled adaptive solve (201 saves, one orbit, Tsit5) of a setting without the loop's closed
+    form (per-agent gains or masses, a model that is not the plant: formation_jax integrates the agents'
+    errors there, the peer solves the loop at every evaluation)."""
     import jax.numpy as jnp
 
     import formation_jax as fj
@@ -1164,7 +1165,7 @@ def _whole_pair(mesh, flags, peer_flags, tmp, name):
 
 
 def _explicit_section(lines, mesh):
-    """Per-agent gains, masses and a mismatched model: the loop solved at every evaluation."""
+    """Per-agent gains, masses and a mismatched model: no closed form of the loop."""
     lines += [
         f"## The explicit loop: per-agent gains, masses, model mismatch ({mesh}, one orbit, 201 saves)\n",
         "Where the loop has no closed form formation_jax integrates every agent's error: with the exact model "
