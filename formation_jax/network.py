@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _loop
-from ._checks import device_array
+from ._checks import concrete, device_array
 from .agents import Agents, _matvec
 from .control import Gains, feedback
 from .graphs import Graph
@@ -414,10 +414,11 @@ def network(
 
 
 def _same_inertia(a: Agents, b: Agents) -> bool:
-    """Concrete M, G and R equal (a model that may differ from the plant in its potential only)."""
+    """Concrete M, G and R equal (a model that may differ from the plant in its potential only);
+    False when any is traced."""
     for name in ("M", "G", "R"):
-        x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
-        if x.shape != y.shape or not np.array_equal(x, y):
+        x, y = concrete(getattr(a, name)), concrete(getattr(b, name))
+        if x is None or y is None or x.shape != y.shape or not np.array_equal(x, y):
             return False
     return True
 
