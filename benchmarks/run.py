@@ -665,7 +665,7 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   call). The error control now applies to the errors rather than to positions of thousands of km,
   so the solve takes 208 steps instead of 757 (per-agent gains) and ends within 2e-10 km of the
   explicit loop's final error.
-- `--only explicit` (13:13 UTC, the table above): compiled solve 1.39 s against the peer's 27.5 s
+- `--only explicit` (about 13:15 UTC, the run before the table above): compiled solve 1.39 s against the peer's 27.5 s
   (19.8x) with per-agent gains, 1.33 s against 22.3 s (16.8x) with masses; the model mismatch row
   keeps the explicit loop (2.6x; 3.1x in the morning, the same code). Where the 1.4 s go (gains,
   standalone pieces): the error solve 0.84 s, the back-transform of 201 points 0.50 s; the
@@ -684,7 +684,7 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   1.22 ms for the explicit vector field). The reference's motion no longer sets the steps: 269
   instead of 694, the same final error to 2e-10 km. With shared gains and mass the map is one
   (6, 6) matrix (a dot instead of the batched einsum).
-- `--only explicit` (13:41 UTC, the table above): 20.7x with per-agent gains, 15.9x with masses,
+- `--only explicit` (13:23 UTC, the table above): 20.7x with per-agent gains, 15.9x with masses,
   7.8x with the CW model (3.12 s against 24.3 s; 2.6x with the explicit loop). Whole process
   2.2-2.6x against the 3x target; out.npz's 3.4 s of writing is in ours and not in the peer's.
 
