@@ -821,7 +821,7 @@ def rollout(
         return carry, None
 
     def completed(carry):
-        """The final carry, checked to have reached the end (traced delays off the grid more often
+        """The final carry, checked to have reached the end (a traced delay or packet period off the grid more often
         than the plan counted would leave it short)."""
         if period is None:
             return carry
