@@ -168,13 +168,16 @@ def solve(
     potential only adds the potentials' difference (`Network.error_residual`, one loop solve
     per evaluation); the reference's own motion stays out of the integration either way.
     """
-    if net.decoupled(gains):
-        return _solve_errors(
-            net, gains, q0, p0, ts, solver, rtol, atol, stepsize_controller, dt0, max_steps, adjoint, throw, progress
-        )
-    term = _term(net, gains)
-    if solver is None:
-        solver = AffineTsit5() if isinstance(term, RowAffineTerm) else FusedTsit5()
+    errors = net.decoupled(gains)
+    if errors:
+        net = net.with_mass_inverse()
+        field = _error_field if net.exact_model else Partial(_error_field_residual, net)
+        term, default = diffrax.ODETerm(field), FusedTsit5()
+        y0, args = net.error_state(ts[0], q0, p0), net.error_matrix(gains)
+    else:
+        term = _term(net, gains)
+        default = AffineTsit5() if isinstance(term, RowAffineTerm) else FusedTsit5()
+        y0, args = (q0, p0), gains
     if stepsize_controller is None:
         stepsize_controller = pid_controller(rtol, atol)
     kwargs = {}
@@ -182,19 +185,25 @@ def solve(
         kwargs["adjoint"] = adjoint
     sol = diffrax.diffeqsolve(
         term,
-        solver,
+        default if solver is None else solver,
         t0=ts[0],
         t1=ts[-1],
         dt0=dt0,
-        y0=(q0, p0),
-        args=gains,
+        y0=y0,
+        args=args,
         saveat=_saveat(ts, progress),
         stepsize_controller=stepsize_controller,
         max_steps=max_steps,
         throw=throw,
         **kwargs,
     )
-    return sol.ys[0], sol.ys[1], sol.result, sol.stats["num_accepted_steps"]
+    if errors:
+        # One saved point at a time (`lax.map`): vmapped, the wavefront solves of all points at once
+        # held 0.6 GB more at 128x128 with 201 saves, and were no faster.
+        q, p = jax.lax.map(lambda a: net.from_error(*a), (jnp.asarray(ts, sol.ys.dtype), sol.ys))
+    else:
+        q, p = sol.ys
+    return q, p, sol.result, sol.stats["num_accepted_steps"]
 
 
 def _saveat(ts, progress):
@@ -211,35 +220,6 @@ def _saveat(ts, progress):
 
         return diffrax.SaveAt(ts=ts, fn=tell)
     return diffrax.SaveAt(t0=True, t1=True) if np.shape(ts)[0] == 2 else diffrax.SaveAt(ts=ts)
-
-
-def _solve_errors(
-    net, gains, q0, p0, ts, solver, rtol, atol, stepsize_controller, dt0, max_steps, adjoint, throw, progress
-):
-    """`solve` for a `Network.decoupled` network: the agents' errors, one linear map each."""
-    net = net.with_mass_inverse()
-    if stepsize_controller is None:
-        stepsize_controller = pid_controller(rtol, atol)
-    kwargs = {} if adjoint is None else {"adjoint": adjoint}
-    field = _error_field if net.exact_model else Partial(_error_field_residual, net)
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(field),
-        FusedTsit5() if solver is None else solver,
-        t0=ts[0],
-        t1=ts[-1],
-        dt0=dt0,
-        y0=net.error_state(ts[0], q0, p0),
-        args=net.error_matrix(gains),
-        saveat=_saveat(ts, progress),
-        stepsize_controller=stepsize_controller,
-        max_steps=max_steps,
-        throw=throw,
-        **kwargs,
-    )
-    # One saved point at a time (`lax.map`): vmapped, the wavefront solves of all points at once
-    # held 0.6 GB more at 128x128 with 201 saves, and were no faster.
-    q, p = jax.lax.map(lambda a: net.from_error(*a), (jnp.asarray(ts, sol.ys.dtype), sol.ys))
-    return q, p, sol.result, sol.stats["num_accepted_steps"]
 
 
 @eqx.filter_jit

@@ -202,9 +202,7 @@ class Network(eqx.Module):
         an exact model with per-agent gains or masses (every error on its own), or a model that
         differs from the plant in its potential only (the errors then feel the potentials'
         difference at positions that come back by one loop solve per evaluation)."""
-        if not self.reduce:
-            return False
-        return (self.exact_model and not self._closed_form(gains)) or (not self.exact_model and self.same_inertia)
+        return self.reduce and self.same_inertia and not self._closed_form(gains)
 
     def error_residual(self, t, e):
         """``M^-1 (grad U_model - grad U_plant)(q)`` at the positions of errors ``e``, (N, n): what a
@@ -254,11 +252,9 @@ class Network(eqx.Module):
         n = self.n
         Minv = self.model.M_inv
         K, F = gains.K, gains.F
-        MK = Minv @ K  # (n, n), or (N, n, n) when any of them is per agent
-        MF = Minv @ F
-        lead = MK.shape[:-2] if MK.ndim >= MF.ndim else MF.shape[:-2]
-        top = jnp.broadcast_to(jnp.concatenate([jnp.zeros((n, n)), jnp.eye(n)], axis=1), lead + (n, 2 * n))
-        bottom = jnp.concatenate(jnp.broadcast_arrays(-MK, MF), axis=-1)
+        # (n, n), or (N, n, n) when any of them is per agent
+        bottom = jnp.concatenate(jnp.broadcast_arrays(-(Minv @ K), Minv @ F), axis=-1)
+        top = jnp.broadcast_to(jnp.concatenate([jnp.zeros((n, n)), jnp.eye(n)], axis=1), bottom.shape)
         return jnp.concatenate([top, bottom], axis=-2)
 
     def _accelerations_reduced(self, t, q, p, gains: Gains, controls: bool):
