@@ -821,8 +821,9 @@ def rollout(
         return carry, None
 
     def completed(carry):
-        """The final carry, checked to have reached the end (a traced delay or packet period off the grid more often
-        than the plan counted would leave it short)."""
+        """The final carry of the flat scan, checked to have reached the end (a traced delay or
+        packet period off the grid more often than the plan counted would leave it short; between
+        saves `grid_step` always finishes its step)."""
         if period is None:
             return carry
         short = carry[3] != plan.num_steps
@@ -846,7 +847,6 @@ def rollout(
             return carry, (y["q"], y["p"], out["u"])
 
         carry, (qs, ps, us) = jax.lax.scan(block, carry, None, length=plan.num_saves - 1)
-        carry = completed(carry)
         y, d, hist = carry[0], carry[1], carry[2]
         _, out = evaluate(carry[3] * dt, y, d, window(hist, carry[3] * dt))
         result.update(
