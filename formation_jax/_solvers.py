@@ -169,10 +169,14 @@ class _RowTsit5Interpolation(diffrax.AbstractLocalInterpolation):
             return jax.tree_util.tree_map(lambda a, b: a - b, self.evaluate(t1), self.evaluate(t0))
         zero = jax.tree_util.tree_map(lambda k: jnp.zeros_like(k[0]), self.kb)
         basis = _Tsit5Interpolation(t0=self.t0, t1=self.t1, y0=zero, y1=zero, k=self.kb).evaluate(t0)
-        leaves, treedef = jax.tree_util.tree_flatten(self.y0)
-        out = self.x @ jnp.concatenate(jax.tree_util.tree_leaves(basis), axis=1)
-        cuts = np.cumsum([0] + [int(y.shape[1]) for y in leaves])
-        return jax.tree_util.tree_unflatten(treedef, [y + out[:, a:b] for y, a, b in zip(leaves, cuts[:-1], cuts[1:])])
+        return _add_columns(self.y0, self.x @ jnp.concatenate(jax.tree_util.tree_leaves(basis), axis=1))
+
+
+def _add_columns(y, out):
+    """``y`` (a pytree of (R, w) leaves) plus the matching column blocks of ``out`` (R, >= sum w)."""
+    leaves, treedef = jax.tree_util.tree_flatten(y)
+    cuts = np.cumsum([0] + [int(x.shape[1]) for x in leaves])
+    return jax.tree_util.tree_unflatten(treedef, [x + out[:, a:b] for x, a, b in zip(leaves, cuts[:-1], cuts[1:])])
 
 
 class AffineTsit5(FusedTsit5):
@@ -225,7 +229,7 @@ class AffineTsit5(FusedTsit5):
             [y if o is None else y - o for y, o in zip(leaves, offsets)] + [inner.weight[:, None].astype(dtype)], axis=1
         )
         out = x @ jnp.concatenate(inc + err, axis=1)
-        y1 = jax.tree_util.tree_unflatten(treedef, [y + out[:, a:b] for y, a, b in zip(leaves, cuts[:-1], cuts[1:])])
+        y1 = _add_columns(y0, out)
         y_error = jax.tree_util.tree_unflatten(treedef, [out[:, D + a : D + b] for a, b in zip(cuts[:-1], cuts[1:])])
         # Dense output on the basis too: the basis rows' dt * rates (7, m, w) and the rows x, so a
         # saved point is one (R, m) x (m, D) product instead of seven (R, D) stage increments built
