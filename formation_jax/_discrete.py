@@ -364,9 +364,12 @@ def _mv(mat, x):
     (N, 3) x (3, 3) dot costs 0.065 ms, this 0.033 ms (a copy's time), and a chain of five
     products in one expression 0.71 against 0.076 ms (benchmarks/RESULTS.md).
     """
-    out = x[:, :1] * (mat[None, :, 0] if mat.ndim == 2 else mat[:, :, 0])
-    for j in range(1, x.shape[1]):
-        out = out + x[:, j : j + 1] * (mat[None, :, j] if mat.ndim == 2 else mat[:, :, j])
+    n = x.shape[1]
+    xs = jnp.split(x, n, axis=1)
+    ms = jnp.split(mat[None] if mat.ndim == 2 else mat, n, axis=2)
+    out = xs[0] * ms[0][:, :, 0]
+    for j in range(1, n):
+        out = out + xs[j] * ms[j][:, :, 0]
     return out
 
 
@@ -555,10 +558,14 @@ def rollout(
             out.append(w[0] * blk[0] + w[1] * blk[1] + w[2] * blk[2] + w[3] * blk[3])
         return tuple(out)
 
-    def leader_forcing(qr, vr, ar):
-        q_lead = qr[None, :] + net.formation
-        v_lead = jnp.broadcast_to(vr[None, :], (N, n))
-        return _mv(K, q_lead) - _mv(F, v_lead) + _mv(Mm, jnp.broadcast_to(ar[None, :], (N, n)))
+    def feedback(qr, vr, ar, qm, vm, f):
+        """``f - K q + F v`` with the leaders' forcing ``K (q_r + f_i) - F qdot_r + M qddot_r`` and
+        the followers' ``f + K offsets``, as one product with K and one with F (each product with a
+        gain is a reduction in reverse mode)."""
+        q_target = jnp.where(lead, qr[None, :] + net.formation, net.mean_offsets)
+        v_target = jnp.where(lead, vr[None, :], 0.0)
+        m_ar = (Mm @ ar)[None, :] if Mm.ndim == 2 else _mv(Mm, jnp.broadcast_to(ar[None, :], (N, n)))
+        return _mv(K, q_target - qm) - _mv(F, v_target - vm) + jnp.where(lead, m_ar, f)
 
     def evaluate(t, y, d, win, P=None):
         """Right-hand side and what the ticks need, at one instant (delayed reads in piece ``P``,
@@ -587,8 +594,7 @@ def rollout(
                 est = (sp - y["w"]) / comm.filter_tau
                 dw = est
                 f = received_from_nodes(qm, sp, est)
-            f = jnp.where(lead, leader_forcing(qr, vr, ar), f + _mv(K, net.mean_offsets))
-            lin = f - _mv(K, qm) + _mv(F, vm)
+            lin = feedback(qr, vr, ar, qm, vm, f)
             if cancel:
                 a = lin
                 u = None

@@ -102,10 +102,11 @@ def _matvec(mat, x):
 def _sq_rows(x):
     """|x_i|^2 for every row of x (..., n), as n column products (elementwise): XLA's CPU
     reduction over the short axis costs several times the arithmetic (benchmarks/RESULTS.md)."""
-    out = x[..., 0] * x[..., 0]
+    xs = jnp.split(x, x.shape[-1], axis=-1)
+    out = xs[0] * xs[0]
     for j in range(1, x.shape[-1]):
-        out = out + x[..., j] * x[..., j]
-    return out
+        out = out + xs[j] * xs[j]
+    return out[..., 0]
 
 
 class Agents(eqx.Module):
