@@ -702,6 +702,69 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
 - The saved controls (`net.control` at every saved point) by `lax.map` instead of `vmap`, tried: with
   per-agent gains 2.0 -> 1.8 s and 1784 -> 1362 MB RSS for the whole `fj.simulate`, but the paper's
   setting 1.22 -> 1.31-1.36 s. Not kept (one path for both).
+
+### The fixed-step gradient's kernels (2026-12-17, evening)
+
+- Measuring: this machine ran about 2x slower this session (the ideal tuning runs, whose code did not
+  change, took 34.1 and 38.6 s against 15.8 and 20.7 s in the morning), and unpinned processes of the
+  same code varied 0.87-1.45 s. The A/B numbers below are processes pinned to one core
+  (`taskset -c 1`), old and new alternated, best of 8 calls each: there the spread is about 10 %.
+- The quantity: the tuner's training gradient (`Problem._vg`, 8x8, batch 4, one orbit, delayed
+  0.05 h, 2368 steps), and its forward loss.
+- Where the reverse pass's time goes (`jax.profiler` trace over 1 h, and the kernels in the compiled
+  HLO's loop bodies): 574 kernels per step in reverse against 101 forward, each a few microseconds at
+  this size. The largest groups: 112 pads per step (the column slices `x[:, j:j+1]` of `_mv` and
+  `_sq_rows` transpose into one pad each), 96 dynamic-update-slices and 96 copies (the stage loop's
+  stacked residuals and their zero buffers), 66 reductions (the gains' cotangents, per product with K
+  or F, per stage), and a 10-iteration scatter-add loop (the transpose of the delay window's gather).
+- Kept:
+  - `_mv` and `_sq_rows` take their columns by `jnp.split`, whose transpose is one concatenate: pads
+    per step 112 -> 13. Gradient 1.30-1.42 s -> 0.99-1.00 s.
+  - The feedback `f - K q + F v` with the leaders' forcing and the followers' offsets as one product
+    with K and one with F (five products before). Gradient 0.91-0.94 s. Kernels per step in reverse
+    574 -> 442.
+  - The forward is unchanged: the tuner's 0.096-0.10 s, and a 128x128 delayed one-hour `FixedStep`
+    loss 0.50-0.53 s before and after. Losses are equal to 10 digits (1.0948623475); the suite passes.
+- Tried, not kept:
+  - Not carrying the running peak when only the loss is wanted: XLA already removes it (the same
+    HLO).
+  - Gains broadcast over the batch and the agents, so that their cotangents add elementwise instead
+    of being reduced at every stage: 201 -> 152 kernels in the step's body, but 1.08 s against
+    0.97-0.99 s (the per-agent paths cost more than the reductions saved).
+  - The delay ring buffer with its first rows repeated after its end, so that every window is one
+    slice (no scatter-add loop in reverse): the 128x128 forward doubled (0.50 -> 1.13-1.27 s; XLA
+    copies the buffer at every step).
+  - `jax.checkpoint` on each RK4 stage: 1.49-1.51 s against 1.0 s.
+  - The stages unrolled, with or without `lax.optimization_barrier` on each stage: 2.0-2.1 s against
+    0.84-1.29 s, and a slower forward (0.22 against 0.14 s).
+  - `_mv` as a dot for shared matrices: gradient 1.31-1.40 s, the 128x128 forward 1.25-1.44 s
+    against 0.53-0.56 s.
+  - `_mv` as a broadcast product summed over the short axis: the 128x128 forward 4.0-4.3 s.
+- At N = 1024 (32x32, 2 h, one state, `/tmp` script, pinned, old and new alternated): delayed
+  gradient / forward 12.3-12.5x -> 7.8-8.3x (gradient 0.71-0.82 -> 0.49-0.50 s); estimated 6.8x ->
+  5.4x (0.92 -> 0.54 s; one process each).
+- Still about 9-10x the forward at the tuner's size. What is left is the stage loop's residuals and the per-stage
+  reductions of the gains' cotangents: a hand-written adjoint remains the way to 3x.
+- Tuning runs afterwards (`--only tuning`, 15:50 UTC, table above): estimated L-BFGS 25 steps in
+  44.0 s; the delayed runs took another path again and hit the 200-step limit, L-BFGS at validation
+  loss 0.464 (lower than any run before: 0.581 and 0.661), in 299 s (1.5 s per step, in the slow
+  spell).
+
+### The tuner on several CPU devices hung (2026-12-17, evening)
+
+- Found while trying two CPU devices for the tuner's batch (`XLA_FLAGS=--xla_force_host_platform_device_count=2`):
+  `python -m tuning.optimize --mesh 2x2 --horizon 1` hung in its first gradient, ideal or delayed,
+  at HEAD and before. Narrowed down: the batch's loss and its gradient run; the gradient of the
+  contractivity barrier (eigvalsh and complex solves, a function of the gains alone) inside the
+  program of a sharded batch never returned, its forward did.
+- Fixed: the barrier and its gradient are a program of their own, on one device, added to the
+  batch's. The same run then gives the one-device losses (0.64307, 0.59918, 0.59498 for three steps
+  on both). A test (slow suite, about 70 s) runs the tuner over two devices and compares its first
+  loss with the one-device value.
+- Found on the way: in the paper's setting the run ends by comparing its gains with the best
+  identical gains; where those are infeasible (2x2 mesh, 1 h horizon) the comparison raised after the
+  run, and gains.json was never written. The run now reports "no optimum to compare" with the reason
+  and writes its results.
 """
 
 
@@ -1055,7 +1118,7 @@ def _tuning_section(lines, mesh):
             with open(os.path.join(out, "gains.json")) as fh:
                 meta = json.load(fh)
             e = meta.get("expected_loss")
-            gap = f"{100 * (e['final'] / e['best'] - 1):.2f} %" if e else "-"
+            gap = f"{100 * (e['final'] / e['best'] - 1):.2f} %" if e and e["best"] else "-"
             shown = f"`{' '.join(flags)}`" if flags else "(none)"
             lines.append(
                 f"| {name} | {shown} | {method} | {wall:.1f} | {peak_mb:.0f} | {meta['stopped']} "

@@ -261,3 +261,30 @@ def test_uneven_tuning_batch_is_refused_not_left_unsharded(tmp_path):
     err = res.stderr.strip().splitlines()[-1]
     assert err.startswith("error: ") and "--batch" in err and "multiple of the 2 devices" in err, res.stderr
     assert not (tmp_path / "t").exists()  # refused before anything was written
+
+
+@pytest.mark.slow  # about 70 s: a tuning process and the same loss compiled here
+def test_tuning_with_its_batch_over_two_devices_runs_and_equals_one_device(tmp_path):
+    """The tuner's batch sharded over two CPU devices of one process: the first step's training
+    loss (batch mean plus the contractivity barrier) equals the one-device value.  The barrier's
+    gradient inside the sharded program never returned; it now runs in a program of its own."""
+    from tuning._tune import Problem, TuneConfig
+
+    env = dict(_env(), XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    args = ["--mesh", "2x2", "--steps", "1", "--batch", "2", "--val-batch", "2", "--horizon", "0.5", "--no-plot"]
+    res = subprocess.run(
+        [sys.executable, "-m", "tuning.optimize", *args, "--out", str(tmp_path / "t")],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=ROOT,
+        timeout=300,
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    rows = (tmp_path / "t" / "history.csv").read_text().strip().splitlines()
+    header = rows[0].split(",")
+    first = dict(zip(header, rows[1].split(",")))
+    prob = Problem(TuneConfig(mesh=(2, 2), steps=1, batch=2, val_batch=2, horizon=0.5))
+    loss, _ = prob.value_and_grad(prob.theta0())
+    assert float(first["loss"]) == pytest.approx(float(loss), rel=1e-12)
+    assert (tmp_path / "t" / "gains.json").exists()

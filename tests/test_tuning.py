@@ -599,3 +599,14 @@ def test_lag_loss_is_the_circle_s_closed_form():
     assert lag_loss(fj.paper_sff((16,)), H) > lag_loss(fj.paper_sff((4,)), H)  # deeper chains lag more
     with pytest.raises(ValueError, match="`delay` must be > 0 hours, got 0"):
         lag_loss(sc, 0.0)
+
+
+def test_a_run_whose_best_identical_gains_are_infeasible_reports_without_the_comparison():
+    """On a 1 h horizon the least expected loss is at gains that fail the checks: the run's report
+    keeps its own expected losses and says why there is no optimum, instead of raising after the run."""
+    from tuning._tune import _expected_losses
+
+    sc = fj.paper_sff((2, 2))
+    e = _expected_losses(TuneConfig(mesh=(2, 2), horizon=1.0), sc.gains, sc.gains, 1.0)
+    assert e["best"] is None and "fail the checks" in e["best_note"]
+    assert e["start"] == e["final"] > 0

@@ -239,10 +239,13 @@ class Problem:
         mu = cfg.barrier
 
         def train_loss(th, q0, p0):
-            g = par.gains(th)
-            return obj(g, q0, p0) + (barrier(g, mu) if mu > 0 else 0.0)
+            return obj(par.gains(th), q0, p0)
 
         self._vg = jax.jit(jax.value_and_grad(train_loss))
+        # The barrier depends on the gains alone: its own program, on one device.  Inside the
+        # program of a batch sharded over several CPU devices its gradient (eigvalsh and complex
+        # solves, replicated on every device) never returned (benchmarks/RESULTS.md).
+        self._barrier_vg = jax.jit(jax.value_and_grad(lambda th: barrier(par.gains(th), mu))) if mu > 0 else None
         self._val = jax.jit(lambda th, q0, p0: obj(par.gains(th), q0, p0))
         self.link = None if cfg.max_link_gain is None else (cfg.setting()[0], float(cfg.max_link_gain))
         if cfg.method == "adam":
@@ -259,7 +262,12 @@ class Problem:
         return self.param.gains(theta)
 
     def value_and_grad(self, theta):
-        return self._vg(theta, *self.train)
+        """The training loss (the batch's mean loss plus the barrier) and its gradient."""
+        loss, grad = self._vg(theta, *self.train)
+        if self._barrier_vg is None:
+            return loss, grad
+        b, gb = self._barrier_vg(np.asarray(theta))  # on this process's default device
+        return loss + np.asarray(b), grad + np.asarray(gb)
 
     def validation_loss(self, theta) -> float:
         return float(self._val(theta, *self.val))
@@ -301,12 +309,20 @@ def estimate(cfg: TuneConfig):
 
 
 def _expected_losses(cfg: TuneConfig, start: fj.Gains, final: fj.Gains, horizon: float) -> dict:
-    """The start and returned gains' expected loss against the best identical gains' (closed forms)."""
+    """The start and returned gains' expected loss against the best identical gains' (closed forms).
+
+    ``best`` is None (and ``best_note`` says why) when the least expected loss is at infeasible
+    gains: the best feasible ones then lie on the boundary, which `best_identical_gains` does not
+    search, and the run's result is reported without the comparison rather than lost."""
     from ._expected import best_identical_gains, expected_loss
 
     kw = dict(horizon=horizon, rho=cfg.rho, model=cfg.model)
-    best = best_identical_gains(margin_floor=cfg.margin_floor, **kw)
-    return dict(start=expected_loss(start, **kw), final=expected_loss(final, **kw), best=best.loss)
+    out = dict(start=expected_loss(start, **kw), final=expected_loss(final, **kw))
+    try:
+        out["best"] = best_identical_gains(margin_floor=cfg.margin_floor, **kw).loss
+    except ValueError as exc:
+        out.update(best=None, best_note=str(exc))
+    return out
 
 
 def _problem(cfg: TuneConfig) -> Problem:
