@@ -362,7 +362,9 @@ def _mv(mat, x):
     Written as n column updates (``sum_j mat[..., j] * x[:, j]``), elementwise, so that XLA
     fuses it with whatever produces ``x`` and consumes the result: on CPU at N = 16384 a
     (N, 3) x (3, 3) dot costs 0.065 ms, this 0.033 ms (a copy's time), and a chain of five
-    products in one expression 0.71 against 0.076 ms (benchmarks/RESULTS.md).
+    products in one expression 0.71 against 0.076 ms (benchmarks/RESULTS.md).  The columns are
+    taken by `jnp.split`: reverse mode transposes it into one concatenate, where a slice per
+    column became a pad kernel each (the fixed-step gradient's largest group of kernels).
     """
     n = x.shape[1]
     xs = jnp.split(x, n, axis=1)

@@ -101,7 +101,8 @@ def _matvec(mat, x):
 
 def _sq_rows(x):
     """|x_i|^2 for every row of x (..., n), as n column products (elementwise): XLA's CPU
-    reduction over the short axis costs several times the arithmetic (benchmarks/RESULTS.md)."""
+    reduction over the short axis costs several times the arithmetic (benchmarks/RESULTS.md).
+    Columns by `jnp.split`, whose transpose is one concatenate (a slice's is a pad each)."""
     xs = jnp.split(x, x.shape[-1], axis=-1)
     out = xs[0] * xs[0]
     for j in range(1, x.shape[-1]):
