@@ -127,7 +127,9 @@ def test_tuning_on_two_processes_survives_a_dead_process_and_resumes(tmp_path):
     (rc1, _, _), (rc0, _, err0) = _wait([dying, main])
     assert rc1 == -signal.SIGKILL
     assert rc0 not in (0, -signal.SIGKILL), err0  # failed by itself, not killed
-    assert time.monotonic() - t0 < 120  # within the 10 s timeout of the dead peer, compile included
+    # Within the 10 s timeout of the dead peer, compile included; not hung.  The bound leaves room
+    # for a loaded machine (129 s beside another slow test in a slow spell).
+    assert time.monotonic() - t0 < 300
     assert err0.strip().splitlines()[-1].startswith("error: "), err0[-2000:]  # one line of its own
     assert (run / "checkpoint.npz").exists() and not (run / "gains.json").exists()
     assert not (tmp_path / "unused").exists()
