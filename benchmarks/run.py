@@ -731,6 +731,8 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   - Gains broadcast over the batch and the agents, so that their cotangents add elementwise instead
     of being reduced at every stage: 201 -> 152 kernels in the step's body, but 1.08 s against
     0.97-0.99 s (the per-agent paths cost more than the reductions saved).
+  - Gains broadcast over the batch only (per-sample shared gains, the sum over the batch once at
+    the end): 1.15-1.24 s against 1.10-1.29 s, within the noise of that hour.
   - The delay ring buffer with its first rows repeated after its end, so that every window is one
     slice (no scatter-add loop in reverse): the 128x128 forward doubled (0.50 -> 1.13-1.27 s; XLA
     copies the buffer at every step).
