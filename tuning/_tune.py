@@ -311,9 +311,11 @@ def estimate(cfg: TuneConfig):
 def _expected_losses(cfg: TuneConfig, start: fj.Gains, final: fj.Gains, horizon: float) -> dict:
     """The start and returned gains' expected loss against the best identical gains' (closed forms).
 
-    ``best`` is None (and ``best_note`` says why) when the least expected loss is at infeasible
-    gains: the best feasible ones then lie on the boundary, which `best_identical_gains` does not
-    search, and the run's result is reported without the comparison rather than lost."""
+    ``best`` is None (and ``best_note`` says why) when `best_identical_gains` finds no optimum: its
+    least expected loss is at infeasible gains (the best feasible ones lie on the boundary, which it
+    does not search) or its search did not converge.  Those are the ValueErrors it can raise here
+    (the horizon and rho were checked by `expected_loss` above); the run's result is then reported
+    without the comparison rather than lost."""
     from ._expected import best_identical_gains, expected_loss
 
     kw = dict(horizon=horizon, rho=cfg.rho, model=cfg.model)
