@@ -767,6 +767,21 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   identical gains; where those are infeasible (2x2 mesh, 1 h horizon) the comparison raised after the
   run, and gains.json was never written. The run now reports "no optimum to compare" with the reason
   and writes its results.
+
+### Link models as modules (2026-12-17, 17:40 UTC)
+
+- The fixed-step `rollout` was one 470-line function branching on the mode, drops, saturation,
+  masses and noise in `evaluate`, `on_tick`, the initial state and the buffer update. Each setting
+  is now a small module of `formation_jax/_channels.py` with its own state and pure `init`,
+  `transmit`, `receive` and `on_packet` functions (`Ideal`, `Delayed`, `Sampled`, `Estimated`;
+  `Drops` and `Sensor` compose with all of them), and `rollout` is the stepper (RK4, events, saves,
+  cost), 250 lines with its docstring.
+- Checked as a pure move: 104 configurations (4x3 mesh with every mode x drops x saturation x
+  noise, saved and not; an 8-agent chain; per-agent masses and gains, per-agent gains, model
+  mismatch) give bit-identical results and bit-identical gradients of the cost with respect to K,
+  Jbar and Rbar before and after, and their jaxprs differ only outside the step loop (PRNG keys and
+  an initial concatenate no longer built when unused, one M^-1 product more at t = 0 with per-agent
+  masses and drops). So speed is unchanged by construction.
 """
 
 

@@ -38,8 +38,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _budget, _progress
+from . import _budget, _channels, _progress
 from ._loop import LevelSolver, WavefrontSolver, level_solver, pad_row
+from ._rows import drift as _drift
+from ._rows import gyro as _gyro
+from ._rows import mv as _mv
 from .agents import N0, _sq_rows, orbit_period
 from .comm import Comm, Noise, Saturation, _values
 from .control import Gains
@@ -356,58 +359,9 @@ def _in_edges(net: Network) -> jax.Array:
     return jnp.asarray(into)
 
 
-def _mv(mat, x):
-    """``mat x`` row by row, a shared (n, n) or per-agent (N, n, n) matrix on x (N, n).
-
-    Written as n column updates (``sum_j mat[..., j] * x[:, j]``), elementwise, so that XLA
-    fuses it with whatever produces ``x`` and consumes the result: on CPU at N = 16384 a
-    (N, 3) x (3, 3) dot costs 0.065 ms, this 0.033 ms (a copy's time), and a chain of five
-    products in one expression 0.71 against 0.076 ms (benchmarks/RESULTS.md).  The columns are
-    taken by `jnp.split`: reverse mode transposes it into one concatenate, where a slice per
-    column became a pad kernel each (the fixed-step gradient's largest group of kernels).
-    """
-    n = x.shape[1]
-    xs = jnp.split(x, n, axis=1)
-    ms = jnp.split(mat[None] if mat.ndim == 2 else mat, n, axis=2)
-    out = xs[0] * ms[0][:, :, 0]
-    for j in range(1, n):
-        out = out + xs[j] * ms[j][:, :, 0]
-    return out
-
-
-def _gyro(agents, v):
-    """(G + R) v with shared or per-agent matrices."""
-    return _mv(agents.G, v) + _mv(agents.R, v)
-
-
-def _drift(agents, q, v):
-    """Open-loop momentum rate -grad U(q) - (G + R) v at velocities v = M^-1 p."""
-    return -agents.grad_potential(q) - _gyro(agents, v)
-
-
-def _mass_maps(net: Network):
-    """(M^-1 x, M x) with per-agent masses; identities when the mass is shared (docs/model.md)."""
-    if not net.hetero_mass:
-        return (lambda x: x), (lambda x: x)
-    return (lambda x: _mv(net.model.M_inv, x)), (lambda x: _mv(net.model.M, x))
-
-
 #: The delay spans at least this many steps, so that a cubic through 4 nodes of one smooth piece of
 #: the sent signals (between two multiples of the delay) is always on rows already written.
 MIN_DELAY_STEPS = 5
-
-
-def _lagrange(theta):
-    """Weights of the 4-point Lagrange interpolant on nodes -1, 0, 1, 2 at ``theta``."""
-    t = theta
-    return jnp.stack(
-        [
-            -t * (t - 1) * (t - 2) / 6,
-            (t + 1) * (t - 1) * (t - 2) / 2,
-            -(t + 1) * t * (t - 2) / 2,
-            (t + 1) * t * (t - 1) / 6,
-        ]
-    )
 
 
 def rollout(
@@ -439,126 +393,39 @@ def rollout(
         u_i = grad U_i(q_i) + (G_i + R_i) v_i - K_i q_i + F_i v_i + f_i,
         f_i = K_i (q*_i + mean offsets_i) - F_i v*_i + M_i a*_i,
 
-    F = Jbar - Rbar, and for leaders ``f_i = K_i (q_r + f_i) - F_i qdot_r + M_i qddot_r``.  The
-    received forcing ``f`` is linear in the received data, so it is formed where the data
-    changes rather than at every evaluation: once per step into the delay buffer (delayed),
-    once per sample (sampled).  With the controller's model equal to the plant, exact
-    measurements and no saturation, ``pdot = drift + u = -K q + F v + f`` (the plant's
-    grad U and (G + R) v cancel symbolically, as in `Network.accelerations`).
+    F = Jbar - Rbar, and for leaders ``f_i = K_i (q_r + f_i) - F_i qdot_r + M_i qddot_r``.  What
+    the followers receive is the link model's (`formation_jax._channels`: ideal, delayed, sampled,
+    estimated, each with or without drops; with ideal links the loop is solved exactly); the
+    received forcing ``f`` is linear in the received data, so it is formed where the data changes
+    rather than at every evaluation: once per step into the delay buffer (delayed), once per
+    sample (sampled).  With the controller's model equal to the plant, exact measurements and no
+    saturation, ``pdot = drift + u = -K q + F v + f`` (the plant's grad U and (G + R) v cancel
+    symbolically, as in `Network.accelerations`).
     """
     net = net.with_mass_inverse()  # once per run, not at every evaluation
     N, n = net.num_agents, net.n
     dt = plan.dt
-    mode = comm.mode
-    per_edge = comm.lossy
     noisy = noise is not None and noise.active
     guard = check_settings(comm, plan, noise)
     ticks = _has_packets(comm, noise)
     # Steps are split at the packets, and in a delayed run without packets at the multiples of the
-    # delay, where what the agents receive jumps (see `delayed` and `step`).  Not at both: with
+    # delay, where what the agents receive jumps (see `Delayed.read` and `step`).  Not at both: with
     # packets the held data's jumps reach the receivers at packet instants plus multiples of the
     # delay, so such runs stay first order anyway.
     events = _events(comm, noise)
     period = None if events is None else events[1]
-    E = int(net.dst.shape[0])
     lead = net.leaders[:, None]
     sat = saturation
-    ideal_plain = mode == "ideal" and not per_edge and sat is None
-    if per_edge and (loop is None or loop.into is None):
-        raise ValueError("`loop` with the edge slots is needed for packet drops (`make_loop(net, comm)`)")
-    if mode == "ideal" and not ideal_plain and loop is None:
-        raise ValueError("`loop` is needed for ideal communication with drops or saturation")
-    if mode == "ideal" and sat is not None and (loop is None or not loop.forward_substitution) and not ideal_plain:
-        raise ValueError(
-            "saturation with ideal communication needs an acyclic graph: on a directed cycle of followers "
-            "the saturated acceleration loop has no forward substitution; use another `comm` mode"
-        )
-    if mode == "ideal" and per_edge and not loop.forward_substitution and loop.chain_into is None:
-        raise ValueError("packet drops with ideal communication need an acyclic graph (the masked loop)")
-    key_drop = jax.random.PRNGKey(comm.seed)
-    key_noise = jax.random.PRNGKey(noise.seed if noise is not None else 0)
-    inv_deg = net.inv_degree
-    dst, src = net.dst, net.src
     model, plant = net.model, net.plant
     K, F = gains.K, gains.F
     Mm = model.M
-    to_v, from_v = _mass_maps(net)
+    wiring = _channels.Wiring(net, gains, K, F, lead, loop, noisy)
+    link = _channels.make_link(wiring, comm, plan, sat)
+    key_noise = jax.random.PRNGKey(noise.seed) if noisy else None
+    sensor = _channels.Sensor(noise if noisy else None, key_noise, (N, n), q0.dtype)
     # pdot = -K q + F v + f exactly (see the doc) when nothing breaks the cancellation.
     cancel = net.exact_model and not noisy and sat is None
-    closed_form = ideal_plain and cancel and net._closed_form(gains)
     want_cost = not save
-
-    def v_true(p, vm):
-        """The plant's velocities: the measured ones unless noise or another model separates them."""
-        return vm if net.exact_model and not noisy else _mv(plant.M_inv, p)
-
-    def edge_mean(R):
-        return inv_deg[:, None] * loop.edge_sum(R)
-
-    def received(mq, sp_mean, ma):
-        """Followers' received forcing ``K (q* + offsets) - F v* + M a*`` from neighbour means
-        of sent positions, sent momenta (velocities with per-agent masses) and accelerations
-        (``ma`` already in momentum-rate units), offsets excluded."""
-        vstar = sp_mean if net.hetero_mass else _mv(model.M_inv, sp_mean)
-        return _mv(K, mq) - _mv(F, vstar) + ma
-
-    def received_from_nodes(sq, sp, sa):
-        """`received` from the senders' (q, p or v, pdot or a) per node, no drops.  With shared gains
-        and mass the mean commutes with K, F and M: one neighbour mean instead of three."""
-        if not gains.per_agent and not net.hetero_mass:
-            return net.neighbour_mean(_mv(K, sq) - _mv(F, _mv(model.M_inv, sp)) + sa)
-        return received(net.neighbour_mean(sq), net.neighbour_mean(sp), from_v(net.neighbour_mean(sa)))
-
-    def arrivals(k):
-        return jax.random.bernoulli(jax.random.fold_in(key_drop, k), 1.0 - comm.drop_prob, (E,))
-
-    def draw_noise(k):
-        z = jax.random.normal(jax.random.fold_in(key_noise, k), (N, 2 * n), q0.dtype)
-        return z * jnp.concatenate([jnp.full((n,), noise.q_std), jnp.full((n,), noise.p_std)])[None, :]
-
-    def measured(q, p, d):
-        if not noisy:
-            return q, p
-        return q + d["nu"][:, :n], p + d["nu"][:, n:]
-
-    def window(hist, t):
-        """The 10 buffer rows a step from ``t`` can read (delayed reads in [t - H, t + dt - H], by
-        cubics through 4 nodes of one piece, see `delayed`), with the index of the first.  Gathered
-        once per step, so the RK4 stages never hold the whole buffer (XLA then copied it twice per
-        step to update it in place: 12.6 MB per step at 128x128)."""
-        if hist is None:
-            return None
-        base = jnp.floor((t - comm.delay) / dt + 1e-9).astype(jnp.int32) - 4
-        idx = jnp.mod(base + jnp.arange(10), plan.slots)
-        return base, tuple(h[idx] for h in hist)
-
-    def piece(t):
-        """The piece of the sent signals that reads from a (sub)step starting at ``t`` fall in:
-        P with t - H in [P H, (P + 1) H).  P = -1 is what was "sent" before t = 0."""
-        return (jnp.floor(t / comm.delay + 1e-9) - 1).astype(jnp.int32)
-
-    def delayed(win, s, P):
-        """The sent signals at ``s`` (in piece ``P``) by the cubic through 4 consecutive buffer nodes.
-
-        The sent acceleration jumps at t = 0 (nothing was sent before) and, passed on from link to
-        link, at every multiple of the delay H, so the signals are smooth only between multiples of H.
-        The 4 nodes are the ones nearest the read that lie in its piece [P H, (P + 1) H) (the node on
-        a multiple holds the value after the jump), one-sided next to its ends; with the steps split
-        at the multiples (`step`) the run converges at RK4's fourth order.  H >= 5 dt keeps the
-        nodes on rows written before the step."""
-        base, rows = win
-        u = s / dt
-        J = jnp.floor(u + 1e-9).astype(jnp.int32)
-        lo = jnp.where(P >= 0, jnp.ceil(P * comm.delay / dt - 1e-9), -(2**30)).astype(jnp.int32)
-        hi = (jnp.ceil((P + 1) * comm.delay / dt - 1e-9) - 1).astype(jnp.int32)  # the piece's last node
-        node0 = jnp.clip(J - 1, lo, hi - 3)
-        w = _lagrange(u - node0 - 1)
-        start = node0 - base  # 0 ... 6
-        out = []
-        for h in rows:  # a weighted sum of 4 slices, elementwise (a gather and a dot cost 2x)
-            blk = jax.lax.dynamic_slice_in_dim(h, start, 4, axis=0)
-            out.append(w[0] * blk[0] + w[1] * blk[1] + w[2] * blk[2] + w[3] * blk[3])
-        return tuple(out)
 
     def feedback(qr, vr, ar, qm, vm, f):
         """``f - K q + F v`` with the leaders' forcing ``K (q_r + f_i) - F qdot_r + M qddot_r`` and
@@ -570,32 +437,19 @@ def rollout(
         return _mv(K, q_target - qm) - _mv(F, v_target - vm) + jnp.where(lead, m_ar, f)
 
     def evaluate(t, y, d, win, P=None):
-        """Right-hand side and what the ticks need, at one instant (delayed reads in piece ``P``,
+        """Right-hand side and what the packets need, at one instant (delayed reads in piece ``P``,
         by default the one a step starting at ``t`` reads)."""
-        if mode == "delayed" and P is None:
-            P = piece(t)
+        if P is None:
+            P = link.piece(t)
         q, p = y["q"], y["p"]
-        qm, pm = measured(q, p, d)
+        qm, pm = sensor.measured(q, p, d)
         vm = _mv(model.M_inv, pm)
         qr, vr, ar = net.leader_state(t)
-        out = {}
-        dw = recv = None
-        if mode == "ideal":
-            a, u, recv = _ideal(t, q, p, qm, pm, vm, qr, vr, ar, d)
+        dw = None
+        if link.solves_loop:
+            a, u, recv = link.accelerations(t, q, p, qm, pm, vm, qr, vr, ar, d)
         else:
-            if per_edge:
-                f = _received_per_edge(y, d, win, t, qm, pm, out, P)
-                if mode == "estimated":
-                    dw = out.pop("dw")
-            elif mode == "delayed":
-                (f,) = delayed(win, t - comm.delay, P)
-            elif mode == "sampled":
-                f = d["f"]
-            else:  # estimated
-                sp = to_v(pm)
-                est = (sp - y["w"]) / comm.filter_tau
-                dw = est
-                f = received_from_nodes(qm, sp, est)
+            f, dw, recv = link.receive(t, y, d, win, P, qm, pm)
             lin = feedback(qr, vr, ar, qm, vm, f)
             if cancel:
                 a = lin
@@ -603,11 +457,11 @@ def rollout(
             else:
                 u = model.grad_potential(qm) + _gyro(model, vm) + lin
                 u = u if sat is None else sat(u)
-                a = _drift(plant, q, v_true(p, vm)) + u
+                a = _drift(plant, q, wiring.v_true(p, vm)) + u
             if u is None and (want_cost or save):
-                u = a - _drift(plant, q, v_true(p, vm))
+                u = a - _drift(plant, q, wiring.v_true(p, vm))
         q_ref = qr[None, :] + net.formation
-        dy = {"q": v_true(p, vm), "p": a}
+        dy = {"q": wiring.v_true(p, vm), "p": a}
         if dw is not None:
             dy["w"] = dw
         if "c" in y:
@@ -615,89 +469,10 @@ def rollout(
             # Per agent, summed once at the end: a reduction over agents at every evaluation costs
             # more than the rest of the cost rate (XLA's CPU reductions; benchmarks/RESULTS.md).
             dy["c"] = (_sq_rows(q - q_ref) + rho * _sq_rows(u - u_ff)) / N
-        out.update(u=u, a=a, qm=qm, pm=pm)
+        out = {"u": u, "a": a, "qm": qm, "pm": pm}
         if recv is not None:
             out["recv"] = recv
         return dy, out
-
-    def over_edges(d, sq, sp, sa=None):
-        """What each edge's receiver holds: the sender's value where the packet arrived, else the
-        held one; (rq, rp, ra), ``ra`` None without ``sa``."""
-        live, held = d["live"][:, None], d["held"]  # held (E, 3n)
-        rq = jnp.where(live, sq[src], held[:, :n])
-        rp = jnp.where(live, sp[src], held[:, n : 2 * n])
-        return rq, rp, (None if sa is None else jnp.where(live, sa[src], held[:, 2 * n :]))
-
-    def _received_per_edge(y, d, win, t, qm, pm, out, P):
-        """Packet drops in the delayed, sampled and estimated modes: per-edge held values."""
-        if mode == "sampled":
-            held = d["held"]
-            rq, rp, ra = held[:, :n], held[:, n : 2 * n], held[:, 2 * n :]
-        elif mode == "delayed":
-            rq, rp, ra = over_edges(d, *delayed(win, t - comm.delay, P))
-        else:
-            rq, rp, ra = over_edges(d, qm, to_v(pm))
-        if mode == "estimated":
-            est = (rp - y["w"]) / comm.filter_tau
-            out["dw"] = est
-            ra = est
-        out["recv"] = jnp.concatenate([rq, rp, ra], axis=1)
-        return received(edge_mean(rq), edge_mean(rp), from_v(edge_mean(ra)))
-
-    def _ideal(t, q, p, qm, pm, vm, qr, vr, ar, d):
-        """Ideal links: the acceleration loop solved exactly.  Returns (pdot, u, and with drops what
-        each edge now holds (E, 3n), else None)."""
-        recv = None
-        if closed_form:
-            # The paper's setting: the loop's exact solution in closed form (`Network.accelerations`),
-            # O(N) and parallel instead of a forward substitution per evaluation.
-            a, _ = net.accelerations(t, q, p, gains, controls=False)
-            return a, a - _drift(plant, q, v_true(p, vm)), None
-        if per_edge:
-            live, held = d["live"][:, None], d["held"]
-            rq, rp, _ = over_edges(d, qm, to_v(pm))
-            mq, mp = edge_mean(rq), from_v(edge_mean(rp))
-        else:
-            mq, mp = net.neighbour_mean(qm), from_v(net.neighbour_mean(to_v(pm)))
-        lead_q = qr[None, :] + net.formation
-        q_star = jnp.where(lead, lead_q, mq + net.mean_offsets)
-        v_star = jnp.where(lead, vr[None, :], _mv(model.M_inv, mp))
-        v_fb = model.grad_potential(qm) + _gyro(model, vm) - _mv(K, qm - q_star) + _mv(F, vm - v_star)
-        pdot_r = _mv(Mm, jnp.broadcast_to(ar[None, :], (N, n)))
-        drift = _drift(plant, q, v_true(p, vm))
-        base = drift + v_fb + jnp.where(lead, pdot_r, 0.0)
-        if ideal_plain:
-            a = from_v(net.solver(to_v(base)))
-            return a, a - drift, None
-        # In accelerations alpha = M^-1 pdot: alpha_i = M_i^-1 base_i + mean over edges of
-        # (alpha_src if the packet arrived, else the held alpha).
-        if per_edge:
-            c = edge_mean((1.0 - live) * held[:, 2 * n :])
-            ew = d["live"].astype(q.dtype) * inv_deg[dst]
-        else:
-            c = jnp.zeros_like(q)
-            ew = inv_deg[dst]
-        if sat is None:
-            alpha = loop.masked(to_v(base) + c, ew)
-        else:
-            v_all = v_fb + jnp.where(lead, pdot_r, 0.0)
-            if net.hetero_mass:
-
-                def post(m, dr, v, cc, M, Mi):
-                    return _mv(Mi, dr + sat(v + _mv(M, cc + m)))
-
-                args = (drift, v_all, c, net.model.M, net.model.M_inv)
-            else:
-
-                def post(m, dr, v_c):
-                    return dr + sat(v_c + m)
-
-                args = (drift, v_all + c)
-            alpha = loop.nonlinear(drift, ew, post, args)
-        a = from_v(alpha)
-        if per_edge:
-            recv = jnp.concatenate([rq, rp, jnp.where(live, alpha[src], held[:, 2 * n :])], axis=1)
-        return a, a - drift, recv
 
     def rk4(t, h, y, d, win):
         """One classical RK4 step; returns (y(t + h), the first stage's aux).
@@ -706,7 +481,7 @@ def rollout(
         then materialised once.  Unrolled, XLA on CPU fuses the cheap elementwise vector field
         into every later stage and the final combination, recomputing it (7x slower at N = 16384).
         """
-        P = piece(t) if mode == "delayed" else None  # every stage reads the piece of the step's start
+        P = link.piece(t)  # every stage reads the piece of the step's start
         k1, aux = evaluate(t, y, d, win, P)
         tree = jax.tree_util.tree_map
 
@@ -720,27 +495,8 @@ def rollout(
         (acc, _), _ = jax.lax.scan(stage, (k1, k1), coefs)
         return tree(lambda a, b: a + (h / 6) * b, y, acc), aux
 
-    def sent_forcing(qm, pm, a):
-        """What the delay buffer and the samples hold without drops: the received forcing of
-        every follower from its neighbours' sent (q, p, pdot) (linear, so it commutes with the
-        interpolation in time)."""
-        return received_from_nodes(qm, to_v(pm), to_v(a))
-
     def on_tick(d, out, k):
-        d = dict(d)
-        if mode == "sampled":
-            if per_edge:
-                sample = jnp.concatenate([out["qm"], to_v(out["pm"]), to_v(out["a"])], axis=1)
-                d["held"] = jnp.where(arrivals(k)[:, None], sample[src], d["held"])
-            else:
-                d["f"] = sent_forcing(out["qm"], out["pm"], out["a"])
-        elif per_edge:
-            d["held"] = out["recv"]
-        if per_edge:
-            d["live"] = arrivals(k)
-        if noisy:
-            d["nu"] = draw_noise(k)
-        return d
+        return sensor.on_packet(link.on_packet(d, out, k), k)
 
     def err_sq(t, y):
         """|(qt_i, pt_i)|^2 per agent, (N,)."""
@@ -750,30 +506,15 @@ def rollout(
     def err_norm(t, y):
         return jnp.sqrt(jnp.max(err_sq(t, y)))
 
-    # Initial discrete state: packet 0 at t = 0; before it nothing was sent (q(0), p(0), 0).
-    d0 = {}
-    if noisy:
-        d0["nu"] = draw_noise(0)
-    qm0, pm0 = measured(q0, p0, d0)
-    vm0 = to_v(pm0)
-    zero = jnp.zeros_like(q0)
-    sig0 = jnp.concatenate([qm0, vm0, zero], axis=1)
-    if per_edge:
-        d0["held"] = sig0[src]
-        d0["live"] = arrivals(0) if mode != "sampled" else jnp.ones((E,), bool)
-    elif mode == "sampled":
-        d0["f"] = sent_forcing(qm0, pm0, zero)
+    # Initial state: packet 0 at t = 0; before it nothing was sent (q(0), p(0), 0).
+    d0 = sensor.init()
+    qm0, pm0 = sensor.measured(q0, p0, d0)
+    d_link, y_link, hist0 = link.init(qm0, pm0)
+    d0.update(d_link)
     y0 = {"q": guard(q0), "p": p0}  # every result depends on the traced settings' check
     if want_cost:
         y0["c"] = jnp.zeros((N,), q0.dtype)
-    if mode == "estimated":
-        y0["w"] = vm0[src] if per_edge else vm0
-    hist0 = None
-    if mode == "delayed":
-        if per_edge:
-            hist0 = tuple(jnp.broadcast_to(x[None], (plan.slots, N, n)) for x in (qm0, vm0, zero))
-        else:
-            hist0 = (jnp.broadcast_to(sent_forcing(qm0, pm0, zero)[None], (plan.slots, N, n)),)
+    y0.update(y_link)
 
     def step(carry, _):
         y, d, hist, k, ei, peak, off = carry
@@ -793,7 +534,7 @@ def rollout(
             split = within & (nxt < 1.0 - 1e-9)
             end = jnp.where(split, jnp.clip(nxt, 0.0, 1.0), 1.0)
             s = t + off * dt
-            win = window(hist, s)
+            win = link.window(hist, s)
             y2, aux = rk4(s, jnp.where(active, (end - off) * dt, 0.0), y, d, win)
             if ticks:  # the packet under `lax.cond`: one evaluation more in a step that has one
 
@@ -805,13 +546,10 @@ def rollout(
             written, reached = off == 0.0, active & ~split
             ei, off = ei + within.astype(ei.dtype), jnp.where(split, end, 0.0)
         else:
-            y2, aux = rk4(t, dt, y, d, window(hist, t))
+            y2, aux = rk4(t, dt, y, d, link.window(hist, t))
         if hist is not None:
             slot = jnp.mod(k, plan.slots)
-            if per_edge:
-                sent = (aux["qm"], to_v(aux["pm"]), to_v(aux["a"]))
-            else:
-                sent = (sent_forcing(aux["qm"], aux["pm"], aux["a"]),)
+            sent = link.transmit(aux["qm"], aux["pm"], aux["a"])
             if period is not None:  # only a sub-step from t_k has what was sent at t_k
                 sent = tuple(jnp.where(written, x, h[slot]) for h, x in zip(hist, sent))
             hist = tuple(h.at[slot].set(x) for h, x in zip(hist, sent))
@@ -850,13 +588,13 @@ def rollout(
             y, d, hist, k = carry[:4]
             if progress:
                 _progress.report_at(k // plan.stride, plan.num_saves, k / plan.num_steps)
-            _, out = evaluate(k * dt, y, d, window(hist, k * dt))
+            _, out = evaluate(k * dt, y, d, link.window(hist, k * dt))
             carry, _ = jax.lax.scan(grid_step, carry, None, length=plan.stride)
             return carry, (y["q"], y["p"], out["u"])
 
         carry, (qs, ps, us) = jax.lax.scan(block, carry, None, length=plan.num_saves - 1)
         y, d, hist = carry[0], carry[1], carry[2]
-        _, out = evaluate(carry[3] * dt, y, d, window(hist, carry[3] * dt))
+        _, out = evaluate(carry[3] * dt, y, d, link.window(hist, carry[3] * dt))
         result.update(
             q=jnp.concatenate([qs, y["q"][None]]),
             p=jnp.concatenate([ps, y["p"][None]]),

@@ -1,0 +1,436 @@
+"""Link models of the fixed-step simulator: what the agents send, hold and receive.
+
+Each communication setting of `formation_jax.comm` is a small module with its own state and
+a few pure functions over it, the way an optax transformation is a pair of pure functions
+over its state (docs/model.md, "Communication"):
+
+* ``init(qm0, pm0)``: the state at t = 0 from the agents' measured (q, p) (before t = 0
+  nothing was sent: the constant initial function (q(0), p(0), 0)), as three parts: the
+  discrete state held between packets ``d`` (a dict), continuous link states integrated with
+  the agents ``y`` (the estimator's filter), and a delay buffer ``hist`` (or None);
+* ``transmit(qm, pm, a)``: what a sender writes into the delay buffer at a step of the grid;
+* ``receive(t, y, d, win, P, qm, pm)``: what the followers receive at ``t``, as the received
+  forcing ``f = K q* - F v* + M a*`` (`Wiring.received`; offsets excluded, linear in the
+  received data), the time derivative of the link's continuous state, and what each edge now
+  holds (with drops);
+* ``on_packet(d, out, k)``: the discrete state after packet ``k``.
+
+`Ideal` instead solves the acceleration loop exactly (``accelerations``).  Packet drops
+(`Drops`) compose with every mode: the mode then transmits and holds per edge, and the
+receivers average what their edges hold.  Measurement noise (`Sensor`) composes with all of
+them.  `formation_jax._discrete.rollout` drives them with RK4 on a fixed grid.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ._rows import drift as _drift
+from ._rows import gyro as _gyro
+from ._rows import mv as _mv
+from .comm import Comm, Noise, Saturation
+from .control import Gains
+from .network import Network
+
+__all__ = ["Wiring", "Drops", "Sensor", "Ideal", "Delayed", "Sampled", "Estimated", "make_link"]
+
+
+class Wiring(eqx.Module):
+    """What every link model reads: the network (masses inverted), the gains with their K and
+    F = Jbar - Rbar formed once, the loop structures (`formation_jax._discrete.Loop`) and whether
+    measurements are noisy."""
+
+    net: Network
+    gains: Gains
+    K: jax.Array
+    F: jax.Array
+    lead: jax.Array  # (N, 1) leaders
+    loop: object | None
+    noisy: bool = eqx.field(static=True)
+
+    def to_v(self, x):
+        """M^-1 x with per-agent masses (agents exchange velocities, docs/model.md); x otherwise."""
+        return _mv(self.net.model.M_inv, x) if self.net.hetero_mass else x
+
+    def from_v(self, x):
+        """M x with per-agent masses; x otherwise."""
+        return _mv(self.net.model.M, x) if self.net.hetero_mass else x
+
+    def v_true(self, p, vm):
+        """The plant's velocities: the measured ones unless noise or another model separates them."""
+        return vm if self.net.exact_model and not self.noisy else _mv(self.net.plant.M_inv, p)
+
+    def edge_mean(self, R):
+        """The mean over each agent's in-edges of per-edge values ``R`` (E, ...)."""
+        return self.net.inv_degree[:, None] * self.loop.edge_sum(R)
+
+    def received(self, mq, sp_mean, ma):
+        """Followers' received forcing ``K (q* + offsets) - F v* + M a*`` from neighbour means
+        of sent positions, sent momenta (velocities with per-agent masses) and accelerations
+        (``ma`` already in momentum-rate units), offsets excluded."""
+        vstar = sp_mean if self.net.hetero_mass else _mv(self.net.model.M_inv, sp_mean)
+        return _mv(self.K, mq) - _mv(self.F, vstar) + ma
+
+    def received_from_nodes(self, sq, sp, sa):
+        """`received` from the senders' (q, p or v, pdot or a) per node, no drops.  With shared gains
+        and mass the mean commutes with K, F and M: one neighbour mean instead of three."""
+        net, K, F = self.net, self.K, self.F
+        if not self.gains.per_agent and not net.hetero_mass:
+            return net.neighbour_mean(_mv(K, sq) - _mv(F, _mv(net.model.M_inv, sp)) + sa)
+        return self.received(net.neighbour_mean(sq), net.neighbour_mean(sp), self.from_v(net.neighbour_mean(sa)))
+
+    def received_over_edges(self, rq, rp, ra):
+        """`received` from what each edge holds (E, n) each; returns it and the edges' (E, 3n)."""
+        recv = jnp.concatenate([rq, rp, ra], axis=1)
+        mean = self.edge_mean
+        return self.received(mean(rq), mean(rp), self.from_v(mean(ra))), recv
+
+    def sent_forcing(self, qm, pm, a):
+        """What the delay buffer and the samples hold without drops: the received forcing of
+        every follower from its neighbours' sent (q, p, pdot) (linear, so it commutes with the
+        interpolation in time)."""
+        return self.received_from_nodes(qm, self.to_v(pm), self.to_v(a))
+
+    def sent0(self, qm0, pm0):
+        """What each agent "sent" before t = 0, (N, 3n): (q(0), v(0), 0)."""
+        return jnp.concatenate([qm0, self.to_v(pm0), jnp.zeros_like(qm0)], axis=1)
+
+
+class Drops(eqx.Module):
+    """Lossy links: each packet on each edge arrives with probability 1 - drop_prob (seeded, drawn
+    per edge and packet); a receiver keeps what its edge held until a packet arrives again.
+
+    State in ``d``: ``held`` (E, 3n), each edge's (q, v, a) as its receiver holds it, and ``live``
+    (E,), whether the edge's latest packet arrived."""
+
+    drop_prob: jax.Array | float
+    key: jax.Array
+    src: jax.Array
+    n: int = eqx.field(static=True)
+
+    def arrivals(self, k):
+        """(E,) whether packet ``k`` arrives on each edge."""
+        E = self.src.shape[0]
+        return jax.random.bernoulli(jax.random.fold_in(self.key, k), 1.0 - self.drop_prob, (E,))
+
+    def init(self, sent0, live):
+        return {"held": sent0[self.src], "live": live}
+
+    def over_edges(self, d, sq, sp, sa=None):
+        """What each edge's receiver holds: the sender's value where the packet arrived, else the
+        held one; (rq, rp, ra), ``ra`` None without ``sa``."""
+        n, src = self.n, self.src
+        live, held = d["live"][:, None], d["held"]  # held (E, 3n)
+        rq = jnp.where(live, sq[src], held[:, :n])
+        rp = jnp.where(live, sp[src], held[:, n : 2 * n])
+        return rq, rp, (None if sa is None else jnp.where(live, sa[src], held[:, 2 * n :]))
+
+    def on_packet(self, d, k):
+        return {**d, "live": self.arrivals(k)}
+
+
+class Sensor(eqx.Module):
+    """What agents measure of themselves (and send): the true (q, p), or with `Noise` (q, p) plus
+    seeded Gaussian errors redrawn at every packet, held in ``d["nu"]`` (N, 2n)."""
+
+    noise: Noise | None
+    key: jax.Array | None
+    shape: tuple = eqx.field(static=True)  # (N, n)
+    dtype: object = eqx.field(static=True)
+
+    @property
+    def noisy(self) -> bool:
+        return self.noise is not None
+
+    def draw(self, k):
+        """(N, 2n) the errors of packet period ``k``: standard normal times (q_std, p_std) per axis."""
+        N, n = self.shape
+        z = jax.random.normal(jax.random.fold_in(self.key, k), (N, 2 * n), self.dtype)
+        return z * jnp.concatenate([jnp.full((n,), self.noise.q_std), jnp.full((n,), self.noise.p_std)])[None, :]
+
+    def init(self):
+        return {"nu": self.draw(0)} if self.noisy else {}
+
+    def measured(self, q, p, d):
+        if not self.noisy:
+            return q, p
+        n = self.shape[1]
+        return q + d["nu"][:, :n], p + d["nu"][:, n:]
+
+    def on_packet(self, d, k):
+        return {**d, "nu": self.draw(k)} if self.noisy else d
+
+
+class _Link(eqx.Module):
+    """What the link models share: no delay buffer, nothing received but the held packets, and
+    with drops the edges' held values replaced by what they hold after each packet."""
+
+    wiring: Wiring
+    comm: Comm
+    drops: Drops | None
+
+    solves_loop = False  # `Ideal` solves the acceleration loop instead of receiving a forcing
+
+    def piece(self, t):
+        return None
+
+    def window(self, hist, t):
+        return None
+
+    def transmit(self, qm, pm, a):
+        return None
+
+    def init(self, qm0, pm0):
+        d = {} if self.drops is None else self.drops.init(self.wiring.sent0(qm0, pm0), self.drops.arrivals(0))
+        return d, {}, None
+
+    def on_packet(self, d, out, k):
+        if self.drops is None:
+            return d
+        return self.drops.on_packet({**d, "held": out["recv"]}, k)
+
+
+class Ideal(_Link):
+    """The paper's links: a follower sees its neighbours' q, p and actual acceleration now, which
+    closes the acceleration loop, solved exactly:
+
+    * in the paper's setting (exact model, shared mass and gains, no noise) by its closed form
+      (`Network.accelerations`), O(N) and parallel;
+    * otherwise without drops or saturation by the network's loop solver;
+    * with drops by a masked forward substitution over the edges that are up (the others
+      hold their last acceleration);
+    * with saturation by the nonlinear forward substitution
+      ``pdot_i = drift_i + sat(v_i + mean_j pdot_j)``.
+    """
+
+    closed_form: bool = eqx.field(static=True, default=False)
+    plain: bool = eqx.field(static=True, default=False)  # no drops, no saturation
+    sat: Saturation | None = None
+
+    solves_loop = True
+
+    def accelerations(self, t, q, p, qm, pm, vm, qr, vr, ar, d):
+        """(pdot, u, and with drops what each edge now holds (E, 3n), else None)."""
+        w = self.wiring
+        net, K, F, lead = w.net, w.K, w.F, w.lead
+        model, plant = net.model, net.plant
+        N, n = q.shape
+        if self.closed_form:
+            a, _ = net.accelerations(t, q, p, w.gains, controls=False)
+            return a, a - _drift(plant, q, w.v_true(p, vm)), None
+        drops = self.drops
+        if drops is not None:
+            live, held = d["live"][:, None], d["held"]
+            rq, rp, _ = drops.over_edges(d, qm, w.to_v(pm))
+            mq, mp = w.edge_mean(rq), w.from_v(w.edge_mean(rp))
+        else:
+            mq, mp = net.neighbour_mean(qm), w.from_v(net.neighbour_mean(w.to_v(pm)))
+        lead_q = qr[None, :] + net.formation
+        q_star = jnp.where(lead, lead_q, mq + net.mean_offsets)
+        v_star = jnp.where(lead, vr[None, :], _mv(model.M_inv, mp))
+        v_fb = model.grad_potential(qm) + _gyro(model, vm) - _mv(K, qm - q_star) + _mv(F, vm - v_star)
+        pdot_r = _mv(model.M, jnp.broadcast_to(ar[None, :], (N, n)))
+        drift = _drift(plant, q, w.v_true(p, vm))
+        base = drift + v_fb + jnp.where(lead, pdot_r, 0.0)
+        if self.plain:
+            a = w.from_v(net.solver(w.to_v(base)))
+            return a, a - drift, None
+        # In accelerations alpha = M^-1 pdot: alpha_i = M_i^-1 base_i + mean over edges of
+        # (alpha_src if the packet arrived, else the held alpha).
+        inv_deg, dst = net.inv_degree, net.dst
+        if drops is not None:
+            c = w.edge_mean((1.0 - live) * held[:, 2 * n :])
+            ew = d["live"].astype(q.dtype) * inv_deg[dst]
+        else:
+            c = jnp.zeros_like(q)
+            ew = inv_deg[dst]
+        sat = self.sat
+        if sat is None:
+            alpha = w.loop.masked(w.to_v(base) + c, ew)
+        else:
+            v_all = v_fb + jnp.where(lead, pdot_r, 0.0)
+            if net.hetero_mass:
+
+                def post(m, dr, v, cc, M, Mi):
+                    return _mv(Mi, dr + sat(v + _mv(M, cc + m)))
+
+                args = (drift, v_all, c, net.model.M, net.model.M_inv)
+            else:
+
+                def post(m, dr, v_c):
+                    return dr + sat(v_c + m)
+
+                args = (drift, v_all + c)
+            alpha = w.loop.nonlinear(drift, ew, post, args)
+        a = w.from_v(alpha)
+        recv = None
+        if drops is not None:
+            recv = jnp.concatenate([rq, rp, jnp.where(live, alpha[drops.src], held[:, 2 * n :])], axis=1)
+        return a, a - drift, recv
+
+
+def _lagrange(theta):
+    """Weights of the 4-point Lagrange interpolant on nodes -1, 0, 1, 2 at ``theta``."""
+    t = theta
+    return jnp.stack(
+        [
+            -t * (t - 1) * (t - 2) / 6,
+            (t + 1) * (t - 1) * (t - 2) / 2,
+            -(t + 1) * t * (t - 2) / 2,
+            (t + 1) * t * (t - 1) / 6,
+        ]
+    )
+
+
+class Delayed(_Link):
+    """Links delayed by H: a follower receives its neighbours' (q, p, pdot) as sent at t - H.
+
+    The senders' signals are kept in a ring buffer of ``slots`` rows on the step grid (``dt``):
+    without drops the received forcing itself (`Wiring.sent_forcing`, linear in the sent data, so
+    it commutes with the interpolation in time), with drops each node's (q, v, a).  Reads are by
+    4-point (cubic) Lagrange interpolation within one smooth piece of the signals (`read`)."""
+
+    dt: float = eqx.field(static=True, default=0.0)
+    slots: int = eqx.field(static=True, default=0)
+
+    def piece(self, t):
+        """The piece of the sent signals that reads from a (sub)step starting at ``t`` fall in:
+        P with t - H in [P H, (P + 1) H).  P = -1 is what was "sent" before t = 0."""
+        return (jnp.floor(t / self.comm.delay + 1e-9) - 1).astype(jnp.int32)
+
+    def window(self, hist, t):
+        """The 10 buffer rows a step from ``t`` can read (delayed reads in [t - H, t + dt - H], by
+        cubics through 4 nodes of one piece, see `read`), with the index of the first.  Gathered
+        once per step, so the RK4 stages never hold the whole buffer (XLA then copied it twice per
+        step to update it in place: 12.6 MB per step at 128x128)."""
+        base = jnp.floor((t - self.comm.delay) / self.dt + 1e-9).astype(jnp.int32) - 4
+        idx = jnp.mod(base + jnp.arange(10), self.slots)
+        return base, tuple(h[idx] for h in hist)
+
+    def read(self, win, s, P):
+        """The sent signals at ``s`` (in piece ``P``) by the cubic through 4 consecutive buffer nodes.
+
+        The sent acceleration jumps at t = 0 (nothing was sent before) and, passed on from link to
+        link, at every multiple of the delay H, so the signals are smooth only between multiples of H.
+        The 4 nodes are the ones nearest the read that lie in its piece [P H, (P + 1) H) (the node on
+        a multiple holds the value after the jump), one-sided next to its ends; with the steps split
+        at the multiples (`formation_jax._discrete.rollout`) the run converges at RK4's fourth order.
+        H >= 5 dt keeps the nodes on rows written before the step."""
+        base, rows = win
+        dt, H = self.dt, self.comm.delay
+        u = s / dt
+        J = jnp.floor(u + 1e-9).astype(jnp.int32)
+        lo = jnp.where(P >= 0, jnp.ceil(P * H / dt - 1e-9), -(2**30)).astype(jnp.int32)
+        hi = (jnp.ceil((P + 1) * H / dt - 1e-9) - 1).astype(jnp.int32)  # the piece's last node
+        node0 = jnp.clip(J - 1, lo, hi - 3)
+        w = _lagrange(u - node0 - 1)
+        start = node0 - base  # 0 ... 6
+        out = []
+        for h in rows:  # a weighted sum of 4 slices, elementwise (a gather and a dot cost 2x)
+            blk = jax.lax.dynamic_slice_in_dim(h, start, 4, axis=0)
+            out.append(w[0] * blk[0] + w[1] * blk[1] + w[2] * blk[2] + w[3] * blk[3])
+        return tuple(out)
+
+    def init(self, qm0, pm0):
+        d, _, _ = super().init(qm0, pm0)
+        w = self.wiring
+        zero = jnp.zeros_like(qm0)
+        if self.drops is not None:
+            sent = (qm0, w.to_v(pm0), zero)
+        else:
+            sent = (w.sent_forcing(qm0, pm0, zero),)
+        return d, {}, tuple(jnp.broadcast_to(x[None], (self.slots,) + x.shape) for x in sent)
+
+    def transmit(self, qm, pm, a):
+        w = self.wiring
+        if self.drops is not None:
+            return (qm, w.to_v(pm), w.to_v(a))
+        return (w.sent_forcing(qm, pm, a),)
+
+    def receive(self, t, y, d, win, P, qm, pm):
+        if self.drops is None:
+            (f,) = self.read(win, t - self.comm.delay, P)
+            return f, None, None
+        f, recv = self.wiring.received_over_edges(*self.drops.over_edges(d, *self.read(win, t - self.comm.delay, P)))
+        return f, None, recv
+
+
+class Sampled(_Link):
+    """Sampled links: every ``sample_period`` all agents send their (q, p, pdot(t_k^-)) and
+    receivers hold it (zero-order hold) until the next sample.  State: without drops the received
+    forcing ``d["f"]`` (N, n); with drops each edge's held sample."""
+
+    def init(self, qm0, pm0):
+        w = self.wiring
+        if self.drops is not None:  # the first sample is taken at t = 0 on every edge
+            return self.drops.init(w.sent0(qm0, pm0), jnp.ones(self.drops.src.shape, bool)), {}, None
+        return {"f": w.sent_forcing(qm0, pm0, jnp.zeros_like(qm0))}, {}, None
+
+    def receive(self, t, y, d, win, P, qm, pm):
+        if self.drops is None:
+            return d["f"], None, None
+        held, n = d["held"], self.drops.n
+        f, recv = self.wiring.received_over_edges(held[:, :n], held[:, n : 2 * n], held[:, 2 * n :])
+        return f, None, recv
+
+    def on_packet(self, d, out, k):
+        w = self.wiring
+        if self.drops is None:
+            return {**d, "f": w.sent_forcing(out["qm"], out["pm"], out["a"])}
+        sample = jnp.concatenate([out["qm"], w.to_v(out["pm"]), w.to_v(out["a"])], axis=1)
+        held = jnp.where(self.drops.arrivals(k)[:, None], sample[self.drops.src], d["held"])
+        return self.drops.on_packet({**d, "held": held}, k)
+
+
+class Estimated(_Link):
+    """Estimated accelerations: q and p arrive as with ideal links, the acceleration is the
+    received velocity through the filter ``s / (tau s + 1)``, state ``y["w"]`` (per node, or per
+    edge with drops; started at the initial velocities: the estimate starts at 0)."""
+
+    def init(self, qm0, pm0):
+        d, _, _ = super().init(qm0, pm0)
+        vm0 = self.wiring.to_v(pm0)
+        return d, {"w": vm0 if self.drops is None else vm0[self.drops.src]}, None
+
+    def receive(self, t, y, d, win, P, qm, pm):
+        w = self.wiring
+        tau = self.comm.filter_tau
+        if self.drops is None:
+            sp = w.to_v(pm)
+            est = (sp - y["w"]) / tau
+            return w.received_from_nodes(qm, sp, est), est, None
+        rq, rp, _ = self.drops.over_edges(d, qm, w.to_v(pm))
+        est = (rp - y["w"]) / tau
+        f, recv = w.received_over_edges(rq, rp, est)
+        return f, est, recv
+
+
+def make_link(wiring: Wiring, comm: Comm, plan, saturation: Saturation | None):
+    """The link model of ``comm`` (with `Drops` when lossy) for a run of ``plan``; raises when the
+    loop structures ``wiring.loop`` cannot serve it."""
+    net, loop = wiring.net, wiring.loop
+    drops = None
+    if comm.lossy:
+        if loop is None or loop.into is None:
+            raise ValueError("`loop` with the edge slots is needed for packet drops (`make_loop(net, comm)`)")
+        drops = Drops(comm.drop_prob, jax.random.PRNGKey(comm.seed), net.src, net.n)
+    if comm.mode == "delayed":
+        return Delayed(wiring, comm, drops, dt=plan.dt, slots=plan.slots)
+    if comm.mode == "sampled":
+        return Sampled(wiring, comm, drops)
+    if comm.mode == "estimated":
+        return Estimated(wiring, comm, drops)
+    plain = drops is None and saturation is None
+    if not plain and loop is None:
+        raise ValueError("`loop` is needed for ideal communication with drops or saturation")
+    if saturation is not None and not loop.forward_substitution:
+        raise ValueError(
+            "saturation with ideal communication needs an acyclic graph: on a directed cycle of followers "
+            "the saturated acceleration loop has no forward substitution; use another `comm` mode"
+        )
+    if drops is not None and not loop.forward_substitution and loop.chain_into is None:
+        raise ValueError("packet drops with ideal communication need an acyclic graph (the masked loop)")
+    closed_form = plain and net.exact_model and not wiring.noisy and net._closed_form(wiring.gains)
+    return Ideal(wiring, comm, drops, closed_form=closed_form, plain=plain, sat=saturation)

@@ -1,0 +1,167 @@
+"""The fixed-step simulator's link models, each alone against a known answer (no RK4 around it)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import formation_jax as fj
+from formation_jax import _channels, _discrete
+
+from .helpers import scenario
+
+MESH = (4, 3)
+
+
+def _wiring(sc, comm, saturation=None):
+    net = sc.network.with_mass_inverse()
+    g = sc.gains
+    loop = _discrete.make_loop(net, comm, saturation)
+    return _channels.Wiring(net, g, g.K, g.F, net.leaders[:, None], loop, False)
+
+
+def _state(sc, seed=3):
+    """A perturbed (q, p) and an arbitrary acceleration a, (N, 3) each."""
+    q, p = (np.asarray(x) for x in sc.initial_state(seed))
+    a = np.random.default_rng(seed).normal(size=q.shape)
+    return q, p, a
+
+
+def _sent_forcing_numpy(sc, q, p, a):
+    """f_i = mean_j (K q_j - F M^-1 p_j + M a_j) over in-neighbours j (0 for leaders), by the graph."""
+    K, F = np.asarray(sc.gains.K), np.asarray(sc.gains.F)
+    M = np.asarray(sc.network.model.M)
+    per = q @ K.T - (p @ np.linalg.inv(M).T) @ F.T + a @ M.T
+    f = np.zeros_like(q)
+    for i in range(sc.graph.num_agents):
+        preds = sc.graph.predecessors(i)
+        if preds.size:
+            f[i] = per[preds].mean(axis=0)
+    return f
+
+
+def test_delayed_reads_are_exact_for_cubics_within_a_piece_and_never_cross_a_jump():
+    """The buffer holds a cubic on [H, 2H) and another one from 2H on (a jump at the multiple 2H):
+    every read of piece 1 returns the first cubic exactly, up to the piece's last instant."""
+    H, dt, slots = 0.05, 0.005, 40
+    comm = fj.Comm("delayed", delay=H)
+    link = _channels.Delayed(None, comm, None, dt=dt, slots=slots)
+    tk = np.arange(slots) * dt
+    first = lambda s: 2.0 - 3.0 * s + 40.0 * s**2 - 700.0 * s**3  # noqa: E731
+    second = lambda s: -5.0 + s  # noqa: E731
+    rows = np.where(tk < 2 * H - 1e-12, first(tk), second(tk))
+    hist = (jnp.asarray(np.stack([rows, 2 * rows], axis=1)[:, None, :]),)  # (slots, 1, 2)
+    for t in np.linspace(2 * H, 3 * H - 1e-3, 13):  # reads at t - H in piece P = 1
+        P = link.piece(t)
+        assert int(P) == 1
+        step_start = dt * np.floor(t / dt + 1e-9)
+        (got,) = link.read(link.window(hist, step_start), t - H, P)
+        np.testing.assert_allclose(np.asarray(got)[0], [first(t - H), 2 * first(t - H)], rtol=0, atol=1e-12)
+
+
+def test_drops_hold_where_a_packet_is_lost_and_arrive_at_their_rate():
+    sc = scenario(MESH, "nonlinear")
+    net = sc.network
+    E, n = net.dst.shape[0], net.n
+    drops = _channels.Drops(0.3, jax.random.PRNGKey(7), net.src, n)
+    live = np.asarray([drops.arrivals(k) for k in range(400)])
+    assert live.shape == (400, E)
+    # 400 E Bernoulli(0.7) draws: the mean within 4 standard deviations.
+    assert abs(live.mean() - 0.7) < 4 * np.sqrt(0.21 / live.size)
+    np.testing.assert_array_equal(np.asarray(drops.arrivals(5)), live[5])  # seeded per packet
+    rng = np.random.default_rng(0)
+    sq, sp, sa = (rng.normal(size=(net.num_agents, n)) for _ in range(3))
+    held = rng.normal(size=(E, 3 * n))
+    d = {"held": jnp.asarray(held), "live": jnp.asarray(live[0])}
+    rq, rp, ra = drops.over_edges(d, sq, sp, sa)
+    src = np.asarray(net.src)
+    up = live[0][:, None]
+    np.testing.assert_array_equal(np.asarray(rq), np.where(up, sq[src], held[:, :n]))
+    np.testing.assert_array_equal(np.asarray(rp), np.where(up, sp[src], held[:, n : 2 * n]))
+    np.testing.assert_array_equal(np.asarray(ra), np.where(up, sa[src], held[:, 2 * n :]))
+    np.testing.assert_array_equal(np.asarray(drops.on_packet(d, 9)["live"]), live[9])
+
+
+def test_sampled_links_hold_the_sample_until_the_next_packet():
+    sc = scenario(MESH, "nonlinear")
+    comm = fj.Comm("sampled", sample_period=0.03)
+    link = _channels.make_link(_wiring(sc, comm), comm, None, None)
+    assert isinstance(link, _channels.Sampled)
+    q, p, a = _state(sc)
+    d, y, hist = link.init(q, p)
+    assert hist is None and y == {}
+    np.testing.assert_allclose(np.asarray(d["f"]), _sent_forcing_numpy(sc, q, p, 0 * a), atol=1e-12)
+    # Between packets what the agents receive does not depend on t or on their state.
+    f1, dw, recv = link.receive(0.01, {"q": q + 1, "p": p}, d, None, None, q + 1, p)
+    assert dw is None and recv is None
+    np.testing.assert_array_equal(np.asarray(f1), np.asarray(d["f"]))
+    d2 = link.on_packet(d, {"qm": q, "pm": p, "a": a}, 1)
+    np.testing.assert_allclose(np.asarray(d2["f"]), _sent_forcing_numpy(sc, q, p, a), atol=1e-12)
+
+
+def test_estimated_links_differentiate_the_received_velocity_through_the_filter():
+    """With a constant received velocity v the filter state w relaxes to v: k explicit Euler steps of
+    w' = (v - w) / tau leave the estimate (v - w) / tau = (v - w(0)) / tau (1 - h / tau)^k."""
+    sc = scenario(MESH, "nonlinear")
+    tau = 0.05
+    comm = fj.Comm("estimated", filter_tau=tau)
+    link = _channels.make_link(_wiring(sc, comm), comm, None, None)
+    q, p, _ = _state(sc)
+    d, y, _ = link.init(q, p)
+    np.testing.assert_array_equal(np.asarray(y["w"]), p)  # M = I: the velocities; the estimate starts at 0
+    w0 = np.zeros_like(p)
+    h, steps = 1e-3, 100
+    w = jnp.asarray(w0)
+    for _ in range(steps):
+        _, dw, _ = link.receive(0.0, {"w": w}, d, None, None, q, p)
+        w = w + h * dw
+    want = p / tau * (1 - h / tau) ** steps
+    f, est, _ = link.receive(0.0, {"w": w}, d, None, None, q, p)
+    np.testing.assert_allclose(np.asarray(est), want, rtol=1e-10)
+    # What the followers receive: the neighbours' positions, velocities and estimated accelerations.
+    np.testing.assert_allclose(np.asarray(f), _sent_forcing_numpy(sc, q, p, np.asarray(est)), atol=1e-9)
+
+
+def test_ideal_links_with_every_packet_up_solve_the_full_loop_and_with_none_hold():
+    """Masked loop with drops: every edge up is the network's own loop (`Network.accelerations`);
+    every edge down gives each follower its own base term plus the mean held acceleration."""
+    sc = scenario(MESH, "nonlinear")
+    comm = fj.Comm("ideal", drop_prob=0.2)
+    w = _wiring(sc, comm)
+    link = _channels.make_link(w, comm, None, None)
+    assert isinstance(link, _channels.Ideal) and link.drops is not None
+    net = w.net
+    E, n = net.dst.shape[0], net.n
+    q, p, _ = _state(sc)
+    t = 0.3
+    qr, vr, ar = net.leader_state(t)
+    held = np.random.default_rng(1).normal(size=(E, 3 * n))
+    up = {"held": jnp.asarray(held), "live": jnp.ones((E,), bool)}
+    a, u, recv = link.accelerations(t, q, p, q, p, p, qr, vr, ar, up)
+    want, _ = net.accelerations(t, q, p, sc.gains, controls=False)
+    np.testing.assert_allclose(np.asarray(a), np.asarray(want), atol=1e-9)
+    np.testing.assert_allclose(np.asarray(recv)[:, 2 * n :], np.asarray(want)[np.asarray(net.src)], atol=1e-9)
+    # Every edge down: a follower's acceleration is its own part (from the held q and v) plus the
+    # mean of the accelerations its edges hold.
+    down = {"held": jnp.asarray(held), "live": jnp.zeros((E,), bool)}
+    a0, _, _ = link.accelerations(t, q, p, q, p, p, qr, vr, ar, down)
+    nothing = {"held": jnp.asarray(held).at[:, 2 * n :].set(0.0), "live": down["live"]}
+    a_none, _, _ = link.accelerations(t, q, p, q, p, p, qr, vr, ar, nothing)
+    held_mean = np.zeros_like(q)
+    dst = np.asarray(net.dst)
+    for i in range(net.num_agents):
+        if np.any(dst == i):
+            held_mean[i] = held[dst == i, 2 * n :].mean(axis=0)
+    np.testing.assert_allclose(np.asarray(a0), np.asarray(a_none) + held_mean, atol=1e-9)
+
+
+@pytest.mark.parametrize("mode, kw", [("delayed", dict(delay=0.05)), ("estimated", dict(filter_tau=0.05))])
+def test_every_mode_builds_its_own_link_model(mode, kw):
+    sc = scenario(MESH, "nonlinear")
+    comm = fj.Comm(mode, **kw)
+    plan = _discrete.make_plan(comm, 0.2, 2)
+    link = _channels.make_link(_wiring(sc, comm), comm, plan, None)
+    assert type(link).__name__ == mode.capitalize() and link.drops is None
+    lossy = fj.Comm(mode, drop_prob=0.1, **kw)
+    with pytest.raises(ValueError, match="`loop` with the edge slots"):
+        _channels.make_link(_wiring(sc, comm), lossy, plan, None)  # built without the drops' slots
