@@ -782,6 +782,37 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   Jbar and Rbar before and after, and their jaxprs differ only outside the step loop (PRNG keys and
   an initial concatenate no longer built when unused, one M^-1 product more at t = 0 with per-agent
   masses and drops). So speed is unchanged by construction.
+
+### Estimated links: the neighbour mean of a materialised array (2026-12-17, 18:10 UTC)
+
+- Profiled the 128x128 forward (one hour, 200 steps, 21 saves, one core, `jax.profiler` trace):
+  the estimated links' stage evaluation was one fused kernel of 0.52 ms, against 0.14 ms for sampled
+  links. The difference is the neighbour mean of `K q - F M^-1 v + (v - w) / tau`, computed at every
+  evaluation: fused into the mean's two shifted reads, and each 3 x 3 product reading three columns,
+  the argument was recomputed for every element read.
+- Kept: the argument is materialised first (`formation_jax._rows.materialized`, a dot with the
+  identity, exact for finite values) in the per-evaluation mean of estimated links only. Old and new
+  alternated, one core, best of 5 per process:
+  - estimated, 128x128: 2.70-2.76 -> 1.99-2.02 ms per step (27 % less);
+  - the tuner's estimated gradient (8x8, batch 4): 0.643-0.650 -> 0.606-0.612 s, its forward
+    0.126-0.127 -> 0.113-0.115 s, the gradient's compile 8.4-9.6 -> 6.5-6.6 s;
+  - N = 1024 (32x32, 2 h): forward 0.084-0.091 -> 0.071 s, gradient 0.407-0.413 -> 0.365-0.373 s;
+  - `python -m tuning.optimize --agents 64 --comm estimated --filter-tau 0.05`, one cold run each:
+    40.7 -> 38.5 s, the same 25 steps to the same validation loss 0.0481154.
+  - Results move at round-off (XLA contracts the fused expression differently): at most 8.6e-14 of
+    the largest value in the saved trajectories of the 4x3 mesh, 3e-15 in the gradients; the NumPy
+    peer agrees as before (q 8.7e-17, p 1.1e-15, u 5.1e-14 of their largest values).
+- Tried, not kept:
+  - the same materialisation for the delay buffer's forcing (once per step): delayed links 7 %
+    slower (1.63-1.65 -> 1.75-1.78 ms per step); the copy costs more there than the recomputation;
+  - `F M^-1` formed once instead of two products per evaluation: no difference within the noise
+    (2.79-3.18 against 2.89-3.06 ms per step);
+  - for the drops' masked loop (6.1-6.8 ms per step at 128x128 with `drop_prob` 0.1): the wavefront
+    scan unrolled 2, 4 or 8 times was slower (7.4-8.0, 7.4-7.8, 9.0-11.5 ms per step); the wavefront
+    rows updated in place in a `fori_loop` carry: no difference (5.65-5.83 against 5.62-5.67). Alone the
+    wavefront solve of a 128x128 mesh takes 0.27 ms (1.06 us per wavefront); most of a drops
+    evaluation (about 1.4 ms) is the per-edge gathers around it (what each edge holds, the in-edge
+    sums), which a destination-major edge layout could make dense shifts.
 """
 
 

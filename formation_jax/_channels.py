@@ -29,6 +29,7 @@ import jax.numpy as jnp
 
 from ._rows import drift as _drift
 from ._rows import gyro as _gyro
+from ._rows import materialized as _materialized
 from ._rows import mv as _mv
 from .comm import Comm, Noise, Saturation
 from .control import Gains
@@ -73,12 +74,18 @@ class Wiring(eqx.Module):
         vstar = sp_mean if self.net.hetero_mass else _mv(self.net.model.M_inv, sp_mean)
         return _mv(self.K, mq) - _mv(self.F, vstar) + ma
 
-    def received_from_nodes(self, sq, sp, sa):
+    def received_from_nodes(self, sq, sp, sa, materialize=False):
         """`received` from the senders' (q, p or v, pdot or a) per node, no drops.  With shared gains
-        and mass the mean commutes with K, F and M: one neighbour mean instead of three."""
+        and mass the mean commutes with K, F and M: one neighbour mean instead of three.
+
+        ``materialize``: the mean's argument is computed into a buffer of its own first
+        (`formation_jax._rows.materialized`).  At every evaluation (estimated links) that is 15-25 %
+        faster per step at 128x128; once per step (the delay buffer) the copy costs more (7 %)
+        than recomputing the argument in the mean's shifted reads."""
         net, K, F = self.net, self.K, self.F
         if not self.gains.per_agent and not net.hetero_mass:
-            return net.neighbour_mean(_mv(K, sq) - _mv(F, _mv(net.model.M_inv, sp)) + sa)
+            x = _mv(K, sq) - _mv(F, _mv(net.model.M_inv, sp)) + sa
+            return net.neighbour_mean(_materialized(x) if materialize else x)
         return self.received(net.neighbour_mean(sq), net.neighbour_mean(sp), self.from_v(net.neighbour_mean(sa)))
 
     def received_over_edges(self, rq, rp, ra):
@@ -400,7 +407,7 @@ class Estimated(_Link):
         if self.drops is None:
             sp = w.to_v(pm)
             est = (sp - y["w"]) / tau
-            return w.received_from_nodes(qm, sp, est), est, None
+            return w.received_from_nodes(qm, sp, est, materialize=True), est, None
         rq, rp, _ = self.drops.over_edges(d, qm, w.to_v(pm))
         est = (rp - y["w"]) / tau
         f, recv = w.received_over_edges(rq, rp, est)

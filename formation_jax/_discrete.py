@@ -42,6 +42,7 @@ from . import _budget, _channels, _progress
 from ._loop import LevelSolver, WavefrontSolver, level_solver, pad_row
 from ._rows import drift as _drift
 from ._rows import gyro as _gyro
+from ._rows import materialized as _materialized
 from ._rows import mv as _mv
 from .agents import N0, _sq_rows, orbit_period
 from .comm import Comm, Noise, Saturation, _values
@@ -306,18 +307,6 @@ class Loop(eqx.Module):
         if self.wave is not None:
             return self.wave.solve(like, edge_w, post=post, args=tuple(_materialized(x) for x in args))
         return self.levels.solve(like, edge_w, post=post, args=args)
-
-
-def _materialized(x):
-    """``x``, computed into a buffer of its own before the wavefront layout gathers it.
-
-    XLA on CPU fuses an elementwise producer into the gather that reads it and then runs it
-    element by element: laying out the saturated loop's arguments cost 1.2 ms of a 128x128
-    evaluation.  A dot's output is always materialised, and against the identity it is ``x``
-    exactly (for finite ``x``): saturation 20-27 % and drops 10 % faster per step
-    (benchmarks/RESULTS.md; `lax.optimization_barrier` is removed before fusion)."""
-    flat = x.reshape(x.shape[0], -1)
-    return jnp.dot(flat, jnp.eye(flat.shape[1], dtype=x.dtype)).reshape(x.shape)
 
 
 def make_loop(net: Network, comm: Comm | None = None, saturation: Saturation | None = None) -> Loop:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-__all__ = ["mv", "gyro", "drift", "mass_maps"]
+__all__ = ["mv", "gyro", "drift", "materialized"]
 
 
 def mv(mat, x):
@@ -37,8 +37,16 @@ def drift(agents, q, v):
     return -agents.grad_potential(q) - gyro(agents, v)
 
 
-def mass_maps(net):
-    """(M^-1 x, M x) with per-agent masses; identities when the mass is shared (docs/model.md)."""
-    if not net.hetero_mass:
-        return (lambda x: x), (lambda x: x)
-    return (lambda x: mv(net.model.M_inv, x)), (lambda x: mv(net.model.M, x))
+def materialized(x):
+    """``x``, computed into a buffer of its own before a consumer that reads it at other rows (the
+    wavefront layout's gather, a mesh's neighbour shifts).
+
+    XLA on CPU fuses an elementwise producer into such a consumer and then recomputes it for
+    every row it reads, element by element: laying out the saturated loop's arguments cost
+    1.2 ms of a 128x128 evaluation, and the neighbour mean of the estimated links' forcing
+    (each 3 x 3 product reading three columns) 0.38 ms.  A dot's output is always materialised,
+    and against the identity it is ``x`` exactly (for finite ``x``): saturation 20-27 %, drops
+    10 % and estimated links 15-25 % faster per step (benchmarks/RESULTS.md;
+    `lax.optimization_barrier` is removed before fusion)."""
+    flat = x.reshape(x.shape[0], -1)
+    return jnp.dot(flat, jnp.eye(flat.shape[1], dtype=x.dtype)).reshape(x.shape)
