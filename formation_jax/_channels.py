@@ -40,7 +40,7 @@ __all__ = ["Wiring", "Drops", "Sensor", "Ideal", "Delayed", "Sampled", "Estimate
 
 class Wiring(eqx.Module):
     """What every link model reads: the network (masses inverted), the gains with their K and
-    F = Jbar - Rbar formed once, the loop structures (`formation_jax._discrete.Loop`) and whether
+    F = Jbar - Rbar formed once, the loop structures (`formation_jax._masked.Loop`) and whether
     measurements are noisy."""
 
     net: Network
