@@ -321,6 +321,17 @@ Full runs of `python -m benchmarks.run` and what moved between them (the tables 
 * 2026-12-15 04:04 UTC, after the mass inverse stopped importing SciPy: every target met; cold whole
   process 3.57x, warm 5.08x; gradient / forward 1.82x and 1.97x.
 
+Off the ideal network (`--only fixed`, 128x128, one orbit):
+
+* 2026-12-17 13:46 UTC: solve vs peer delayed 19.8x, sampled 27.4x, estimated 12.1x, drops 6.7x,
+  saturation 13.5x, the combination 9.2x.
+* 2026-12-17 18:18 UTC, after the estimated links' neighbour mean took a materialised argument (the
+  other settings' programs unchanged): estimated 5.50 -> 3.46 s (24.5x). The peer took 25-58 % longer
+  than at 13:46 in every row (delayed 64.2 -> 80.3 s, saturation 127.3 -> 200.6 s) while ours moved
+  by -32 % to +4 % with the same programs, so this run's other ratios (delayed 23.8x, sampled 51.1x,
+  drops 8.9x, saturation 25.7x, the combination 16.0x) are flattered by a slow spell of the peer;
+  only the estimated row's own time moved with the code.
+
 A cold run of ours spends about 1.4 s importing jax and diffrax, 1 to 1.7 s in XLA's compile, and
 0.16 s in the solve. Ratios move between runs on this machine: the same job's time varies by up to 2x
 between processes, more in slow spells. With the defaults (1001 saves at rtol 1e-8),
