@@ -27,6 +27,11 @@ inside one ``lax.scan`` (differentiable, vmappable, jit-compiled once per shape)
   saturation (both by the wavefronts on a mesh, by topological levels otherwise);
 * the running cost of docs/model.md's loss is an extra RK4 state, and the sup of
   max_i |(qt_i, pt_i)| over the step grid is carried for c_N.
+
+What each setting sends, holds and receives is a link model of `formation_jax._channels`
+(delay buffer and its reads, held samples, the filter, drops, noise; the ideal links' exact loop,
+with the structures of `formation_jax._masked`); this module has the schedule (`make_plan`), the
+stepper (`rollout`) and `FixedStep`.
 """
 
 from __future__ import annotations
