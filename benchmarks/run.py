@@ -818,6 +818,9 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
     slower (1.63-1.65 -> 1.75-1.78 ms per step); the copy costs more there than the recomputation;
   - `F M^-1` formed once instead of two products per evaluation: no difference within the noise
     (2.79-3.18 against 2.89-3.06 ms per step);
+  - other ways to materialise the argument, against 2.19 ms per step with the identity dot: a
+    dynamic-update-slice into a buffer one row longer, then sliced (2.92-2.96 ms, XLA fuses it
+    again), and a dot of the flattened array with the 1 x 1 identity (2.98-3.04 ms);
   - for the drops' masked loop (6.1-6.8 ms per step at 128x128 with `drop_prob` 0.1): the wavefront
     scan unrolled 2, 4 or 8 times was slower (7.4-8.0, 7.4-7.8, 9.0-11.5 ms per step); the wavefront
     rows updated in place in a `fori_loop` carry: no difference (5.65-5.83 against 5.62-5.67). Alone the
