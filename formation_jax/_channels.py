@@ -59,9 +59,15 @@ class Wiring(eqx.Module):
         """M x with per-agent masses; x otherwise."""
         return _mv(self.net.model.M, x) if self.net.hetero_mass else x
 
+    @property
+    def exact(self) -> bool:
+        """The controller's model is the plant and measurements are exact: the measured velocities
+        are the plant's, and without saturation the plant's grad U and (G + R) v cancel."""
+        return self.net.exact_model and not self.noisy
+
     def v_true(self, p, vm):
         """The plant's velocities: the measured ones unless noise or another model separates them."""
-        return vm if self.net.exact_model and not self.noisy else _mv(self.net.plant.M_inv, p)
+        return vm if self.exact else _mv(self.net.plant.M_inv, p)
 
     def edge_mean(self, R):
         """The mean over each agent's in-edges of per-edge values ``R`` (E, ...)."""
@@ -378,9 +384,9 @@ class Sampled(_Link):
     def receive(self, t, y, d, win, P, qm, pm):
         if self.drops is None:
             return d["f"], None, None
-        held, n = d["held"], self.drops.n
-        f, recv = self.wiring.received_over_edges(held[:, :n], held[:, n : 2 * n], held[:, 2 * n :])
-        return f, None, recv
+        held, n = d["held"], self.drops.n  # what each edge holds changes at packets only (`on_packet`)
+        f, _ = self.wiring.received_over_edges(held[:, :n], held[:, n : 2 * n], held[:, 2 * n :])
+        return f, None, None
 
     def on_packet(self, d, out, k):
         w = self.wiring
@@ -439,5 +445,5 @@ def make_link(wiring: Wiring, comm: Comm, plan, saturation: Saturation | None):
         )
     if drops is not None and not loop.forward_substitution and loop.chain_into is None:
         raise ValueError("packet drops with ideal communication need an acyclic graph (the masked loop)")
-    closed_form = plain and net.exact_model and not wiring.noisy and net._closed_form(wiring.gains)
+    closed_form = plain and wiring.exact and net._closed_form(wiring.gains)
     return Ideal(wiring, comm, drops, closed_form=closed_form, plain=plain, sat=saturation)

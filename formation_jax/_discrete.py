@@ -317,7 +317,7 @@ def rollout(
     key_noise = jax.random.PRNGKey(noise.seed) if noisy else None
     sensor = _channels.Sensor(noise if noisy else None, key_noise, (N, n), q0.dtype)
     # pdot = -K q + F v + f exactly (see the doc) when nothing breaks the cancellation.
-    cancel = net.exact_model and not noisy and sat is None
+    cancel = wiring.exact and sat is None
     want_cost = not save
 
     def feedback(qr, vr, ar, qm, vm, f):

@@ -318,15 +318,11 @@ def run(argv=None) -> int:
     if result.expected is not None:
         e = result.expected
         if e["best"] is None:
-            print(
-                f"expected loss (closed form) {e['start']:.6g} -> {e['final']:.6g}; "
-                f"no optimum to compare: {e['best_note']}"
-            )
+            against = f"no optimum to compare: {e['best_note']}"
         else:
-            print(
-                f"expected loss (closed form) {e['start']:.6g} -> {e['final']:.6g}; the best identical gains reach "
-                f"{e['best']:.6g}, so these are {100 * (e['final'] / e['best'] - 1):.2f} % above the optimum"
-            )
+            gap = 100 * (e["final"] / e["best"] - 1)
+            against = f"the best identical gains reach {e['best']:.6g}, so these are {gap:.2f} % above the optimum"
+        print(f"expected loss (closed form) {e['start']:.6g} -> {e['final']:.6g}; {against}")
     if cfg.robust:
         print(f"in this setting c_N (validation states, worst) {result.c_n_start:.4g} -> {result.c_n_final:.4g}")
     return 0
