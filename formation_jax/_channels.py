@@ -9,7 +9,7 @@ over its state (docs/model.md, "Communication"):
   discrete state held between packets ``d`` (a dict), continuous link states integrated with
   the agents ``y`` (the estimator's filter), and a delay buffer ``hist`` (or None);
 * ``transmit(qm, pm, a)``: what a sender writes into the delay buffer at a step of the grid;
-* ``receive(t, y, d, win, P, qm, pm)``: what the followers receive at ``t``, as the received
+* ``receive(t, y, d, win, qm, pm)``: what the followers receive at ``t``, as the received
   forcing ``f = K q* - F v* + M a*`` (`Wiring.received`; offsets excluded, linear in the
   received data), the time derivative of the link's continuous state, and what each edge now
   holds (with drops);
@@ -27,6 +27,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from ._edges import EdgeList, MeshSlots
 from ._rows import drift as _drift
 from ._rows import gyro as _gyro
 from ._rows import materialized as _materialized
@@ -69,10 +70,6 @@ class Wiring(eqx.Module):
         """The plant's velocities: the measured ones unless noise or another model separates them."""
         return vm if self.exact else _mv(self.net.plant.M_inv, p)
 
-    def edge_mean(self, R):
-        """The mean over each agent's in-edges of per-edge values ``R`` (E, ...)."""
-        return self.net.inv_degree[:, None] * self.loop.edge_sum(R)
-
     def received(self, mq, sp_mean, ma):
         """Followers' received forcing ``K (q* + offsets) - F v* + M a*`` from neighbour means
         of sent positions, sent momenta (velocities with per-agent masses) and accelerations
@@ -94,11 +91,10 @@ class Wiring(eqx.Module):
             return net.neighbour_mean(_materialized(x) if materialize else x)
         return self.received(net.neighbour_mean(sq), net.neighbour_mean(sp), self.from_v(net.neighbour_mean(sa)))
 
-    def received_over_edges(self, rq, rp, ra):
-        """`received` from what each edge holds (E, n) each; returns it and the edges' (E, 3n)."""
-        recv = jnp.concatenate([rq, rp, ra], axis=1)
-        mean = self.edge_mean
-        return self.received(mean(rq), mean(rp), self.from_v(mean(ra))), recv
+    def received_from_sums(self, sq, sp, sa):
+        """`received` from each agent's sums over its in-edges of what they hold (q, v, a)."""
+        inv = self.net.inv_degree[:, None]
+        return self.received(inv * sq, inv * sp, self.from_v(inv * sa))
 
     def sent_forcing(self, qm, pm, a):
         """What the delay buffer and the samples hold without drops: the received forcing of
@@ -115,33 +111,49 @@ class Drops(eqx.Module):
     """Lossy links: each packet on each edge arrives with probability 1 - drop_prob (seeded, drawn
     per edge and packet); a receiver keeps what its edge held until a packet arrives again.
 
-    State in ``d``: ``held`` (E, 3n), each edge's (q, v, a) as its receiver holds it, and ``live``
-    (E,), whether the edge's latest packet arrived."""
+    State in ``d``, per edge in the layout ``edges`` (`formation_jax._edges`, S edges): ``held``
+    (S, 3n), each edge's (q, v, a) as its receiver holds it, ``live`` (S,), whether the edge's
+    latest packet arrived, and per agent ``held_sum`` (N, 3n), the sum of what its edges that are
+    down hold: constant between packets, so an evaluation adds only the edges that are up
+    (`sum_of`).  The packets are drawn per network edge, in the network's order."""
 
     drop_prob: jax.Array | float
     key: jax.Array
-    src: jax.Array
+    edges: EdgeList | MeshSlots
+    num_edges: int = eqx.field(static=True)
     n: int = eqx.field(static=True)
 
     def arrivals(self, k):
-        """(E,) whether packet ``k`` arrives on each edge."""
-        E = self.src.shape[0]
-        return jax.random.bernoulli(jax.random.fold_in(self.key, k), 1.0 - self.drop_prob, (E,))
+        """(S,) whether packet ``k`` arrives on each edge."""
+        arrived = jax.random.bernoulli(jax.random.fold_in(self.key, k), 1.0 - self.drop_prob, (self.num_edges,))
+        return self.edges.of_network(arrived)
 
     def init(self, sent0, live):
-        return {"held": sent0[self.src], "live": live}
+        return self.hold(self.edges.send(sent0), live)
+
+    def hold(self, held, live):
+        """The state after a packet: what the edges hold, which are up, and ``held_sum``."""
+        return {"held": held, "live": live, "held_sum": self.edges.sum(jnp.where(live[:, None], 0.0, held))}
+
+    def sum_of(self, d, x, block):
+        """Per agent (N, n), the sum over its in-edges of what they hold of the senders' signal ``x``
+        (N, n), block ``block`` of ``held`` (0: q, 1: v, 2: a): ``x`` of the sender where the edge is
+        up, the held value where it is down.  The same sum as over `over_edges`' values (exactly on
+        a 2-D mesh: each slot adds one of its two terms, the other is 0)."""
+        n = self.n
+        return self.edges.sum_sent(d["live"], x) + d["held_sum"][:, block * n : (block + 1) * n]
 
     def over_edges(self, d, sq, sp, sa=None):
         """What each edge's receiver holds: the sender's value where the packet arrived, else the
         held one; (rq, rp, ra), ``ra`` None without ``sa``."""
-        n, src = self.n, self.src
-        live, held = d["live"][:, None], d["held"]  # held (E, 3n)
-        rq = jnp.where(live, sq[src], held[:, :n])
-        rp = jnp.where(live, sp[src], held[:, n : 2 * n])
-        return rq, rp, (None if sa is None else jnp.where(live, sa[src], held[:, 2 * n :]))
+        n, send = self.n, self.edges.send
+        live, held = d["live"][:, None], d["held"]  # held (S, 3n)
+        rq = jnp.where(live, send(sq), held[:, :n])
+        rp = jnp.where(live, send(sp), held[:, n : 2 * n])
+        return rq, rp, (None if sa is None else jnp.where(live, send(sa), held[:, 2 * n :]))
 
     def on_packet(self, d, k):
-        return {**d, "live": self.arrivals(k)}
+        return {**d, **self.hold(d["held"], self.arrivals(k))}
 
 
 class Sensor(eqx.Module):
@@ -185,9 +197,6 @@ class _Link(eqx.Module):
     drops: Drops | None
 
     solves_loop = False  # `Ideal` solves the acceleration loop instead of receiving a forcing
-
-    def piece(self, t):
-        return None
 
     def window(self, hist, t):
         return None
@@ -235,9 +244,9 @@ class Ideal(_Link):
             return a, a - _drift(plant, q, w.v_true(p, vm)), None
         drops = self.drops
         if drops is not None:
-            live, held = d["live"][:, None], d["held"]
-            rq, rp, _ = drops.over_edges(d, qm, w.to_v(pm))
-            mq, mp = w.edge_mean(rq), w.from_v(w.edge_mean(rp))
+            inv = net.inv_degree[:, None]
+            vm_sent = w.to_v(pm)
+            mq, mp = inv * drops.sum_of(d, qm, 0), w.from_v(inv * drops.sum_of(d, vm_sent, 1))
         else:
             mq, mp = net.neighbour_mean(qm), w.from_v(net.neighbour_mean(w.to_v(pm)))
         lead_q = qr[None, :] + net.formation
@@ -252,13 +261,13 @@ class Ideal(_Link):
             return a, a - drift, None
         # In accelerations alpha = M^-1 pdot: alpha_i = M_i^-1 base_i + mean over edges of
         # (alpha_src if the packet arrived, else the held alpha).
-        inv_deg, dst = net.inv_degree, net.dst
+        edges = w.loop.edges
         if drops is not None:
-            c = w.edge_mean((1.0 - live) * held[:, 2 * n :])
-            ew = d["live"].astype(q.dtype) * inv_deg[dst]
+            c = inv * d["held_sum"][:, 2 * n :]
+            ew = d["live"].astype(q.dtype) * edges.weight
         else:
             c = jnp.zeros_like(q)
-            ew = inv_deg[dst]
+            ew = edges.weight
         sat = self.sat
         if sat is None:
             alpha = w.loop.masked(w.to_v(base) + c, ew)
@@ -279,8 +288,8 @@ class Ideal(_Link):
             alpha = w.loop.nonlinear(drift, ew, post, args)
         a = w.from_v(alpha)
         recv = None
-        if drops is not None:
-            recv = jnp.concatenate([rq, rp, jnp.where(live, alpha[drops.src], held[:, 2 * n :])], axis=1)
+        if drops is not None:  # what each edge holds now (read at packets only)
+            recv = jnp.concatenate(drops.over_edges(d, qm, vm_sent, alpha), axis=1)
         return a, a - drift, recv
 
 
@@ -314,16 +323,30 @@ class Delayed(_Link):
         return (jnp.floor(t / self.comm.delay + 1e-9) - 1).astype(jnp.int32)
 
     def window(self, hist, t):
-        """The 10 buffer rows a step from ``t`` can read (delayed reads in [t - H, t + dt - H], by
-        cubics through 4 nodes of one piece, see `read`), with the index of the first.  Gathered
-        once per step, so the RK4 stages never hold the whole buffer (XLA then copied it twice per
-        step to update it in place: 12.6 MB per step at 128x128)."""
-        base = jnp.floor((t - self.comm.delay) / self.dt + 1e-9).astype(jnp.int32) - 4
-        idx = jnp.mod(base + jnp.arange(10), self.slots)
-        return base, tuple(h[idx] for h in hist)
+        """The 5 buffer rows the reads of a (sub)step from ``t`` use (delayed reads in
+        [t - H, t + dt - H] of the piece ``piece(t)``, by cubics through 4 nodes, see `read`), with
+        the index of the first.  The first node of a read moves by at most one row over a step, so
+        5 rows hold every read's 4 nodes.  Gathered once per step, so the RK4 stages never hold the
+        whole buffer (XLA then copied it twice per step to update it in place: 12.6 MB per step at
+        128x128).  A read in another piece (after the step's end crossed a multiple of H) needs a
+        window of its own."""
+        P = self.piece(t)
+        base = self._first_node(t - self.comm.delay, P)
+        idx = jnp.mod(base + jnp.arange(5), self.slots)
+        return base, P, tuple(h[idx] for h in hist)
 
-    def read(self, win, s, P):
-        """The sent signals at ``s`` (in piece ``P``) by the cubic through 4 consecutive buffer nodes.
+    def _first_node(self, s, P):
+        """The first of the 4 buffer nodes a read at ``s`` in piece ``P`` interpolates: the nodes
+        nearest ``s`` within the piece [P H, (P + 1) H) (one-sided next to its ends)."""
+        dt, H = self.dt, self.comm.delay
+        J = jnp.floor(s / dt + 1e-9).astype(jnp.int32)
+        lo = jnp.where(P >= 0, jnp.ceil(P * H / dt - 1e-9), -(2**30)).astype(jnp.int32)
+        hi = (jnp.ceil((P + 1) * H / dt - 1e-9) - 1).astype(jnp.int32)  # the piece's last node
+        return jnp.clip(J - 1, lo, hi - 3)
+
+    def read(self, win, s):
+        """The sent signals at ``s`` (in the window's piece P) by the cubic through 4 consecutive
+        buffer nodes.
 
         The sent acceleration jumps at t = 0 (nothing was sent before) and, passed on from link to
         link, at every multiple of the delay H, so the signals are smooth only between multiples of H.
@@ -331,15 +354,10 @@ class Delayed(_Link):
         a multiple holds the value after the jump), one-sided next to its ends; with the steps split
         at the multiples (`formation_jax._discrete.rollout`) the run converges at RK4's fourth order.
         H >= 5 dt keeps the nodes on rows written before the step."""
-        base, rows = win
-        dt, H = self.dt, self.comm.delay
-        u = s / dt
-        J = jnp.floor(u + 1e-9).astype(jnp.int32)
-        lo = jnp.where(P >= 0, jnp.ceil(P * H / dt - 1e-9), -(2**30)).astype(jnp.int32)
-        hi = (jnp.ceil((P + 1) * H / dt - 1e-9) - 1).astype(jnp.int32)  # the piece's last node
-        node0 = jnp.clip(J - 1, lo, hi - 3)
-        w = _lagrange(u - node0 - 1)
-        start = node0 - base  # 0 ... 6
+        base, P, rows = win
+        node0 = self._first_node(s, P)
+        w = _lagrange(s / self.dt - node0 - 1)
+        start = node0 - base  # 0 or 1 within the window's step (`window`)
         out = []
         for h in rows:  # a weighted sum of 4 slices, elementwise (a gather and a dot cost 2x)
             blk = jax.lax.dynamic_slice_in_dim(h, start, 4, axis=0)
@@ -362,39 +380,43 @@ class Delayed(_Link):
             return (qm, w.to_v(pm), w.to_v(a))
         return (w.sent_forcing(qm, pm, a),)
 
-    def receive(self, t, y, d, win, P, qm, pm):
+    def receive(self, t, y, d, win, qm, pm):
         if self.drops is None:
-            (f,) = self.read(win, t - self.comm.delay, P)
+            (f,) = self.read(win, t - self.comm.delay)
             return f, None, None
-        f, recv = self.wiring.received_over_edges(*self.drops.over_edges(d, *self.read(win, t - self.comm.delay, P)))
-        return f, None, recv
+        drops, sent = self.drops, self.read(win, t - self.comm.delay)
+        f = self.wiring.received_from_sums(*(drops.sum_of(d, x, j) for j, x in enumerate(sent)))
+        return f, None, jnp.concatenate(drops.over_edges(d, *sent), axis=1)  # the edges' values: for packets
 
 
 class Sampled(_Link):
     """Sampled links: every ``sample_period`` all agents send their (q, p, pdot(t_k^-)) and
-    receivers hold it (zero-order hold) until the next sample.  State: without drops the received
-    forcing ``d["f"]`` (N, n); with drops each edge's held sample."""
+    receivers hold it (zero-order hold) until the next sample.  State: the received forcing
+    ``d["f"]`` (N, n), and with drops each edge's held sample ``d["held"]`` (S, 3n); both change
+    at packets only."""
 
     def init(self, qm0, pm0):
         w = self.wiring
         if self.drops is not None:  # the first sample is taken at t = 0 on every edge
-            return self.drops.init(w.sent0(qm0, pm0), jnp.ones(self.drops.src.shape, bool)), {}, None
+            return self._holding(self.drops.edges.send(w.sent0(qm0, pm0))), {}, None
         return {"f": w.sent_forcing(qm0, pm0, jnp.zeros_like(qm0))}, {}, None
 
-    def receive(self, t, y, d, win, P, qm, pm):
-        if self.drops is None:
-            return d["f"], None, None
-        held, n = d["held"], self.drops.n  # what each edge holds changes at packets only (`on_packet`)
-        f, _ = self.wiring.received_over_edges(held[:, :n], held[:, n : 2 * n], held[:, 2 * n :])
-        return f, None, None
+    def _holding(self, held):
+        """With drops, the state of edges holding ``held``: it and the forcing it gives."""
+        n, edges = self.drops.n, self.drops.edges
+        sums = (edges.sum(held[:, j * n : (j + 1) * n]) for j in range(3))
+        return {"held": held, "f": self.wiring.received_from_sums(*sums)}
+
+    def receive(self, t, y, d, win, qm, pm):
+        return d["f"], None, None
 
     def on_packet(self, d, out, k):
         w = self.wiring
         if self.drops is None:
             return {**d, "f": w.sent_forcing(out["qm"], out["pm"], out["a"])}
         sample = jnp.concatenate([out["qm"], w.to_v(out["pm"]), w.to_v(out["a"])], axis=1)
-        held = jnp.where(self.drops.arrivals(k)[:, None], sample[self.drops.src], d["held"])
-        return self.drops.on_packet({**d, "held": held}, k)
+        held = jnp.where(self.drops.arrivals(k)[:, None], self.drops.edges.send(sample), d["held"])
+        return {**d, **self._holding(held)}
 
 
 class Estimated(_Link):
@@ -405,19 +427,20 @@ class Estimated(_Link):
     def init(self, qm0, pm0):
         d, _, _ = super().init(qm0, pm0)
         vm0 = self.wiring.to_v(pm0)
-        return d, {"w": vm0 if self.drops is None else vm0[self.drops.src]}, None
+        return d, {"w": vm0 if self.drops is None else self.drops.edges.send(vm0)}, None
 
-    def receive(self, t, y, d, win, P, qm, pm):
+    def receive(self, t, y, d, win, qm, pm):
         w = self.wiring
         tau = self.comm.filter_tau
         if self.drops is None:
             sp = w.to_v(pm)
             est = (sp - y["w"]) / tau
             return w.received_from_nodes(qm, sp, est, materialize=True), est, None
-        rq, rp, _ = self.drops.over_edges(d, qm, w.to_v(pm))
-        est = (rp - y["w"]) / tau
-        f, recv = w.received_over_edges(rq, rp, est)
-        return f, est, recv
+        drops, v = self.drops, w.to_v(pm)
+        rq, rp, _ = drops.over_edges(d, qm, v)
+        est = (rp - y["w"]) / tau  # per edge: each edge's filter
+        f = w.received_from_sums(drops.sum_of(d, qm, 0), drops.sum_of(d, v, 1), w.loop.edges.sum(est))
+        return f, est, jnp.concatenate([rq, rp, est], axis=1)
 
 
 def make_link(wiring: Wiring, comm: Comm, plan, saturation: Saturation | None):
@@ -426,9 +449,9 @@ def make_link(wiring: Wiring, comm: Comm, plan, saturation: Saturation | None):
     net, loop = wiring.net, wiring.loop
     drops = None
     if comm.lossy:
-        if loop is None or loop.into is None:
-            raise ValueError("`loop` with the edge slots is needed for packet drops (`make_loop(net, comm)`)")
-        drops = Drops(comm.drop_prob, jax.random.PRNGKey(comm.seed), net.src, net.n)
+        if loop is None or loop.edges is None:
+            raise ValueError("`loop` with the per-edge layout is needed for packet drops (`make_loop(net, comm)`)")
+        drops = Drops(comm.drop_prob, jax.random.PRNGKey(comm.seed), loop.edges, int(net.dst.shape[0]), net.n)
     if comm.mode == "delayed":
         return Delayed(wiring, comm, drops, dt=plan.dt, slots=plan.slots)
     if comm.mode == "sampled":

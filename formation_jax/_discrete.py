@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _budget, _channels, _progress
+from . import _budget, _channels, _edges, _progress
 from ._masked import Loop, make_loop
 from ._rows import drift as _drift
 from ._rows import gyro as _gyro
@@ -329,11 +329,9 @@ def rollout(
         m_ar = (Mm @ ar)[None, :] if Mm.ndim == 2 else _mv(Mm, jnp.broadcast_to(ar[None, :], (N, n)))
         return _mv(K, q_target - qm) - _mv(F, v_target - vm) + jnp.where(lead, m_ar, f)
 
-    def evaluate(t, y, d, win, P=None):
-        """Right-hand side and what the packets need, at one instant (delayed reads in piece ``P``,
-        by default the one a step starting at ``t`` reads)."""
-        if P is None:
-            P = link.piece(t)
+    def evaluate(t, y, d, win):
+        """Right-hand side and what the packets need, at one instant (delayed reads through the
+        window ``win`` of the step, in its piece of the signals)."""
         q, p = y["q"], y["p"]
         qm, pm = sensor.measured(q, p, d)
         vm = _mv(model.M_inv, pm)
@@ -342,7 +340,7 @@ def rollout(
         if link.solves_loop:
             a, u, recv = link.accelerations(t, q, p, qm, pm, vm, qr, vr, ar, d)
         else:
-            f, dw, recv = link.receive(t, y, d, win, P, qm, pm)
+            f, dw, recv = link.receive(t, y, d, win, qm, pm)
             lin = feedback(qr, vr, ar, qm, vm, f)
             if cancel:
                 a = lin
@@ -374,14 +372,13 @@ def rollout(
         then materialised once.  Unrolled, XLA on CPU fuses the cheap elementwise vector field
         into every later stage and the final combination, recomputing it (7x slower at N = 16384).
         """
-        P = link.piece(t)  # every stage reads the piece of the step's start
-        k1, aux = evaluate(t, y, d, win, P)
+        k1, aux = evaluate(t, y, d, win)  # every stage reads the window's piece: the step start's
         tree = jax.tree_util.tree_map
 
         def stage(carry, coef):
             acc, k = carry
             c_in, w = coef[0], coef[1]
-            k, _ = evaluate(t + c_in * h, tree(lambda a, b: a + (c_in * h) * b, y, k), d, win, P)
+            k, _ = evaluate(t + c_in * h, tree(lambda a, b: a + (c_in * h) * b, y, k), d, win)
             return (tree(lambda a, b: a + w * b, acc, k), k), None
 
         coefs = jnp.asarray([[0.5, 2.0], [0.5, 2.0], [1.0, 1.0]], dtype=jnp.result_type(h))
@@ -432,7 +429,8 @@ def rollout(
             if ticks:  # the packet under `lax.cond`: one evaluation more in a step that has one
 
                 def packet(d):
-                    _, out = evaluate(t + end * dt, y2, d, win)
+                    # Its own window: at the step's end the reads may lie in the next piece.
+                    _, out = evaluate(t + end * dt, y2, d, link.window(hist, t + end * dt))
                     return on_tick(d, out, ei)
 
                 d = jax.lax.cond(within, packet, lambda d: d, d)
@@ -555,7 +553,7 @@ class FixedStep(eqx.Module):
         t_final = horizon(net, t_final)
         self.plan = make_plan(self.comm, t_final, 2, dt, noise)
         # Sized before anything is built: a run over the step budget or the memory is refused.
-        est = estimate(net.num_agents, net.n, self.plan, self.comm, noise, edges=net.dst.shape[0], save=False)
+        est = estimate(net.num_agents, net.n, self.plan, self.comm, noise, edges=_edges.edge_rows(net), save=False)
         _budget.check(est, memory_limit, max_steps)
         self.loop = make_loop(net, self.comm, saturation)
         self.saturation = saturation

@@ -13,9 +13,10 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 
+from ._checks import device_array
+from ._edges import EdgeList, MeshSlots, make_edges
 from ._loop import LevelSolver, WavefrontSolver, level_solver, pad_row
 from ._rows import materialized as _materialized
 from .comm import Comm, Saturation
@@ -24,8 +25,9 @@ from .network import Network
 __all__ = ["Loop", "make_loop"]
 
 
-def _chain_edges(net: Network) -> jax.Array | None:
-    """For a chain in C order (edge i-1 -> i for every i >= 1): the edge id into each agent."""
+def _chain_edges(net: Network) -> np.ndarray | None:
+    """For a chain in C order (edge i-1 -> i for every i >= 1): the edge id into each agent (E
+    for the first)."""
     dst = np.asarray(net.dst)
     src = np.asarray(net.src)
     N = net.num_agents
@@ -35,28 +37,19 @@ def _chain_edges(net: Network) -> jax.Array | None:
         return None
     into = np.full(N, dst.size, np.int64)
     into[dst] = np.arange(dst.size)
-    return jnp.asarray(into)
+    return into
 
 
 class Loop(eqx.Module):
     """The acceleration loop solvers available to a discrete run: a chain's associative scan,
     a mesh's wavefronts (`formation_jax._loop.WavefrontSolver` with per-edge weights), or
-    topological levels for any other acyclic graph."""
+    topological levels for any other acyclic graph; with the per-edge layout ``edges``
+    (`formation_jax._edges`) whose positions their edge ids index."""
 
     levels: LevelSolver | None
     chain_into: jax.Array | None
     wave: WavefrontSolver | None = None
-    into: jax.Array | None = None  # (Q, N) the ids of each agent's in-edges, padded with E (drops)
-
-    def edge_sum(self, R):
-        """``sum_{e: dst(e) = i} R_e`` for every agent, (N, ...), as one gather per in-edge slot (a
-        scatter-add, `jax.ops.segment_sum`, costs 2x that on CPU: 0.28 against 0.13 ms for (E, 3) at
-        128x128)."""
-        R_pad = pad_row(R)
-        out = R_pad[self.into[0]]
-        for k in range(1, self.into.shape[0]):
-            out = out + R_pad[self.into[k]]
-        return out
+    edges: EdgeList | MeshSlots | None = None
 
     def masked(self, b, edge_w):
         """Exact ``a = b + W_w a`` with edge weights ``edge_w`` (lower triangular after ordering)."""
@@ -86,39 +79,39 @@ class Loop(eqx.Module):
 
 
 def make_loop(net: Network, comm: Comm | None = None, saturation: Saturation | None = None) -> Loop:
-    """The loop structures a run needs: the in-edge slots of the per-edge means with drops (any
-    mode), and the masked or saturated loop's solver with ideal communication and drops or
-    saturation (the other modes have no loop; plain ideal uses the network's own solver).  With
-    ``comm`` None all are built."""
-    into = _in_edges(net) if comm is None or comm.lossy else None
-    if comm is not None and not (comm.mode == "ideal" and (comm.lossy or saturation is not None)):
-        return Loop(levels=None, chain_into=None, into=into)
+    """The loop structures a run needs: the per-edge layout with drops (any mode) or saturation,
+    and the masked or saturated loop's solver with ideal communication and drops or saturation
+    (the other modes have no loop; plain ideal uses the network's own solver).  With ``comm``
+    None all are built."""
+    ideal_loop = comm is None or (comm.mode == "ideal" and (comm.lossy or saturation is not None))
+    edges = make_edges(net) if comm is None or comm.lossy or ideal_loop else None
+    if not ideal_loop:
+        return Loop(levels=None, chain_into=None, edges=edges)
+    E = int(np.asarray(net.dst).size)
+    pos = np.append(edges.positions(), edges.size)  # network edge id (E: none) -> position in `edges`
+
+    def relabel(ids):
+        return device_array(pos[np.asarray(ids)])
+
     chain = _chain_edges(net)
+    chain = None if chain is None else relabel(chain)
     wave = None
     if isinstance(net.solver, WavefrontSolver):
         wave = net.solver.with_edges(net.dst, net.src, net.num_agents)
+        wave = eqx.tree_at(lambda m: (m.e_fold, m.e_axes), wave, (relabel(wave.e_fold), relabel(wave.e_axes)))
+    levels = None
+    if comm is None or (wave is None and not (chain is not None and saturation is None)):
+        levels = _levels_of(net)
+        if levels is not None and E:
+            levels = eqx.tree_at(lambda m: m.edges, levels, relabel(levels.edges))
     if comm is None:  # every structure (tests compare them)
-        return Loop(levels=_levels_of(net), chain_into=chain, wave=wave, into=into)
+        return Loop(levels=levels, chain_into=chain, wave=wave, edges=edges)
     if chain is not None and saturation is None:
-        return Loop(levels=None, chain_into=chain, into=into)
-    return Loop(levels=None if wave is not None else _levels_of(net), chain_into=None, wave=wave, into=into)
+        return Loop(levels=None, chain_into=chain, edges=edges)
+    return Loop(levels=levels, chain_into=None, wave=wave, edges=edges)
 
 
 def _levels_of(net: Network) -> LevelSolver | None:
     """The level solver of the network's graph with its edge ids, or None when followers form a
     directed cycle."""
     return level_solver(net.num_agents, net.dst, net.src)
-
-
-def _in_edges(net: Network) -> jax.Array:
-    """(Q, N): the ids of agent i's in-edges in increasing order, padded with E (Q the largest
-    in-degree, at least 1)."""
-    dst = np.asarray(net.dst)
-    N, E = net.num_agents, dst.size
-    order = np.argsort(dst, kind="stable")
-    indeg = np.bincount(dst, minlength=N)
-    Q = max(int(indeg.max()) if E else 0, 1)
-    into = np.full((Q, N), E, np.int64)
-    slot = np.arange(E) - np.concatenate([[0], np.cumsum(indeg)])[dst[order]]
-    into[slot, dst[order]] = order
-    return jnp.asarray(into)

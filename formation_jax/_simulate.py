@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.tree_util import Partial
 
-from . import _budget, _discrete, _progress
+from . import _budget, _discrete, _edges, _progress
 from ._checks import concrete, device_array
 from ._solvers import AffineTsit5, FusedTsit5, RowAffineTerm, pid_controller
 from .comm import Comm, Noise, Saturation
@@ -461,7 +461,7 @@ def _simulate_discrete(
 ):
     t_final = _discrete.horizon(net, t_final)
     plan = _discrete.make_plan(comm, t_final, num_saves, dt, noise)
-    est = _discrete.estimate(net.num_agents, net.n, plan, comm, noise, edges=net.dst.shape[0], network=False)
+    est = _discrete.estimate(net.num_agents, net.n, plan, comm, noise, edges=_edges.edge_rows(net), network=False)
     _budget.check(est, memory_limit, max_steps)
     loop = _discrete.make_loop(net, comm, saturation)
     with _progress_bar(progress, "simulate "):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import formation_jax as fj
-from formation_jax import _channels, _discrete
+from formation_jax import _channels, _discrete, _edges
 
 from .helpers import scenario
 
@@ -55,7 +55,9 @@ def test_delayed_reads_are_exact_for_cubics_within_a_piece_and_never_cross_a_jum
         P = link.piece(t)
         assert int(P) == 1
         step_start = dt * np.floor(t / dt + 1e-9)
-        (got,) = link.read(link.window(hist, step_start), t - H, P)
+        win = link.window(hist, step_start)
+        assert int(win[1]) == 1  # the window's piece: the step start's
+        (got,) = link.read(win, t - H)
         np.testing.assert_allclose(np.asarray(got)[0], [first(t - H), 2 * first(t - H)], rtol=0, atol=1e-12)
 
 
@@ -63,23 +65,38 @@ def test_drops_hold_where_a_packet_is_lost_and_arrive_at_their_rate():
     sc = scenario(MESH, "nonlinear")
     net = sc.network
     E, n = net.dst.shape[0], net.n
-    drops = _channels.Drops(0.3, jax.random.PRNGKey(7), net.src, n)
-    live = np.asarray([drops.arrivals(k) for k in range(400)])
-    assert live.shape == (400, E)
+    edges = _edges.make_edges(net)  # the mesh's slots; compared below edge by edge in the network's order
+    pos = edges.positions()
+    drops = _channels.Drops(0.3, jax.random.PRNGKey(7), edges, E, n)
+    slots = np.asarray([drops.arrivals(k) for k in range(400)])
+    assert slots.shape == (400, edges.size)
+    live = slots[:, pos]
+    assert not slots[:, np.setdiff1d(np.arange(edges.size), pos)].any()  # padding never arrives
     # 400 E Bernoulli(0.7) draws: the mean within 4 standard deviations.
     assert abs(live.mean() - 0.7) < 4 * np.sqrt(0.21 / live.size)
-    np.testing.assert_array_equal(np.asarray(drops.arrivals(5)), live[5])  # seeded per packet
+    np.testing.assert_array_equal(np.asarray(drops.arrivals(5)), slots[5])  # seeded per packet
+    # The packets are drawn per network edge: the edge list sees the same ones.
+    listed = _channels.Drops(0.3, jax.random.PRNGKey(7), _edges.EdgeList(net.src, None, None), E, n)
+    np.testing.assert_array_equal(np.asarray(listed.arrivals(5)), live[5])
     rng = np.random.default_rng(0)
     sq, sp, sa = (rng.normal(size=(net.num_agents, n)) for _ in range(3))
     held = rng.normal(size=(E, 3 * n))
-    d = {"held": jnp.asarray(held), "live": jnp.asarray(live[0])}
-    rq, rp, ra = drops.over_edges(d, sq, sp, sa)
+    d = drops.hold(edges.of_network(jnp.asarray(held)), jnp.asarray(slots[0]))
+    per_edge = drops.over_edges(d, sq, sp, sa)
+    rq, rp, ra = (np.asarray(x)[pos] for x in per_edge)
     src = np.asarray(net.src)
     up = live[0][:, None]
-    np.testing.assert_array_equal(np.asarray(rq), np.where(up, sq[src], held[:, :n]))
-    np.testing.assert_array_equal(np.asarray(rp), np.where(up, sp[src], held[:, n : 2 * n]))
-    np.testing.assert_array_equal(np.asarray(ra), np.where(up, sa[src], held[:, 2 * n :]))
-    np.testing.assert_array_equal(np.asarray(drops.on_packet(d, 9)["live"]), live[9])
+    np.testing.assert_array_equal(rq, np.where(up, sq[src], held[:, :n]))
+    np.testing.assert_array_equal(rp, np.where(up, sp[src], held[:, n : 2 * n]))
+    np.testing.assert_array_equal(ra, np.where(up, sa[src], held[:, 2 * n :]))
+    np.testing.assert_array_equal(np.asarray(drops.on_packet(d, 9)["live"]), slots[9])
+    # Each agent's sum of what its edges hold, from the edges that are up and the held sum of the
+    # others (constant between packets): the sum over the per-edge values, exactly on a 2-D mesh.
+    for j, x in enumerate((sq, sp, sa)):
+        want = np.zeros_like(x)
+        np.add.at(want, np.asarray(net.dst), (rq, rp, ra)[j])
+        np.testing.assert_array_equal(np.asarray(drops.sum_of(d, jnp.asarray(x), j)), want)
+        np.testing.assert_array_equal(np.asarray(edges.sum(per_edge[j])), want)
 
 
 def test_sampled_links_hold_the_sample_until_the_next_packet():
@@ -92,7 +109,7 @@ def test_sampled_links_hold_the_sample_until_the_next_packet():
     assert hist is None and y == {}
     np.testing.assert_allclose(np.asarray(d["f"]), _sent_forcing_numpy(sc, q, p, 0 * a), atol=1e-12)
     # Between packets what the agents receive does not depend on t or on their state.
-    f1, dw, recv = link.receive(0.01, {"q": q + 1, "p": p}, d, None, None, q + 1, p)
+    f1, dw, recv = link.receive(0.01, {"q": q + 1, "p": p}, d, None, q + 1, p)
     assert dw is None and recv is None
     np.testing.assert_array_equal(np.asarray(f1), np.asarray(d["f"]))
     d2 = link.on_packet(d, {"qm": q, "pm": p, "a": a}, 1)
@@ -113,10 +130,10 @@ def test_estimated_links_differentiate_the_received_velocity_through_the_filter(
     h, steps = 1e-3, 100
     w = jnp.asarray(w0)
     for _ in range(steps):
-        _, dw, _ = link.receive(0.0, {"w": w}, d, None, None, q, p)
+        _, dw, _ = link.receive(0.0, {"w": w}, d, None, q, p)
         w = w + h * dw
     want = p / tau * (1 - h / tau) ** steps
-    f, est, _ = link.receive(0.0, {"w": w}, d, None, None, q, p)
+    f, est, _ = link.receive(0.0, {"w": w}, d, None, q, p)
     np.testing.assert_allclose(np.asarray(est), want, rtol=1e-10)
     # What the followers receive: the neighbours' positions, velocities and estimated accelerations.
     np.testing.assert_allclose(np.asarray(f), _sent_forcing_numpy(sc, q, p, np.asarray(est)), atol=1e-9)
@@ -135,17 +152,19 @@ def test_ideal_links_with_every_packet_up_solve_the_full_loop_and_with_none_hold
     q, p, _ = _state(sc)
     t = 0.3
     qr, vr, ar = net.leader_state(t)
+    edges = w.loop.edges  # the mesh's slots: per-edge values in and out through the network's order
+    pos = edges.positions()
     held = np.random.default_rng(1).normal(size=(E, 3 * n))
-    up = {"held": jnp.asarray(held), "live": jnp.ones((E,), bool)}
+    up = link.drops.hold(edges.of_network(jnp.asarray(held)), edges.of_network(jnp.ones((E,), bool)))
     a, u, recv = link.accelerations(t, q, p, q, p, p, qr, vr, ar, up)
     want, _ = net.accelerations(t, q, p, sc.gains, controls=False)
     np.testing.assert_allclose(np.asarray(a), np.asarray(want), atol=1e-9)
-    np.testing.assert_allclose(np.asarray(recv)[:, 2 * n :], np.asarray(want)[np.asarray(net.src)], atol=1e-9)
+    np.testing.assert_allclose(np.asarray(recv)[pos, 2 * n :], np.asarray(want)[np.asarray(net.src)], atol=1e-9)
     # Every edge down: a follower's acceleration is its own part (from the held q and v) plus the
     # mean of the accelerations its edges hold.
-    down = {"held": jnp.asarray(held), "live": jnp.zeros((E,), bool)}
+    down = link.drops.hold(up["held"], jnp.zeros((edges.size,), bool))
     a0, _, _ = link.accelerations(t, q, p, q, p, p, qr, vr, ar, down)
-    nothing = {"held": jnp.asarray(held).at[:, 2 * n :].set(0.0), "live": down["live"]}
+    nothing = link.drops.hold(up["held"].at[:, 2 * n :].set(0.0), down["live"])
     a_none, _, _ = link.accelerations(t, q, p, q, p, p, qr, vr, ar, nothing)
     held_mean = np.zeros_like(q)
     dst = np.asarray(net.dst)
@@ -163,5 +182,5 @@ def test_every_mode_builds_its_own_link_model(mode, kw):
     link = _channels.make_link(_wiring(sc, comm), comm, plan, None)
     assert type(link).__name__ == mode.capitalize() and link.drops is None
     lossy = fj.Comm(mode, drop_prob=0.1, **kw)
-    with pytest.raises(ValueError, match="`loop` with the edge slots"):
+    with pytest.raises(ValueError, match="`loop` with the per-edge layout"):
         _channels.make_link(_wiring(sc, comm), lossy, plan, None)  # built without the drops' slots

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import formation_jax as fj
-from formation_jax import _discrete, _loop
+from formation_jax import _discrete, _edges, _loop
 
 from .helpers import compilations, scenario
 
@@ -170,6 +170,23 @@ def test_drop_probability_zero_equals_no_drops(mode, kw):
     assert np.abs(np.asarray(lossy.q) - np.asarray(plain.q)).max() > 1e-3
 
 
+def test_a_delayed_packet_on_a_multiple_of_the_delay_reads_after_the_jump():
+    """Delayed links with drops: at t = m H the delayed signals jump (at H: nothing was sent
+    before t = 0), and a packet there holds what the edges carry after the jump, read through a
+    window of its own (the step it ends reads the piece before).  So packets on the multiples and
+    packets a moment before them give clearly different runs: 33 % of the largest momentum here,
+    against 0.9 % when the packet reads through its step's window (the piece before the jump)."""
+    sc = scenario(MESH, "nonlinear")
+    x0 = sc.initial_state(2)
+
+    def final(period):
+        comm = fj.Comm("delayed", delay=0.05, drop_prob=0.5, packet_period=period)
+        return np.asarray(fj.simulate(sc.network, x0, sc.gains, t_final=0.3, num_saves=2, comm=comm).p[-1])
+
+    on, before = final(0.025), final(0.025 * (1 - 4e-8))
+    assert np.abs(on - before).max() > 0.1 * np.abs(on).max()
+
+
 def test_seeded_runs_are_reproducible_bit_for_bit():
     sc = scenario(CHAIN, "nonlinear")
     x0 = sc.initial_state(4)
@@ -235,21 +252,46 @@ def test_masked_loop_is_exact(shape):
     live = rng.random(net.dst.shape[0]) < 0.6
     w = live * np.asarray(net.inv_degree)[np.asarray(net.dst)]
     want = _dense_masked(np.asarray(net.dst), np.asarray(net.src), None, b, w)
-    np.testing.assert_allclose(np.asarray(loop.masked(jnp.asarray(b), jnp.asarray(w))), want, atol=1e-12)
+    # The solvers take the weights in the per-edge layout (a mesh's slots).
+    w_slots = loop.edges.of_network(jnp.asarray(w))
+    np.testing.assert_allclose(np.asarray(loop.masked(jnp.asarray(b), w_slots)), want, atol=1e-12)
     # The generic level scan agrees with the chain's associative scan and the mesh's wavefronts.
     lv = _loop.level_solver(net.num_agents, net.dst, net.src)
     np.testing.assert_allclose(np.asarray(lv.solve(jnp.asarray(b), jnp.asarray(w))), want, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(loop.levels.solve(jnp.asarray(b), w_slots)), want, atol=1e-12)
     assert (loop.wave is not None) == (shape == MESH)
+    assert isinstance(loop.edges, _edges.MeshSlots)
 
 
-@pytest.mark.parametrize("shape", [CHAIN, MESH, (2, 2, 3)])
-def test_edge_sums_by_in_edge_slots_equal_the_scatter(shape):
-    net = scenario(shape, "nonlinear").network
-    loop = _discrete.make_loop(net)
-    R = np.random.default_rng(3).normal(size=(net.dst.shape[0], 9))
+@pytest.mark.parametrize("shape", [CHAIN, MESH, (2, 2, 3), (3, 1, 4), "graph"])
+def test_edge_layouts_send_and_sum_like_the_edge_list(shape):
+    """Both per-edge layouts (a mesh's slots, the edge list of any digraph) against the
+    network's edges: sends are ``x[src]``, sums the scatter over ``dst``, padding slots zero."""
+    if shape == "graph":  # not a mesh: two leaders, in-degrees 1 to 3
+        edges = [(2, 0), (2, 1), (3, 2), (3, 0), (4, 3), (4, 1), (4, 2), (5, 4)]
+        g = fj.from_edges(6, edges, np.zeros((len(edges), 3)), leaders=(0, 1))
+        sc = scenario(MESH, "nonlinear")
+        net = fj.network(g, sc.network.plant, sc.network.ref)
+    else:
+        net = scenario(shape, "nonlinear").network
+    edges = _edges.make_edges(net)
+    assert isinstance(edges, _edges.EdgeList if shape == "graph" else _edges.MeshSlots)
+    rng = np.random.default_rng(3)
+    dst, src = np.asarray(net.dst), np.asarray(net.src)
+    R = rng.normal(size=(dst.size, 9))
     want = jax.ops.segment_sum(jnp.asarray(R), net.dst, num_segments=net.num_agents)
-    np.testing.assert_allclose(np.asarray(loop.edge_sum(jnp.asarray(R))), np.asarray(want), rtol=0, atol=1e-14)
-    assert loop.into.shape == (int(np.bincount(np.asarray(net.dst)).max()), net.num_agents)
+    laid = edges.of_network(jnp.asarray(R))
+    assert laid.shape == (edges.size, 9)
+    np.testing.assert_allclose(np.asarray(edges.sum(laid)), np.asarray(want), rtol=0, atol=1e-14)
+    x = rng.normal(size=(net.num_agents, 4))
+    sent = np.asarray(edges.send(jnp.asarray(x)))
+    pos = edges.positions()
+    np.testing.assert_array_equal(sent[pos], x[src])
+    pad = np.setdiff1d(np.arange(edges.size), pos)
+    np.testing.assert_array_equal(sent[pad], 0.0)
+    np.testing.assert_array_equal(np.asarray(laid)[pad], 0.0)
+    np.testing.assert_array_equal(np.asarray(edges.weight)[pos], np.asarray(net.inv_degree)[dst])
+    np.testing.assert_array_equal(np.asarray(edges.weight)[pad], 0.0)
 
 
 @pytest.mark.parametrize("kind", ["axis", "norm"])
@@ -273,8 +315,9 @@ def test_saturated_loop_is_solved_by_forward_substitution(kind):
     assert np.abs(want - drift).max() < np.abs(v).max() - 0.5  # saturation is active
     post = lambda m, dr, vv: dr + sat(vv + m)  # noqa: E731
     args = (jnp.asarray(drift), jnp.asarray(v))
+    w = loop.edges.of_network(jnp.asarray(w))  # the weights in the mesh's slots
     for solve in (loop.nonlinear, lambda *a: loop.levels.solve(a[0], a[1], post=a[2], args=a[3])):
-        got = np.asarray(solve(args[0], jnp.asarray(w), post, args))
+        got = np.asarray(solve(args[0], w, post, args))
         np.testing.assert_allclose(got, want, atol=1e-12)
 
 
@@ -287,7 +330,7 @@ def test_saturated_loop_gradient_is_finite_and_matches_differences():
     N = net.num_agents
     drift, v = jnp.asarray(rng.normal(size=(N, 3))), jnp.asarray(2 * rng.normal(size=(N, 3)))
     sat = fj.Saturation(1.5, "norm")
-    w = jnp.asarray(np.asarray(net.inv_degree)[np.asarray(net.dst)])
+    w = loop.edges.weight
 
     def f(scale):
         a = loop.nonlinear(drift, w, lambda m, dr, vv: dr + sat(vv + m), (drift, scale * v))

@@ -32,6 +32,23 @@ CASES = {
         fj.Comm(drop_prob=1e-12, packet_period=0.02),
         None,
     ),
+    # The same per-edge paths of the other modes (each edge holding its own values; a delayed
+    # packet at a step's end reading the next piece of the signals).
+    "delayed packets": (
+        dict(mode="delayed", delay=0.05, drop_prob=1e-12, packet_period=0.03),
+        fj.Comm("delayed", delay=0.05, drop_prob=1e-12, packet_period=0.03),
+        None,
+    ),
+    "sampled packets": (
+        dict(mode="sampled", sample_period=0.03, drop_prob=1e-12),
+        fj.Comm("sampled", sample_period=0.03, drop_prob=1e-12),
+        None,
+    ),
+    "estimated packets": (
+        dict(mode="estimated", filter_tau=0.05, drop_prob=1e-12, packet_period=0.02),
+        fj.Comm("estimated", filter_tau=0.05, drop_prob=1e-12, packet_period=0.02),
+        None,
+    ),
 }
 
 
