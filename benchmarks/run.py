@@ -331,6 +331,12 @@ Off the ideal network (`--only fixed`, 128x128, one orbit):
   by -32 % to +4 % with the same programs, so this run's other ratios (delayed 23.8x, sampled 51.1x,
   drops 8.9x, saturation 25.7x, the combination 16.0x) are flattered by a slow spell of the peer;
   only the estimated row's own time moved with the code.
+* 2026-12-17 21:07 UTC, after the per-edge values moved to mesh slots (ef3c709; the window change
+  below included, the delayed-with-drops window forcing not yet): drops 19.5 -> 13.6 s (15.8x; 12.8x
+  against the 18:18 peer time). The machine was slower than at 18:18 for the unchanged programs: the
+  peer took 7-47 % longer (delayed 80.3 -> 93.2 s, drops 173.6 -> 214.4 s) and ours 0-42 % (sampled
+  1.43 -> 2.03 s, saturation 7.81 -> 10.5 s; delayed, whose window shrank, stayed at 3.38 s). Ratios:
+  delayed 27.6x, sampled 51.4x, estimated 24.0x, drops 15.8x, saturation 22.2x, the combination 14.5x.
 
 A cold run of ours spends about 1.4 s importing jax and diffrax, 1 to 1.7 s in XLA's compile, and
 0.16 s in the solve. Ratios move between runs on this machine: the same job's time varies by up to 2x
@@ -827,6 +833,59 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
     wavefront solve of a 128x128 mesh takes 0.27 ms (1.06 us per wavefront); most of a drops
     evaluation (about 1.4 ms) is the per-edge gathers around it (what each edge holds, the in-edge
     sums), which a destination-major edge layout could make dense shifts.
+
+### Per-edge values in mesh slots (2026-12-17, 19:40-21:50 UTC)
+
+- Profile of the drops' evaluation (ideal links, `drop_prob` 0.1, 128x128): besides the wavefront
+  solve (0.27 ms), the per-edge arrays in the network's edge order cost most of it: what each edge
+  holds (`where(live, x[src], held)`, two (E, 3) gathers of 0.14-0.17 ms), the in-edge sums (one
+  gather per in-edge slot) and a large fused kernel reading them.
+- Kept (`formation_jax/_edges.py`): on a mesh the per-edge values are slot-major, slot k of agent i
+  the edge from i - e_k (S = D N slots, the lower faces padding that receives zeros). A send is D
+  zero-padded shifts of the grid, a sum over in-edges a sum over slots: no gathers. Other graphs keep
+  the edge list. The packets are still drawn per network edge in the network's order, so both
+  layouts see the same packets. With it:
+  - each agent's sum of what its edges that are down hold is formed at each packet (`held_sum`),
+    so an evaluation adds only the edges that are up (exactly the same sum on a 2-D mesh);
+  - sampled links with drops form their received forcing at the packets (it was formed at every
+    evaluation from the held samples);
+  - the delay buffer's window is 5 rows instead of 10 (the first node of a read moves by at most
+    one row over a step); a packet's read at a step's end, which may lie in the next piece of the
+    signals, gets a window of its own, and a window carries its piece.
+- Old (fd4a265) and new alternated, pinned to one core, best of 6 calls per process, best of 3
+  processes, 128x128, 0.3 h, 21 saves, ms per step:
+
+| setting | old | new |
+|---|---|---|
+| ideal, drops 0.1 | 6.54-7.70 | 5.39-5.96 |
+| estimated, drops 0.1 | 5.64 | 4.78 |
+| sampled, drops 0.1 | 2.72-2.84 | 1.34-1.51 |
+| delayed | 2.58-2.62 | 2.08-2.22 |
+| delayed, drops 0.1 | 17.5-17.9 | 16.4-16.7, then 12.9-14.0 |
+
+  One ideal-drops evaluation alone (jitted, best of 200): 1.46-1.56 -> 0.93-1.17 ms. Delayed links
+  with drops then formed every edge's delayed values at every evaluation (1.45 ms of a stage, of
+  which 0.6 ms the four padded shifts). Now the step's window also holds, row by row, the forcing the
+  edges that are up carry (linear in the rows; those edges change only at packets, where steps end),
+  and the stages read it like the forcing without drops: 16.4 -> 14.0 ms per step (ef3c709 against
+  this, best of 3 processes), and with shared gains and mass one sum of K q - F M^-1 p + a per row
+  instead of three: 14.2 -> 12.9 ms (interleaved in one process). The per-edge values are formed
+  at packets only. Per-agent gains and masses agree with the previous code to 1.8e-16.
+- Results: 72 lossy or saturated configurations (4x3 mesh with every mode x drops x saturation x
+  noise, saved and not; a chain; per-agent masses and gains; per-agent gains; model mismatch) agree
+  with the old code to 5.7e-14 of the largest value, their gradients to 2.1e-15; the delayed ones
+  with the 5-row window to 1.1e-13. The NumPy peer agrees as before, now also on delayed, sampled
+  and estimated links with packets (new cases in tests/test_peer.py).
+- Tried, not kept:
+  - what each edge holds formed slot by slot and then joined (so that a sum reads the parts): no
+    difference (5.95 / 5.76 against 6.04 / 5.73 ms per step);
+  - the means materialised (`_rows.materialized`) before the feedback: one evaluation 1.00-1.13 ->
+    1.14-1.26 ms, slower;
+  - the sum over slots as a reduction over a leading axis of size D: 3.5-3.6 ms per evaluation
+    against 1.1-1.2, much slower (XLA's CPU reductions);
+  - other forced materialisations against the identity dot (interleaved in one process): a
+    `lax.cond` on a runtime predicate 0.90 / 1.10 against 0.99 / 1.15 ms (within the noise), a
+    one-trip `while_loop` 1.14 / 1.35 ms (slower).
 """
 
 

@@ -198,7 +198,7 @@ class _Link(eqx.Module):
 
     solves_loop = False  # `Ideal` solves the acceleration loop instead of receiving a forcing
 
-    def window(self, hist, t):
+    def window(self, hist, d, t):
         return None
 
     def transmit(self, qm, pm, a):
@@ -322,18 +322,43 @@ class Delayed(_Link):
         P with t - H in [P H, (P + 1) H).  P = -1 is what was "sent" before t = 0."""
         return (jnp.floor(t / self.comm.delay + 1e-9) - 1).astype(jnp.int32)
 
-    def window(self, hist, t):
+    def window(self, hist, d, t):
         """The 5 buffer rows the reads of a (sub)step from ``t`` use (delayed reads in
         [t - H, t + dt - H] of the piece ``piece(t)``, by cubics through 4 nodes, see `read`), with
-        the index of the first.  The first node of a read moves by at most one row over a step, so
-        5 rows hold every read's 4 nodes.  Gathered once per step, so the RK4 stages never hold the
-        whole buffer (XLA then copied it twice per step to update it in place: 12.6 MB per step at
-        128x128).  A read in another piece (after the step's end crossed a multiple of H) needs a
-        window of its own."""
+        the index of the first and the piece.  The first node of a read moves by at most one row
+        over a step, so 5 rows hold every read's 4 nodes.  Gathered once per step, so the RK4
+        stages never hold the whole buffer (XLA then copied it twice per step to update it in
+        place: 12.6 MB per step at 128x128).  A read in another piece (after the step's end
+        crossed a multiple of H) needs a window of its own.
+
+        With drops the rows are each node's (q, v, a), and the window adds, row by row, the part
+        of the received forcing that the edges that are up carry (`Wiring.received_from_sums` of
+        the edge layout's ``sum_sent``): linear in the rows, and the edges that are up change only
+        at packets, where steps end, so the stages read that forcing like the forcing without
+        drops instead of forming every edge's delayed values (5 rows per step instead of 4
+        evaluations)."""
         P = self.piece(t)
         base = self._first_node(t - self.comm.delay, P)
         idx = jnp.mod(base + jnp.arange(5), self.slots)
-        return base, P, tuple(h[idx] for h in hist)
+        rows = tuple(h[idx] for h in hist)
+        if self.drops is not None:
+            live, sums, w = d["live"], self.drops.edges.sum_sent, self.wiring
+            net = w.net
+            if not w.gains.per_agent and not net.hetero_mass:
+                # Shared gains and mass commute with the sum: one sum of K q - F M^-1 p + a per row
+                # instead of three (12.9 against 14.2 ms per step at 128x128, drops 0.1).
+                inv = net.inv_degree[:, None]
+
+                def up(q, p, a):
+                    return inv * sums(live, _mv(w.K, q) - _mv(w.F, _mv(net.model.M_inv, p)) + a)
+
+            else:
+
+                def up(q, v, a):
+                    return w.received_from_sums(sums(live, q), sums(live, v), sums(live, a))
+
+            rows = rows + (jax.vmap(up)(*rows),)
+        return base, P, rows
 
     def _first_node(self, s, P):
         """The first of the 4 buffer nodes a read at ``s`` in piece ``P`` interpolates: the nodes
@@ -384,9 +409,14 @@ class Delayed(_Link):
         if self.drops is None:
             (f,) = self.read(win, t - self.comm.delay)
             return f, None, None
-        drops, sent = self.drops, self.read(win, t - self.comm.delay)
-        f = self.wiring.received_from_sums(*(drops.sum_of(d, x, j) for j, x in enumerate(sent)))
-        return f, None, jnp.concatenate(drops.over_edges(d, *sent), axis=1)  # the edges' values: for packets
+        # The forcing of the edges that are up (read from the window), plus the held edges' (constant
+        # between packets); what each edge holds now is only read at packets.
+        base, P, rows = win
+        sent = self.read((base, P, rows[:3]), t - self.comm.delay)
+        (f_up,) = self.read((base, P, rows[3:]), t - self.comm.delay)
+        n, held_sum = self.drops.n, d["held_sum"]
+        f = f_up + self.wiring.received_from_sums(*(held_sum[:, j * n : (j + 1) * n] for j in range(3)))
+        return f, None, jnp.concatenate(self.drops.over_edges(d, *sent), axis=1)
 
 
 class Sampled(_Link):

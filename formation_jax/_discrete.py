@@ -424,20 +424,20 @@ def rollout(
             split = within & (nxt < 1.0 - 1e-9)
             end = jnp.where(split, jnp.clip(nxt, 0.0, 1.0), 1.0)
             s = t + off * dt
-            win = link.window(hist, s)
+            win = link.window(hist, d, s)
             y2, aux = rk4(s, jnp.where(active, (end - off) * dt, 0.0), y, d, win)
             if ticks:  # the packet under `lax.cond`: one evaluation more in a step that has one
 
                 def packet(d):
                     # Its own window: at the step's end the reads may lie in the next piece.
-                    _, out = evaluate(t + end * dt, y2, d, link.window(hist, t + end * dt))
+                    _, out = evaluate(t + end * dt, y2, d, link.window(hist, d, t + end * dt))
                     return on_tick(d, out, ei)
 
                 d = jax.lax.cond(within, packet, lambda d: d, d)
             written, reached = off == 0.0, active & ~split
             ei, off = ei + within.astype(ei.dtype), jnp.where(split, end, 0.0)
         else:
-            y2, aux = rk4(t, dt, y, d, link.window(hist, t))
+            y2, aux = rk4(t, dt, y, d, link.window(hist, d, t))
         if hist is not None:
             slot = jnp.mod(k, plan.slots)
             sent = link.transmit(aux["qm"], aux["pm"], aux["a"])
@@ -479,13 +479,13 @@ def rollout(
             y, d, hist, k = carry[:4]
             if progress:
                 _progress.report_at(k // plan.stride, plan.num_saves, k / plan.num_steps)
-            _, out = evaluate(k * dt, y, d, link.window(hist, k * dt))
+            _, out = evaluate(k * dt, y, d, link.window(hist, d, k * dt))
             carry, _ = jax.lax.scan(grid_step, carry, None, length=plan.stride)
             return carry, (y["q"], y["p"], out["u"])
 
         carry, (qs, ps, us) = jax.lax.scan(block, carry, None, length=plan.num_saves - 1)
         y, d, hist = carry[0], carry[1], carry[2]
-        _, out = evaluate(carry[3] * dt, y, d, link.window(hist, carry[3] * dt))
+        _, out = evaluate(carry[3] * dt, y, d, link.window(hist, d, carry[3] * dt))
         result.update(
             q=jnp.concatenate([qs, y["q"][None]]),
             p=jnp.concatenate([ps, y["p"][None]]),

@@ -55,7 +55,7 @@ def test_delayed_reads_are_exact_for_cubics_within_a_piece_and_never_cross_a_jum
         P = link.piece(t)
         assert int(P) == 1
         step_start = dt * np.floor(t / dt + 1e-9)
-        win = link.window(hist, step_start)
+        win = link.window(hist, {}, step_start)
         assert int(win[1]) == 1  # the window's piece: the step start's
         (got,) = link.read(win, t - H)
         np.testing.assert_allclose(np.asarray(got)[0], [first(t - H), 2 * first(t - H)], rtol=0, atol=1e-12)
