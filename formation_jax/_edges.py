@@ -81,31 +81,29 @@ class MeshSlots(eqx.Module):
     def size(self) -> int:
         return len(self.axes) * int(np.prod(self.shape))
 
-    def send(self, x):
-        """(S, ...) each slot's sender's value: per slot k the grid of ``x`` shifted by one along
-        ``axes[k]`` (zeros on the lower face, where the slot is padding)."""
-        N = x.shape[0]
+    def _shifted(self, x):
+        """Per slot k, the grid of ``x`` (N, ...) shifted by one along ``axes[k]``, as (N, ...)
+        (zeros on the lower face, where the slot is padding)."""
         grid = x.reshape(self.shape + x.shape[1:])
-        out = []
         for k in self.axes:
             pad = [(0, 0)] * grid.ndim
             pad[k] = (1, 0)
-            out.append(jax.lax.slice_in_dim(jnp.pad(grid, pad), 0, self.shape[k], axis=k).reshape((N,) + x.shape[1:]))
-        return jnp.concatenate(out, axis=0)
+            yield jax.lax.slice_in_dim(jnp.pad(grid, pad), 0, self.shape[k], axis=k).reshape(x.shape)
+
+    def send(self, x):
+        """(S, ...) each slot's sender's value from per-agent ``x`` (N, ...)."""
+        return jnp.concatenate(list(self._shifted(x)), axis=0)
 
     def sum_sent(self, live, x):
         """``sum_{e: dst(e) = i, live_e} x_src(e)`` for every agent, (N, ...): slot by slot, the
         shifted grid where the slot is live, never the (S, ...) values of all edges (XLA on CPU
-        writes out a concatenation it could have read from its parts: 0.27 ms for (S, 3) at 128x128)."""
+        writes out a concatenation it could read from its parts: a 0.27 ms kernel for (S, 3) at
+        128x128 in the profile of delayed links with drops)."""
         N = x.shape[0]
-        grid = x.reshape(self.shape + x.shape[1:])
-        out = None
-        for c, k in enumerate(self.axes):
-            pad = [(0, 0)] * grid.ndim
-            pad[k] = (1, 0)
-            shifted = jax.lax.slice_in_dim(jnp.pad(grid, pad), 0, self.shape[k], axis=k).reshape(x.shape)
-            part = jnp.where(live[c * N : (c + 1) * N, None], shifted, 0.0)
-            out = part if out is None else out + part
+        parts = [jnp.where(live[c * N : (c + 1) * N, None], s, 0.0) for c, s in enumerate(self._shifted(x))]
+        out = parts[0]
+        for part in parts[1:]:
+            out = out + part
         return out
 
     def sum(self, R):
