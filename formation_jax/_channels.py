@@ -414,8 +414,7 @@ class Delayed(_Link):
         base, P, rows = win
         sent = self.read((base, P, rows[:3]), t - self.comm.delay)
         (f_up,) = self.read((base, P, rows[3:]), t - self.comm.delay)
-        n, held_sum = self.drops.n, d["held_sum"]
-        f = f_up + self.wiring.received_from_sums(*(held_sum[:, j * n : (j + 1) * n] for j in range(3)))
+        f = f_up + self.wiring.received_from_sums(*jnp.split(d["held_sum"], 3, axis=1))
         return f, None, jnp.concatenate(self.drops.over_edges(d, *sent), axis=1)
 
 
@@ -433,8 +432,7 @@ class Sampled(_Link):
 
     def _holding(self, held):
         """With drops, the state of edges holding ``held``: it and the forcing it gives."""
-        n, edges = self.drops.n, self.drops.edges
-        sums = (edges.sum(held[:, j * n : (j + 1) * n]) for j in range(3))
+        sums = jnp.split(self.drops.edges.sum(held), 3, axis=1)
         return {"held": held, "f": self.wiring.received_from_sums(*sums)}
 
     def receive(self, t, y, d, win, qm, pm):
@@ -469,7 +467,7 @@ class Estimated(_Link):
         drops, v = self.drops, w.to_v(pm)
         rq, rp, _ = drops.over_edges(d, qm, v)
         est = (rp - y["w"]) / tau  # per edge: each edge's filter
-        f = w.received_from_sums(drops.sum_of(d, qm, 0), drops.sum_of(d, v, 1), w.loop.edges.sum(est))
+        f = w.received_from_sums(drops.sum_of(d, qm, 0), drops.sum_of(d, v, 1), drops.edges.sum(est))
         return f, est, jnp.concatenate([rq, rp, est], axis=1)
 
 

@@ -26,6 +26,7 @@ import numpy as np
 
 from ._checks import device_array
 from ._loop import pad_row
+from .network import mesh_shifts
 
 __all__ = ["EdgeList", "MeshSlots", "make_edges", "edge_rows"]
 
@@ -91,8 +92,8 @@ class MeshSlots(eqx.Module):
             yield jax.lax.slice_in_dim(jnp.pad(grid, pad), 0, self.shape[k], axis=k).reshape(x.shape)
 
     def send(self, x):
-        """(S, ...) each slot's sender's value from per-agent ``x`` (N, ...)."""
-        return jnp.concatenate(list(self._shifted(x)), axis=0)
+        """(S, ...) each slot's sender's value from per-agent ``x`` (N, ...), zero on padding."""
+        return jnp.concatenate(list(mesh_shifts(x, self.shape)), axis=0)
 
     def sum_sent(self, live, x):
         """``sum_{e: dst(e) = i, live_e} x_src(e)`` for every agent, (N, ...): slot by slot, the
@@ -100,7 +101,7 @@ class MeshSlots(eqx.Module):
         writes out a concatenation it could read from its parts: a 0.27 ms kernel for (S, 3) at
         128x128 in the profile of delayed links with drops)."""
         N = x.shape[0]
-        parts = [jnp.where(live[c * N : (c + 1) * N, None], s, 0.0) for c, s in enumerate(self._shifted(x))]
+        parts = [jnp.where(live[c * N : (c + 1) * N, None], s, 0.0) for c, s in enumerate(mesh_shifts(x, self.shape))]
         out = parts[0]
         for part in parts[1:]:
             out = out + part

@@ -84,10 +84,9 @@ def make_loop(net: Network, comm: Comm | None = None, saturation: Saturation | N
     (the other modes have no loop; plain ideal uses the network's own solver).  With ``comm``
     None all are built."""
     ideal_loop = comm is None or (comm.mode == "ideal" and (comm.lossy or saturation is not None))
-    edges = make_edges(net) if comm is None or comm.lossy or ideal_loop else None
+    edges = make_edges(net) if ideal_loop or comm.lossy else None
     if not ideal_loop:
         return Loop(levels=None, chain_into=None, edges=edges)
-    E = int(np.asarray(net.dst).size)
     pos = np.append(edges.positions(), edges.size)  # network edge id (E: none) -> position in `edges`
 
     def relabel(ids):
@@ -102,7 +101,7 @@ def make_loop(net: Network, comm: Comm | None = None, saturation: Saturation | N
     levels = None
     if comm is None or (wave is None and not (chain is not None and saturation is None)):
         levels = _levels_of(net)
-        if levels is not None and E:
+        if levels is not None:
             levels = eqx.tree_at(lambda m: m.edges, levels, relabel(levels.edges))
     if comm is None:  # every structure (tests compare them)
         return Loop(levels=levels, chain_into=chain, wave=wave, edges=edges)

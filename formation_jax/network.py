@@ -44,6 +44,20 @@ from .references import reference_state
 __all__ = ["Network", "network"]
 
 
+def mesh_shifts(x, shape):
+    """Per non-singleton axis k of the mesh ``shape``, the agents' values ``x`` (N, ...) as their
+    successors along k see them: the grid shifted by one along k, zero on the lower face (where
+    no in-neighbour i - e_k exists), as (N, ...).  Zero-padded shifts are dense and fuse with
+    their producer and consumer, where a gather over the edges does not."""
+    grid = x.reshape(tuple(shape) + x.shape[1:])
+    for k, r in enumerate(shape):
+        if r == 1:
+            continue
+        pad = [(0, 0)] * grid.ndim
+        pad[k] = (1, 0)
+        yield jax.lax.slice_in_dim(jnp.pad(grid, pad), 0, r, axis=k).reshape(x.shape)
+
+
 class Network(eqx.Module):
     """A controlled formation.  Build it with `network`.
 
@@ -121,15 +135,9 @@ class Network(eqx.Module):
         and a segment sum over the edges.
         """
         if self.shape is not None:
-            grid = x.reshape(self.shape + x.shape[1:])
-            total = jnp.zeros_like(grid)
-            for k, r in enumerate(self.shape):
-                if r == 1:
-                    continue
-                pad = [(0, 0)] * grid.ndim
-                pad[k] = (1, 0)
-                total = total + jax.lax.slice_in_dim(jnp.pad(grid, pad), 0, r, axis=k)
-            s = total.reshape(x.shape)
+            s = jnp.zeros_like(x)
+            for shifted in mesh_shifts(x, self.shape):
+                s = s + shifted
         else:
             s = jax.ops.segment_sum(x[self.src], self.dst, num_segments=self.num_agents)
         return self.inv_degree[:, None] * s
