@@ -36,6 +36,13 @@ __all__ = [
 #: Validation initial states use seed + this offset (disjoint from training).
 VALIDATION_SEED_OFFSET = 10_000
 
+#: The largest step of a fixed-step (robust) training loss when neither ``dt`` nor ``train_dt`` is
+#: given, h: twice the simulator's default.  RK4 is fourth order, so the training loss moves by
+#: 3e-5 (delayed 0.05 h) and 1.2e-3 (estimated 0.05 h) of itself at the paper gains and by 1e-8 or
+#: less at tuned ones, and its gradient costs half as much (benchmarks/RESULTS.md).  Validation
+#: and the reported loss stay on the simulator's grid.
+TRAIN_DT = 0.01
+
 #: The optimisers (``TuneConfig.method``) and their convergence windows when ``window`` is not given.
 METHODS = ("lbfgs", "adam")
 DEFAULT_WINDOW = {"lbfgs": 5, "adam": 20}
@@ -93,7 +100,8 @@ class TuneConfig:
     noise_q: float = 0.0
     noise_p: float = 0.0
     noise_seed: int = 0
-    dt: float | None = None
+    dt: float | None = None  # the fixed-step simulator's largest step: validation, the reported loss
+    train_dt: float | None = None  # the training loss's; None: TRAIN_DT if `dt` is None, else `dt`
     max_link_gain: float | None = None  # hard limit on one link's peak gain (None: no limit)
     command: str = ""
 
@@ -118,6 +126,9 @@ class TuneConfig:
         for name, ok, want in checks:
             if not ok:
                 raise ValueError(f"`{name}` must be {want}, got {getattr(self, name)!r}")
+        t = self.train_dt
+        if t is not None and not (isinstance(t, (int, float)) and np.isfinite(t) and t > 0):
+            raise ValueError(f"`train_dt` (--train-dt) must be a positive number of hours, got {t!r}")
         if self.horizon is not None and not self.horizon > 0:
             raise ValueError(f"`horizon` must be > 0 hours, got {self.horizon}")
         if self.gains_kind not in ("shared", "per_agent", "field"):
@@ -152,6 +163,13 @@ class TuneConfig:
         return fj.cli.setting_from_args(self)
 
     @property
+    def training_dt(self) -> float | None:
+        """The training loss's largest step (`train_dt`, else `TRAIN_DT` or the given `dt`)."""
+        if self.train_dt is not None:
+            return float(self.train_dt)
+        return TRAIN_DT if self.dt is None else self.dt
+
+    @property
     def robust(self) -> bool:
         """True when the loss is measured off the paper's ideal network (fixed-step simulator)."""
         return fj.needs_discrete(*self.setting())
@@ -166,6 +184,7 @@ class TuneConfig:
         d = dict(d)
         d["mesh"] = tuple(d["mesh"])
         d.setdefault("method", "adam")  # runs stored before the method was a setting were Adam's
+        d.setdefault("train_dt", d.get("dt") or 0.005)  # ... and trained on the simulator's grid
         return cls(**d)
 
 
@@ -209,18 +228,22 @@ class Problem:
         self.t_final = t_final = sc.t_final if cfg.horizon is None else float(cfg.horizon)
         if cfg.robust:
             comm, saturation, noise = cfg.setting()
-            self.objective = RobustObjective(
-                fj.FixedStep(
+
+            def robust(dt):
+                model = fj.FixedStep(
                     sc.network,
                     comm,
                     t_final,
                     saturation=saturation,
                     noise=noise,
-                    dt=cfg.dt,
+                    dt=dt,
                     rho=cfg.rho,
                     max_steps=sys.maxsize,  # `tune` checked the run against its own budget
                 )
-            )
+                return RobustObjective(model)
+
+            self.objective = robust(cfg.dt)  # validation and what the run reports
+            self.train_objective = robust(cfg.training_dt)
         else:
             self.objective = Objective(
                 sc.network,
@@ -231,17 +254,19 @@ class Problem:
                 max_steps=cfg.max_steps,
                 checkpoints=cfg.checkpoints,
             )
+            self.train_objective = self.objective
         q, p = sc.initial_states(cfg.seed, cfg.batch)
         self.train = (shard_batch(q, "batch (--batch)"), shard_batch(p, "batch (--batch)"))
         q, p = sc.initial_states(cfg.seed + VALIDATION_SEED_OFFSET, cfg.val_batch)
         self.val = (shard_batch(q, "val_batch (--val-batch)"), shard_batch(p, "val_batch (--val-batch)"))
-        obj, par = self.objective, self.param
+        obj, train_obj, par = self.objective, self.train_objective, self.param
         mu = cfg.barrier
 
         def train_loss(th, q0, p0):
-            return obj(par.gains(th), q0, p0)
+            return train_obj(par.gains(th), q0, p0)
 
         self._vg = jax.jit(jax.value_and_grad(train_loss))
+        self._v = jax.jit(train_loss)
         # The barrier depends on the gains alone: its own program, on one device.  Inside the
         # program of a batch sharded over several CPU devices its gradient (eigvalsh and complex
         # solves, replicated on every device) never returned (benchmarks/RESULTS.md).
@@ -254,8 +279,15 @@ class Problem:
                 self.value_and_grad, self.optimizer, self.gains_of, cfg.margin_floor, cfg.max_shrink, link=self.link
             )
         else:
+            # A fixed-step loss's gradient costs about ten forward solves: the line search tries
+            # candidates by their loss alone (the adaptive loss's gradient costs about two).
             self.tuner = guarded_lbfgs(
-                self.value_and_grad, self.gains_of, cfg.margin_floor, cfg.max_shrink, link=self.link
+                self.value_and_grad,
+                self.gains_of,
+                cfg.margin_floor,
+                cfg.max_shrink,
+                link=self.link,
+                value=self.value if cfg.robust else None,
             )
 
     def gains_of(self, theta):
@@ -268,6 +300,13 @@ class Problem:
             return loss, grad
         b, gb = self._barrier_vg(np.asarray(theta))  # on this process's default device
         return loss + np.asarray(b), grad + np.asarray(gb)
+
+    def value(self, theta) -> float:
+        """The training loss alone (as `value_and_grad`'s)."""
+        loss = float(self._v(theta, *self.train))
+        if self._barrier_vg is None:
+            return loss
+        return loss + float(self._barrier_vg(np.asarray(theta))[0])
 
     def validation_loss(self, theta) -> float:
         return float(self._val(theta, *self.val))

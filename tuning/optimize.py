@@ -19,7 +19,15 @@ import time
 import numpy as np
 
 import formation_jax as fj
-from tuning._tune import DEFAULT_WINDOW, METHODS, VALIDATION_SEED_OFFSET, TuneConfig, most_square_mesh, tune
+from tuning._tune import (
+    DEFAULT_WINDOW,
+    METHODS,
+    TRAIN_DT,
+    VALIDATION_SEED_OFFSET,
+    TuneConfig,
+    most_square_mesh,
+    tune,
+)
 from tuning.sharding import batch_sharding
 
 
@@ -75,6 +83,13 @@ def build_parser():
     ap.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR")
     ap.add_argument("--no-plot", action="store_true", help="skip tuning.png")
     fj.cli.add_setting_args(ap)
+    ap.add_argument(
+        "--train-dt",
+        type=float,
+        default=None,
+        help=f"largest step of a non-ideal training loss, h (default {TRAIN_DT:g}, or --dt if given); "
+        "validation and the reported loss use --dt",
+    )
     ap.add_argument(
         "--max-steps", type=int, default=None, help="step budget of a fixed-step loss, refused beforehand (1000000)"
     )
@@ -165,6 +180,7 @@ def _config_from_args(args, argv) -> TuneConfig:
         atol=args.atol,
         barrier=args.barrier,
         truth=args.truth,
+        train_dt=args.train_dt,
         **{k: getattr(args, k) for k in _SETTING_FIELDS},
         command=" ".join(["python -m tuning.optimize", *map(shlex.quote, argv)]),
     )
@@ -270,6 +286,8 @@ def run(argv=None) -> int:
         comm, saturation, noise = cfg.setting()
         where = comm.describe() + ("" if saturation is None else f", umax {saturation.umax}")
         where += "" if noise is None else f", noise q {noise.q_std} p {noise.p_std}"
+        if cfg.robust:
+            where += f", training step <= {cfg.training_dt:g} h"
         if main:
             print(
                 f"tuning mesh {'x'.join(map(str, cfg.mesh))} ({cfg.model}), comm {where}, {cfg.steps} steps, "

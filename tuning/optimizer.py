@@ -159,6 +159,7 @@ def guarded_lbfgs(
     link=None,
     memory: int = 10,
     c1: float = 1e-4,
+    value: Callable | None = None,
 ) -> Tuner:
     """L-BFGS with a feasibility-guarded backtracking line search (same `Tuner` pair as `guarded`).
 
@@ -176,6 +177,11 @@ def guarded_lbfgs(
     (steepest descent next), and ``StepInfo.accepted`` is False; a second refusal in a row means
     that no feasible step lowers the loss from here.  ``TunerState.opt_state`` is
     ``(lbfgs state, d)``.
+
+    ``value(theta) -> loss``, if given, is the loss alone (equal to ``value_and_grad``'s loss):
+    the line search then tries candidates by their loss and takes the gradient of the one it
+    accepts only.  That pays where the gradient costs many forward solves (the fixed-step loss's
+    is about ten) and the line search often backtracks.
     """
     if memory < 1:
         raise ValueError(f"`memory` must be >= 1, got {memory!r}")
@@ -202,6 +208,10 @@ def guarded_lbfgs(
             feas = check_feasible(gains_of(cand), margin_floor, M, link)
             if not feas.ok:
                 continue
+            if value is not None:
+                loss_f = float(value(cand))
+                if not (np.isfinite(loss_f) and loss_f <= loss0 + c1 * a * slope):
+                    continue
             loss, grad = value_and_grad(cand)
             loss_f = float(loss)
             if not (np.isfinite(loss_f) and bool(jnp.all(jnp.isfinite(grad)))):
