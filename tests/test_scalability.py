@@ -12,7 +12,7 @@ import scipy.linalg
 
 import formation_jax as fj
 from formation_jax import scalability
-from tuning._tune import TuneConfig, _problem, tune
+from tuning._tune import BARRIER_FRACTION, TRAIN_DT, TuneConfig, _problem, tune
 from tuning.optimize import run as optimize_run
 
 
@@ -82,6 +82,19 @@ def test_robust_tuning_uses_the_setting():
     np.testing.assert_allclose(prob.validation_loss(prob.theta0()), direct, rtol=1e-12)
     ideal = _problem(TuneConfig(**{**ROBUST, "comm": "ideal", "filter_tau": None}))
     assert abs(ideal.validation_loss(ideal.theta0()) - direct) > 1e-4  # the setting changes the loss
+    # Training runs on the coarser grid (TRAIN_DT), validation on the simulator's.
+    assert cfg.training_dt == TRAIN_DT == 0.01
+    assert prob.objective.model.plan.dt <= 0.005 < 0.0099 < prob.train_objective.model.plan.dt <= 0.01
+    coarse = fj.FixedStep(sc.network, fj.Comm("estimated", filter_tau=0.05), 2.0, dt=TRAIN_DT)
+    q, p = prob.train
+    train = float(jnp.mean(jax.vmap(lambda a, b: coarse(sc.gains, a, b)["loss"])(q, p)))
+    np.testing.assert_allclose(float(prob._v(prob.theta0(), q, p)), train, rtol=1e-12)
+    # The barrier's weight: 1/60 of the starting training loss unless given.
+    start = float(prob._v(prob.theta0(), q, p))
+    assert prob.barrier_weight == pytest.approx(BARRIER_FRACTION * start, rel=1e-12) and 1e-3 < start / 60
+    assert _problem(TuneConfig(**ROBUST, barrier=2e-3)).barrier_weight == 2e-3
+    assert TuneConfig(**ROBUST, dt=0.002).training_dt == 0.002  # a given --dt is used for both
+    assert TuneConfig(**ROBUST, dt=0.002, train_dt=0.004).training_dt == 0.004
     res = tune(cfg)
     assert res.feasibility.ok and res.loss_final <= res.loss_initial
     assert res.c_n_start is not None and res.c_n_final is not None
@@ -92,6 +105,12 @@ def test_robust_config_errors_name_the_flag(capsys):
         TuneConfig(comm="delayed")
     assert optimize_run(["--comm", "sampled", "--out", "/nonexistent/never"]) == 2
     assert "--sample-period must be a positive" in capsys.readouterr().err
+    delayed = ["--comm", "delayed", "--delay", "0.05", "--out", "/nonexistent/never"]
+    assert optimize_run([*delayed, "--train-dt", "-1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "`train_dt` (--train-dt) must be a positive number of hours, got -1.0" in err
+    assert optimize_run([*delayed, "--barrier", "-0.5"]) == 2
+    assert "`barrier` (--barrier) must be a number >= 0, got -0.5" in capsys.readouterr().err
 
 
 @pytest.mark.slow  # ~80 s: 20 robust steps, then a chain of 128 under the same setting

@@ -363,6 +363,46 @@ def test_lbfgs_finds_a_known_minimum_and_keeps_every_iterate_feasible():
     assert check_feasible(par.gains(state.theta), 1e-3).margin < 2e-3  # it went to the boundary
 
 
+def test_lbfgs_line_search_by_loss_alone_takes_the_same_steps_with_one_gradient_each():
+    """guarded_lbfgs(value=...): candidates tried by their loss alone give the same iterates as
+    candidates tried with their gradient, and the gradient is taken once per accepted step."""
+    from tuning.optimizer import guarded_lbfgs
+
+    par = params.shared(3)
+    g = fj.paper_gains()
+    start = jnp.asarray(par.theta(g))
+    target = jnp.asarray(par.theta(fj.Gains(1.5 * g.K, g.Jbar, 1.3 * g.Rbar)))
+    steep = _quadratic(par, target, cond=1e3)  # unit steps overshoot: the line search backtracks
+
+    def vg(th):
+        v, grad = steep(th)
+        return 50.0 * v, 50.0 * grad
+
+    calls = {"vg": 0, "v": 0}
+
+    def counted_vg(th):
+        calls["vg"] += 1
+        return vg(th)
+
+    def value(th):
+        calls["v"] += 1
+        return vg(th)[0]
+
+    runs = []
+    for kw in ({}, {"value": value}):
+        tuner = guarded_lbfgs(counted_vg, par.gains, margin_floor=1e-3, **kw)
+        calls.update(vg=0, v=0)
+        state, infos = tuner.init(start), []
+        for _ in range(25):
+            state, info = tuner.update(state)
+            infos.append(info)
+        runs.append((state.theta, [i.shrinks for i in infos], [i.accepted for i in infos], dict(calls)))
+    (th0, sh0, acc0, c0), (th1, sh1, acc1, c1) = runs
+    assert sh0 == sh1 and acc0 == acc1 and sum(sh0) > 0, sh0
+    np.testing.assert_array_equal(np.asarray(th0), np.asarray(th1))
+    assert c1["vg"] == 1 + sum(acc1) < c0["vg"] and c1["v"] > 0  # init + one per accepted step
+
+
 def test_convergence_criterion():
     """converged(): the training loss fell by at most tol (relative) over the last window steps,
     each accepted at its full length."""

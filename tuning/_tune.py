@@ -43,6 +43,14 @@ VALIDATION_SEED_OFFSET = 10_000
 #: and the reported loss stay on the simulator's grid.
 TRAIN_DT = 0.01
 
+#: The contractivity barrier's weight when ``barrier`` is not given, as a fraction of the training
+#: loss at the starting gains (1/60: the 1e-3 the paper's setting was tuned with, 0.061 x 1/60).
+#: The losses of the settings differ twenty-fold (0.061 ideal, 1.09 with 0.05 h delays), and a
+#: weight fixed in absolute terms left the delayed run next to the boundary, where the barrier's
+#: H-infinity peaks meet and the line search crawled: 200 steps without converging at 1e-3,
+#: converged after 92 at 0.018 (benchmarks/RESULTS.md).
+BARRIER_FRACTION = 1.0 / 60.0
+
 #: The optimisers (``TuneConfig.method``) and their convergence windows when ``window`` is not given.
 METHODS = ("lbfgs", "adam")
 DEFAULT_WINDOW = {"lbfgs": 5, "adam": 20}
@@ -85,7 +93,7 @@ class TuneConfig:
     max_steps: int = 4096
     checkpoints: int | None = None  # given: the checkpointed reverse pass with this many (see Objective)
     max_shrink: int = 6
-    barrier: float = 1e-3
+    barrier: float | None = None  # the barrier's weight; None: BARRIER_FRACTION x the starting training loss
     # The setting the loss is measured in (robust tuning); defaults are the paper's ideal network.
     truth: str | None = None
     comm: str = "ideal"
@@ -126,6 +134,9 @@ class TuneConfig:
         for name, ok, want in checks:
             if not ok:
                 raise ValueError(f"`{name}` must be {want}, got {getattr(self, name)!r}")
+        b = self.barrier
+        if b is not None and not (isinstance(b, (int, float)) and np.isfinite(b) and b >= 0):
+            raise ValueError(f"`barrier` (--barrier) must be a number >= 0, got {b!r}")
         t = self.train_dt
         if t is not None and not (isinstance(t, (int, float)) and np.isfinite(t) and t > 0):
             raise ValueError(f"`train_dt` (--train-dt) must be a positive number of hours, got {t!r}")
@@ -208,6 +219,7 @@ class TuneResult:
     # shared gains in the paper's setting: `expected_loss` of the start and returned gains and
     # `best_identical_gains`' loss (keys start, final, best); None elsewhere
     expected: dict | None = None
+    barrier_weight: float | None = None  # the contractivity barrier's weight in the training loss
 
 
 class Problem:
@@ -260,13 +272,18 @@ class Problem:
         q, p = sc.initial_states(cfg.seed + VALIDATION_SEED_OFFSET, cfg.val_batch)
         self.val = (shard_batch(q, "val_batch (--val-batch)"), shard_batch(p, "val_batch (--val-batch)"))
         obj, train_obj, par = self.objective, self.train_objective, self.param
-        mu = cfg.barrier
 
         def train_loss(th, q0, p0):
             return train_obj(par.gains(th), q0, p0)
 
         self._vg = jax.jit(jax.value_and_grad(train_loss))
         self._v = jax.jit(train_loss)
+        mu = cfg.barrier
+        if mu is None:  # relative to the loss at the start (the same on --resume)
+            th0 = self.theta0()
+            start = self._v(th0, *self.train) if cfg.robust else self._vg(th0, *self.train)[0]
+            mu = BARRIER_FRACTION * abs(float(start))
+        self.barrier_weight = float(mu)
         # The barrier depends on the gains alone: its own program, on one device.  Inside the
         # program of a batch sharded over several CPU devices its gradient (eigvalsh and complex
         # solves, replicated on every device) never returned (benchmarks/RESULTS.md).
@@ -576,5 +593,6 @@ def tune(
         config=cfg,
         stopped=stopped,
         steps_run=int(state.step),
+        barrier_weight=prob.barrier_weight,
         **extra,
     )

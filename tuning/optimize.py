@@ -72,7 +72,12 @@ def build_parser():
     ap.add_argument(
         "--max-link-gain", type=float, default=None, help="hold every accepted iterate to a peak link gain <= this"
     )
-    ap.add_argument("--barrier", type=float, default=d.barrier, help="weight of the smooth contractivity barrier")
+    ap.add_argument(
+        "--barrier",
+        type=float,
+        default=None,
+        help="weight of the smooth contractivity barrier (default 1/60 of the starting training loss)",
+    )
     ap.add_argument("--gains-kind", default=d.gains_kind, choices=("shared", "per_agent", "field"))
     ap.add_argument("--field-degree", type=int, default=d.field_degree, help="polynomial degree of gain fields")
     ap.add_argument("--val-every", type=int, default=d.val_every, help="validate every this many steps")
@@ -209,6 +214,7 @@ def write_outputs(out_dir, result, plot=True):
         batch=cfg.batch,
         val_batch=cfg.val_batch,
         margin_floor=cfg.margin_floor,
+        barrier_weight=result.barrier_weight,
         max_link_gain=cfg.max_link_gain,
         link_peak_gain=None if cfg.max_link_gain is None else result.feasibility.link_gain,
         setting=fj.cli.setting_to_json(*cfg.setting()),
