@@ -519,6 +519,7 @@ def test_cli_writes_gains_and_replays(tmp_path, capsys):
     assert len(rows) == 1 + 1 + 4
     assert data["stopped"] == "step limit" and data["steps_run"] == data["step_limit"] == 4
     assert data["convergence"] == {"tol": 1e-3, "window": 5} and data["method"] == "lbfgs"
+    assert data["barrier_weight"] == pytest.approx(data["loss_initial"] / 60, rel=0.5)  # of the training loss
     printed = capsys.readouterr().out
     assert "stopped at the step limit (4 steps), not converged" in printed
     # Shared gains in the paper's setting: the closed-form expected loss against the optimum's.

@@ -288,7 +288,16 @@ class Problem:
         # program of a batch sharded over several CPU devices its gradient (eigvalsh and complex
         # solves, replicated on every device) never returned (benchmarks/RESULTS.md).
         self._barrier_vg = jax.jit(jax.value_and_grad(lambda th: barrier(par.gains(th), mu))) if mu > 0 else None
-        self._val = jax.jit(lambda th, q0, p0: obj(par.gains(th), q0, p0))
+        if cfg.robust:  # the validation loss and the worst c_N, one program for both
+
+            def validate(th, q0, p0):
+                out = jax.vmap(lambda q, p: obj.model(par.gains(th), q, p))(q0, p0)
+                loss = jnp.where(jnp.isfinite(out["loss"]), out["loss"], jnp.inf)  # as RobustObjective
+                return jnp.mean(loss), jnp.max(out["c_N"])
+
+            self._val = jax.jit(validate)
+        else:
+            self._val = jax.jit(lambda th, q0, p0: (obj(par.gains(th), q0, p0), jnp.nan))
         self.link = None if cfg.max_link_gain is None else (cfg.setting()[0], float(cfg.max_link_gain))
         if cfg.method == "adam":
             self.optimizer = make_optimizer(cfg.lr, cfg.schedule, cfg.steps)
@@ -326,13 +335,11 @@ class Problem:
         return loss + float(self._barrier_vg(np.asarray(theta))[0])
 
     def validation_loss(self, theta) -> float:
-        return float(self._val(theta, *self.val))
+        return float(self._val(theta, *self.val)[0])
 
-    def validation_amplification(self, gains: fj.Gains) -> float:
+    def validation_amplification(self, theta) -> float:
         """Worst c_N over the validation states in the loss's (non-ideal) setting."""
-        model = self.objective.model
-        c = jax.vmap(lambda q, p: model(gains, q, p)["c_N"])(*self.val)
-        return float(jnp.max(c))
+        return float(self._val(theta, *self.val)[1])
 
     def theta0(self):
         return jnp.asarray(self.param.theta(self.start_gains, self.scenario.graph.num_agents))
@@ -578,8 +585,8 @@ def tune(
         extra["expected"] = _expected_losses(cfg, prob.gains_of(prob.theta0()), gains, prob.t_final)
     if cfg.robust:
         extra.update(
-            c_n_start=prob.validation_amplification(prob.gains_of(prob.theta0())),
-            c_n_final=prob.validation_amplification(gains),
+            c_n_start=prob.validation_amplification(prob.theta0()),
+            c_n_final=prob.validation_amplification(best_theta),
         )
     return TuneResult(
         gains=gains,

@@ -226,6 +226,7 @@ def write_outputs(out_dir, result, plot=True):
     if cfg.robust:
         meta["c_N_start"] = result.c_n_start
         meta["c_N_final"] = result.c_n_final
+        meta["train_dt"] = cfg.training_dt
     if plot:
         from tuning.plotting import tuning_figure
 
