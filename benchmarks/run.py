@@ -886,6 +886,74 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   - other forced materialisations against the identity dot (interleaved in one process): a
     `lax.cond` on a runtime predicate 0.90 / 1.10 against 0.99 / 1.15 ms (within the noise), a
     one-trip `while_loop` 1.14 / 1.35 ms (slower).
+
+### Robust tuning: what held the delayed run back (2026-12-17, 22:25-23:10 UTC)
+
+- Before: `python -m tuning.optimize --agents 64 --comm delayed --delay 0.05` stalled after 154
+  steps at validation loss 0.579, in 178 s (1.15 s per step). Its line search made 376 trials, and
+  each one that passed the checks cost a full gradient (about ten forward solves), refused or not.
+- The Hessian of the training loss (central differences of the gradient, the 15 shared-gain
+  parameters, `/tmp` script): at the paper gains two eigenvalues of 38 and 76, the rest between
+  -2e-3 and 6e-2; at the stall 182 and 334 against -0.15 to 5. The two stiff ones are the
+  contractivity barrier's: its own Hessian has them (38 and 76 at the start, where 1 - h = 0.016).
+- Along the barrier's own descent direction its curvature fell from 47 to 7 between steps of 0.003
+  and 0.03, so the barrier is not smooth there:
+  - the largest sigma(w) of the frequency grid moves from one grid point to the next;
+  - the tuner equalises peaks (three of height 1.14421 at 0.135, 0.486 and 1.744 rad/h at one
+    iterate);
+  - resonances narrower than the grid's spacing appear and vanish (the barrier was +inf at steps
+    of 3e-4 to 3e-3 and finite again at 0.03).
+- Tried, not kept: the barrier's peak refined by golden section between its grid neighbours, each
+  pole of F_d bracketing a search of its own, and a soft maximum over the peaks (temperature 3e-3).
+  It raised the paper gains' h from 0.98375 to 0.98660 and did not help. A prototype (dense BFGS
+  with the barrier's Hessian exact and a secant update for the loss, and a line search on the loss
+  alone) still crawled after 17-22 steps, at 0.854-0.895. The kinks where peaks meet remain, on the
+  scale of the temperature.
+- Kept: the line search tries candidates by their loss alone (`guarded_lbfgs(value=...)`, robust
+  runs only) and takes the gradient of the accepted one. Where the gradient costs about two forward
+  solves (the adaptive loss of the ideal setting) it is not used.
+- Kept: the training loss runs on a 0.01 h grid (`TRAIN_DT`, `--train-dt`). Validation and the
+  reported loss stay on the simulator's 0.005 h.
+  - The training loss moved by 3.3e-5 (delayed 0.05 h) and 1.2e-3 (estimated 0.05 h) of itself at
+    the paper gains, and by 5.5e-10 and 2.3e-8 at a tuned point.
+  - 0.025 h (allowed for the estimated setting) moved it by 32 % at the paper gains (their fast
+    pole against RK4's step), so it is not used.
+  - Gradient 0.995 -> 0.514 s (delayed), 0.545 -> 0.256 s (estimated); forward 0.111 -> 0.062 s.
+  - Then the delayed run took 200 steps in 120 s (0.58 s per step) to 0.4715, at the step limit; the
+    estimated one converged after 23 steps in 19.3 s (44 s before) to 0.048136 (0.048115 before).
+- Tried: two CPU devices for the batch (`XLA_FLAGS=--xla_force_host_platform_device_count=2`):
+  1.01 s per step against 0.46, slower.
+- The barrier's weight, delayed run, one run each:
+
+  | weight | stopped | steps | wall s | validation loss |
+  |---|---|---|---|---|
+  | 0 | stalled at the hard constraint | 16 | 16.9 | 0.956 |
+  | 1e-3 (the old default) | step limit | 200 | 120 | 0.4715 |
+  | 1e-2 | converged | 108 | 76.4 | 0.4758 |
+  | 0.018 | converged | 92 | 61.0 | 0.4679 |
+  | 0.03 | converged | 80 | 60.5 | 0.4682 |
+
+  A stronger barrier keeps the iterate away from the boundary, where the peaks meet. The losses
+  of the settings differ twenty-fold (0.061 ideal, 0.082 estimated, 1.09 delayed at the paper
+  gains), so a weight fixed in absolute terms is a different trade-off in each.
+- Kept: the weight is 1/60 of the training loss at the start (`BARRIER_FRACTION`; `--barrier`
+  still sets it outright). That is 1.01e-3 in the paper's setting (1e-3 before), 1.4e-3 estimated
+  and 0.018 delayed.
+- `--only tuning` afterwards (23:00 UTC, the table above):
+  - ideal: 0.55 % (L-BFGS) and 0.56 % (Adam) above the optimum;
+  - estimated: converged in 21.4 s (L-BFGS) and 50.3 s (Adam);
+  - delayed: converged after 110 steps in 65.6 s (L-BFGS) to 0.4676, and Adam after 144 steps in
+    70.2 s to 0.4489. Both are over the 60 s target.
+- Where the delayed run's time goes (cProfile of the same run, 85 s under the profiler):
+  - 111 gradients at 0.50-0.55 s each: 55 s;
+  - 147 loss-only trials at 0.065 s: 9.6 s;
+  - compilation 4.4 s;
+  - 12 validations at 0.25 s;
+  - 180 feasibility checks at 14 ms.
+  The training loss still fell 5 % between steps 70 and 110, so the run needs its hundred steps.
+  What is left is the gradient, 7.5x its forward solve.
+- Since then the validation loss and c_N are one program (they were two compilations of the same
+  simulation, 1.4 and 2.0 s).
 """
 
 
