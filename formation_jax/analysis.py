@@ -183,7 +183,8 @@ def contractivity_margin(gains: Gains, M=None, eps=None) -> tuple[float, float]:
     above at each eps, the returned margin (every agent's minimum at the eps found) is the largest
     over all the eps the search visited; on the tests' gain sets it equals the search over every
     agent to the last digit.  At N = 16384 it costs a few evaluations of every agent instead of
-    about 130 (0.6 s instead of 32 s, benchmarks/RESULTS.md).
+    about 130 (0.6 s instead of 32 s, benchmarks/RESULTS.md); when the eps found is the grid's first
+    point, that evaluation of every agent is the one the candidates were chosen by.
     """
     grid = EPS_GRID if eps is None else np.asarray(eps, dtype=float).ravel()
     if np.any(grid <= 0):
@@ -192,11 +193,12 @@ def contractivity_margin(gains: Gains, M=None, eps=None) -> tuple[float, float]:
     agents = _distinct(gains, M)
     if agents.count <= 2 * CANDIDATES:
         return _search(lambda e: _score(*agents.at(e)), grid, refine)
-    low, _ = agents.at(float(grid[0]))
-    cand = np.argsort(low, kind="stable")[:CANDIDATES]
+    first = agents.at(float(grid[0]))
+    cand = np.argsort(first[0], kind="stable")[:CANDIDATES]
     while True:
         best, best_eps = _search(lambda e, c=cand: _score(*agents.at(e, c)), grid, refine)
-        low, radius = agents.at(best_eps)
+        # Every agent at the eps found (often the grid's first point, already evaluated).
+        low, radius = first if best_eps == float(grid[0]) else agents.at(best_eps)
         every = _score(low, radius)
         # An agent outside the candidates lower at that eps: the lowest ones join the search.
         more = np.union1d(cand, np.argsort(low, kind="stable")[:CANDIDATES])
