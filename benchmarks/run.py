@@ -954,6 +954,26 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   What is left is the gradient, 7.5x its forward solve.
 - Since then the validation loss and c_N are one program (they were two compilations of the same
   simulation, 1.4 and 2.0 s).
+
+### The explicit loop and the contractivity check, rerun (2026-12-17, 23:20-23:30 UTC)
+
+- `contractivity_margin` of per-agent gains: the search chooses its candidates by evaluating every
+  agent at the grid's first eps. When the eps it finds is that same point, that evaluation is now
+  the final check too; before, a second evaluation of every agent repeated it.
+  - 128x128, `--gain-spread 0.2`: 0.74 -> 0.45 s (best of 3, one process), the same margin.
+  - `--only contractivity`: 0.448 s at spread 0.2 and 0.786 s at spread 0.05. At 0.05 the eps found
+    is 2.1e-4, not the grid's first point, so nothing is reused.
+- `--only explicit` at 23:25 UTC (the table above): compiled solve 37.9x, 30.4x and 13.1x the peer;
+  whole process 4.1x, 3.2x and 3.2x. The whole-process ratios for masses and for the CW model are
+  close to the 3x target.
+- Why the solve is faster than in the run at 13:23 UTC (0.70 against 1.42 s with per-agent gains,
+  while the peer took 26.5 against 29.4 s): not the code.
+  - `fj.solve` of the 201 saves at 40bbf97 (13:27) and at this commit, alternated in separate
+    processes: 0.74 / 0.73 s against 0.74 / 0.77 s.
+  - So the 13:23 run was slowed by the machine. A busy core costs JAX's two threads more than the
+    peer's one.
+- The whole process writes out.npz, 316 MB for 201 saves at 128x128. That takes 0.83 s (cProfile);
+  the peer's command writes no file.
 """
 
 
