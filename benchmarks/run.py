@@ -974,6 +974,14 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
     peer's one.
 - The whole process writes out.npz, 316 MB for 201 saves at 128x128. That takes 0.83 s (cProfile);
   the peer's command writes no file.
+- `--only fixed` at 23:32-00:00 UTC (the table above; the delayed-with-drops window forcing,
+  60f8a65, is in it): delayed 34.2x, sampled 25.6x, estimated 23.2x, drops 13.5x, saturation
+  27.1x, delayed + saturation + noise 12.7x; whole process 6.2x to 15.6x. The peer took 25-35 %
+  less than at 21:07 (drops 139.8 against 214.4 s), so drops moved from 15.8x to 13.5x although
+  our time fell from 13.6 to 10.3 s. Drops and the combination stay under the 20x target.
+- The sampled row took 3.07 s against 2.03 s at 21:07, while every other row of ours got faster.
+  The code did not change it: ef3c709 (the 21:07 run) and this commit, alternated, pinned to one
+  core, 128x128 over 1 h, 0.945 and 0.944 ms per step (estimated 2.25 and 2.22).
 """
 
 
