@@ -955,7 +955,7 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
 - Since then the validation loss and c_N are one program (they were two compilations of the same
   simulation, 1.4 and 2.0 s).
 
-### The explicit loop and the contractivity check, rerun (2026-12-17, 23:20-23:30 UTC)
+### Reruns: the explicit loop, the contractivity check, the fixed-step table (2026-12-17 23:20 to 12-18 00:00 UTC)
 
 - `contractivity_margin` of per-agent gains: the search chooses its candidates by evaluating every
   agent at the grid's first eps. When the eps it finds is that same point, that evaluation is now
