@@ -131,6 +131,28 @@ class _Agents:
         ev = np.linalg.eigvals(self.matrix(eps, idx))
         return np.abs(ev.real).min(axis=-1), np.abs(ev).max(axis=-1)
 
+    def scores(self, grid, idx=None) -> np.ndarray:
+        """`_score` at every eps of ``grid`` (the same numbers as one `at` per eps), with the
+        matrices of all of them in one `eigvals` call where they fit in GRID_MATRICES."""
+        grid = np.asarray(grid, dtype=float)
+        count = self.count if idx is None else len(idx)
+        if grid.size * count > GRID_MATRICES:
+            return np.array([_score(*self.at(e, idx)) for e in grid])
+        sel = slice(None) if idx is None else idx
+        top, right, eta = self.top[sel], self.right[sel], self.eta[sel]
+        m, E = self.m, grid.size
+        lower = np.zeros((E,) + right.shape[:1] + (m, m))
+        lower[..., np.arange(m), np.arange(m)] = -(eta[None, :] + grid[:, None])[..., None]
+        rows = np.concatenate([lower, np.broadcast_to(right, lower.shape)], axis=-1)
+        ev = np.linalg.eigvals(np.concatenate([np.broadcast_to(top, rows.shape), rows], axis=-2))
+        low, radius = np.abs(ev.real).min(axis=-1), np.abs(ev).max(axis=-1)  # (E, agents)
+        best, top_radius = low.min(axis=1), radius.max(axis=1)
+        return np.where(best <= ZERO_TOL * (1.0 + top_radius), 0.0, best)
+
+
+#: The most matrices N(eps) (12 x 12 for n = 3) that `_Agents.scores` builds at once (about 0.2 GB).
+GRID_MATRICES = 200_000
+
 
 def _score(low, radius):
     """The margin at one eps from the agents' smallest |Re eig| and largest |eig|: their minimum,
@@ -139,9 +161,10 @@ def _score(low, radius):
     return 0.0 if m <= ZERO_TOL * (1.0 + float(radius.max())) else m
 
 
-def _search(f, grid, refine):
-    """max of f over the grid, refined by a golden-section search around the best grid point."""
-    vals = np.array([f(e) for e in grid])
+def _search(f, grid, refine, on_grid=None):
+    """max of f over the grid, refined by a golden-section search around the best grid point;
+    ``on_grid(grid)``, if given, is f at every grid point at once."""
+    vals = np.array([f(e) for e in grid]) if on_grid is None else on_grid(grid)
     k = int(np.argmax(vals))
     best_eps, best = float(grid[k]), float(vals[k])
     if refine and grid.size > 2:
@@ -192,11 +215,13 @@ def contractivity_margin(gains: Gains, M=None, eps=None) -> tuple[float, float]:
     refine = eps is None
     agents = _distinct(gains, M)
     if agents.count <= 2 * CANDIDATES:
-        return _search(lambda e: _score(*agents.at(e)), grid, refine)
+        return _search(lambda e: _score(*agents.at(e)), grid, refine, agents.scores)
     first = agents.at(float(grid[0]))
     cand = np.argsort(first[0], kind="stable")[:CANDIDATES]
     while True:
-        best, best_eps = _search(lambda e, c=cand: _score(*agents.at(e, c)), grid, refine)
+        best, best_eps = _search(
+            lambda e, c=cand: _score(*agents.at(e, c)), grid, refine, lambda g, c=cand: agents.scores(g, c)
+        )
         # Every agent at the eps found (often the grid's first point, already evaluated).
         low, radius = first if best_eps == float(grid[0]) else agents.at(best_eps)
         every = _score(low, radius)

@@ -204,6 +204,7 @@ def test_per_agent_margin_equals_the_search_over_every_agent(monkeypatch, candid
     agent, with the peak at the first grid point, inside the grid, or no margin; with a single
     candidate the check against every agent has to bring the others in."""
     from formation_jax import analysis
+    from formation_jax.analysis import _score
 
     monkeypatch.setattr(analysis, "CANDIDATES", candidates)
     calls = []
@@ -236,5 +237,15 @@ def test_per_agent_margin_equals_the_search_over_every_agent(monkeypatch, candid
         rounds.append(sum(calls))  # evaluations of every agent: the first grid point, one per round
     assert peaks[0] > 1e-6 and peaks[1] < 1e-10 and peaks[3] == 1e-12
     assert max(rounds) <= (2 if candidates == 32 else 6)  # not ~130 evaluations of every agent
+    # Found at the grid's first point: that evaluation of every agent is also the final check.
+    g1 = sets[1][0]
+    every = analysis._Agents(g1, None)
+    want = max((_score(*every.at(e)), e) for e in (1e-12, 1e-3))
+    calls.clear()
+    assert fj.contractivity_margin(g1, eps=[1e-12, 1e-3]) == want and want[1] == 1e-12
+    assert sum(calls) == 1
+    # The grid's matrices one eps at a time (past GRID_MATRICES) give the same margin.
+    monkeypatch.setattr(analysis, "GRID_MATRICES", 0)
+    assert fj.contractivity_margin(*sets[0]) == analysis._margin_every_agent(*sets[0])
     if candidates == 1:
         assert max(rounds) > 2  # a check against every agent brought others in
