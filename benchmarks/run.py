@@ -982,6 +982,20 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
 - The sampled row took 3.07 s against 2.03 s at 21:07, while every other row of ours got faster.
   The code did not change it: ef3c709 (the 21:07 run) and this commit, alternated, pinned to one
   core, 128x128 over 1 h, 0.945 and 0.944 ms per step (estimated 2.25 and 2.22).
+
+### The tuner's feasibility check and L-BFGS's memory (2026-12-18, 00:00-00:07 UTC)
+
+- `contractivity_margin` evaluates the 113 eps of its grid in one `eigvals` call: the matrices of
+  the candidates (or of the few distinct agents) at every eps together, instead of one call per eps.
+  - `check_feasible` of the paper gains (what the tuner runs for every candidate): 9.5-10.2 ->
+    4.4-7.7 ms, two processes of each alternated. About 180 checks in a delayed tuning run: 1 s less.
+  - The margins are the same: the test against the search over every agent holds them to equality.
+  - Per-agent gains at 128x128 are unchanged (0.75-0.77 s at spread 0.05): their time is the
+    evaluations of every agent.
+- Tried, not kept: L-BFGS memory 20 instead of 10 (the 15 parameters' full rank), delayed run:
+  107 steps to 0.4556 against 110 to 0.4676, in 80.1 against 81.8 s. Both runs took 80 s where the
+  same run took 65.6 s at 23:00: the machine's speed moved by a quarter within the hour. No clear gain in
+  steps.
 """
 
 
