@@ -206,7 +206,7 @@ def contractivity_margin(gains: Gains, M=None, eps=None) -> tuple[float, float]:
     above at each eps, the returned margin (every agent's minimum at the eps found) is the largest
     over all the eps the search visited; on the tests' gain sets it equals the search over every
     agent to the last digit.  At N = 16384 it costs a few evaluations of every agent instead of
-    about 130 (0.6 s instead of 32 s, benchmarks/RESULTS.md); when the eps found is the grid's first
+    about 130 (0.45 s instead of 39 s, benchmarks/RESULTS.md); when the eps found is the grid's first
     point, that evaluation of every agent is the one the candidates were chosen by.
     """
     grid = EPS_GRID if eps is None else np.asarray(eps, dtype=float).ravel()
