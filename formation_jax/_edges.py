@@ -82,15 +82,6 @@ class MeshSlots(eqx.Module):
     def size(self) -> int:
         return len(self.axes) * int(np.prod(self.shape))
 
-    def _shifted(self, x):
-        """Per slot k, the grid of ``x`` (N, ...) shifted by one along ``axes[k]``, as (N, ...)
-        (zeros on the lower face, where the slot is padding)."""
-        grid = x.reshape(self.shape + x.shape[1:])
-        for k in self.axes:
-            pad = [(0, 0)] * grid.ndim
-            pad[k] = (1, 0)
-            yield jax.lax.slice_in_dim(jnp.pad(grid, pad), 0, self.shape[k], axis=k).reshape(x.shape)
-
     def send(self, x):
         """(S, ...) each slot's sender's value from per-agent ``x`` (N, ...), zero on padding."""
         return jnp.concatenate(list(mesh_shifts(x, self.shape)), axis=0)
