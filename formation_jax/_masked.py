@@ -94,20 +94,18 @@ def make_loop(net: Network, comm: Comm | None = None, saturation: Saturation | N
 
     chain = _chain_edges(net)
     chain = None if chain is None else relabel(chain)
+    if comm is not None and chain is not None and saturation is None:
+        return Loop(levels=None, chain_into=chain, edges=edges)
     wave = None
     if isinstance(net.solver, WavefrontSolver):
         wave = net.solver.with_edges(net.dst, net.src, net.num_agents)
         wave = eqx.tree_at(lambda m: (m.e_fold, m.e_axes), wave, (relabel(wave.e_fold), relabel(wave.e_axes)))
     levels = None
-    if comm is None or (wave is None and not (chain is not None and saturation is None)):
+    if comm is None or wave is None:  # with ``comm`` None every structure (tests compare them)
         levels = _levels_of(net)
         if levels is not None:
             levels = eqx.tree_at(lambda m: m.edges, levels, relabel(levels.edges))
-    if comm is None:  # every structure (tests compare them)
-        return Loop(levels=levels, chain_into=chain, wave=wave, edges=edges)
-    if chain is not None and saturation is None:
-        return Loop(levels=None, chain_into=chain, edges=edges)
-    return Loop(levels=levels, chain_into=None, wave=wave, edges=edges)
+    return Loop(levels=levels, chain_into=chain if comm is None else None, wave=wave, edges=edges)
 
 
 def _levels_of(net: Network) -> LevelSolver | None:
