@@ -119,35 +119,30 @@ class _Agents:
         self.right = -FT
         self.m, self.count = F.shape[-1], F.shape[0]
 
-    def matrix(self, eps: float, idx=None) -> np.ndarray:
+    def matrix(self, eps, idx=None) -> np.ndarray:
+        """N(eps) of the agents ``idx``, (agents, 2m, 2m); for an array of eps (E,), (E, agents, 2m, 2m)."""
         sel = slice(None) if idx is None else idx
         top, right, eta = self.top[sel], self.right[sel], self.eta[sel]
         m = self.m
-        lower = np.zeros(right.shape[:1] + (m, m))
-        lower[:, np.arange(m), np.arange(m)] = -(eta + eps)[:, None]
-        return np.concatenate([top, np.concatenate([lower, right], axis=-1)], axis=-2)
+        eps = np.asarray(eps, dtype=float)
+        lower = np.zeros(eps.shape + right.shape[:1] + (m, m))
+        lower[..., np.arange(m), np.arange(m)] = -(eta + eps[..., None])[..., None]
+        rows = np.concatenate([lower, np.broadcast_to(right, lower.shape)], axis=-1)
+        return np.concatenate([np.broadcast_to(top, rows.shape), rows], axis=-2)
 
-    def at(self, eps: float, idx=None):
+    def at(self, eps, idx=None):
+        """Per agent (and per eps for an array of them), min |Re eig N_i(eps)| and max |eig N_i(eps)|."""
         ev = np.linalg.eigvals(self.matrix(eps, idx))
         return np.abs(ev.real).min(axis=-1), np.abs(ev).max(axis=-1)
 
     def scores(self, grid, idx=None) -> np.ndarray:
-        """`_score` at every eps of ``grid`` (the same numbers as one `at` per eps), with the
-        matrices of all of them in one `eigvals` call where they fit in GRID_MATRICES."""
+        """`_score` at every eps of ``grid``: the matrices of all of them in one `eigvals` call
+        where they fit in GRID_MATRICES, else one call per eps (the same numbers)."""
         grid = np.asarray(grid, dtype=float)
         count = self.count if idx is None else len(idx)
         if grid.size * count > GRID_MATRICES:
             return np.array([_score(*self.at(e, idx)) for e in grid])
-        sel = slice(None) if idx is None else idx
-        top, right, eta = self.top[sel], self.right[sel], self.eta[sel]
-        m, E = self.m, grid.size
-        lower = np.zeros((E,) + right.shape[:1] + (m, m))
-        lower[..., np.arange(m), np.arange(m)] = -(eta[None, :] + grid[:, None])[..., None]
-        rows = np.concatenate([lower, np.broadcast_to(right, lower.shape)], axis=-1)
-        ev = np.linalg.eigvals(np.concatenate([np.broadcast_to(top, rows.shape), rows], axis=-2))
-        low, radius = np.abs(ev.real).min(axis=-1), np.abs(ev).max(axis=-1)  # (E, agents)
-        best, top_radius = low.min(axis=1), radius.max(axis=1)
-        return np.where(best <= ZERO_TOL * (1.0 + top_radius), 0.0, best)
+        return _score(*self.at(grid, idx))
 
 
 #: The most matrices N(eps) (12 x 12 for n = 3) that `_Agents.scores` builds at once (about 0.2 GB).
@@ -155,10 +150,12 @@ GRID_MATRICES = 200_000
 
 
 def _score(low, radius):
-    """The margin at one eps from the agents' smallest |Re eig| and largest |eig|: their minimum,
-    or 0 when it is round-off of eigvals (below ZERO_TOL (1 + the largest |eig|))."""
-    m = float(low.min())
-    return 0.0 if m <= ZERO_TOL * (1.0 + float(radius.max())) else m
+    """The margin at one eps from the agents' smallest |Re eig| and largest |eig| (their last
+    axis): their minimum, or 0 when it is round-off of eigvals (below ZERO_TOL (1 + the largest
+    |eig|)).  A float for one eps, an array over leading eps axes."""
+    m, top = low.min(axis=-1), radius.max(axis=-1)
+    out = np.where(m <= ZERO_TOL * (1.0 + top), 0.0, m)
+    return float(out) if out.ndim == 0 else out
 
 
 def _search(f, grid, refine, on_grid=None):
