@@ -334,12 +334,18 @@ class Problem:
             return loss
         return loss + float(self._barrier_vg(np.asarray(theta))[0])
 
+    def validation(self, theta) -> tuple[float, float]:
+        """The validation loss and the worst c_N over the validation states in the loss's setting
+        (NaN in the paper's setting), from one run of the validation program."""
+        loss, c_n = self._val(theta, *self.val)
+        return float(loss), float(c_n)
+
     def validation_loss(self, theta) -> float:
-        return float(self._val(theta, *self.val)[0])
+        return self.validation(theta)[0]
 
     def validation_amplification(self, theta) -> float:
         """Worst c_N over the validation states in the loss's (non-ideal) setting."""
-        return float(self._val(theta, *self.val)[1])
+        return self.validation(theta)[1]
 
     def theta0(self):
         return jnp.asarray(self.param.theta(self.start_gains, self.scenario.graph.num_agents))
@@ -510,10 +516,11 @@ def tune(
         history = extra["history"]
         best = (extra["best_val"], extra["best_step"], jnp.asarray(extra["best_theta"]))
         loss_initial = extra["loss_initial"]
+        c_n_start = None
     else:
         theta0 = prob.theta0()
         state = prob.tuner.init(theta0)  # raises a clear error on an infeasible start
-        loss_initial = prob.validation_loss(theta0)
+        loss_initial, c_n_start = prob.validation(theta0)  # the start's c_N is reported at the end
         feas = check_feasible(prob.gains_of(theta0), cfg.margin_floor, link=prob.link)
         history = [
             dict(
@@ -585,7 +592,7 @@ def tune(
         extra["expected"] = _expected_losses(cfg, prob.gains_of(prob.theta0()), gains, prob.t_final)
     if cfg.robust:
         extra.update(
-            c_n_start=prob.validation_amplification(prob.theta0()),
+            c_n_start=prob.validation_amplification(prob.theta0()) if c_n_start is None else c_n_start,
             c_n_final=prob.validation_amplification(best_theta),
         )
     return TuneResult(
