@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _budget, _channels, _edges, _progress
+from . import _adjoint, _budget, _channels, _clock, _edges, _progress, _rates
 from ._masked import Loop, make_loop
 from ._rows import drift as _drift
 from ._rows import gyro as _gyro
@@ -252,6 +252,11 @@ def check_settings(comm: Comm, plan: Plan, noise: Noise | None = None):
     return wrap
 
 
+#: Reverse modes of `rollout` without saves: ``"auto"`` (`formation_jax._adjoint`'s hand-written pass
+#: where it applies, else JAX's) or ``"checkpoint"`` (JAX's reverse mode through the scan of
+#: checkpointed steps, always).
+ADJOINTS = ("auto", "checkpoint")
+
 #: The delay spans at least this many steps, so that a cubic through 4 nodes of one smooth piece of
 #: the sent signals (between two multiples of the delay) is always on rows already written.
 MIN_DELAY_STEPS = 5
@@ -270,6 +275,8 @@ def rollout(
     rho: float = 1e-2,
     save: bool = True,
     progress: bool = False,
+    adjoint: str = "auto",
+    record: bool = False,
 ):
     """One fixed-step run (pure; jit/grad/vmap it).
 
@@ -279,6 +286,8 @@ def rollout(
     the step grid of max_i |(qt_i, pt_i)|), ``peak0`` (max_i |(qt_i, pt_i)(0)|); and when
     ``save``: ``q``, ``p``, ``u`` on the save grid (T, N, n).  ``progress`` (with ``save``) feeds
     `formation_jax._progress.report` at about 50 save points (a host callback; not under vmap).
+    ``adjoint`` picks reverse mode without saves (`ADJOINTS`); ``record`` (internal, for that
+    pass) adds ``record``: every sub-step's start state and what it sent.
 
     How a follower's control is formed (docs/model.md, "Controller"): with
     ``q*, v*, a*`` the means of what it received (positions, velocities, accelerations),
@@ -295,6 +304,11 @@ def rollout(
     saturation, ``pdot = drift + u = -K q + F v + f`` (the plant's grad U and (G + R) v cancel
     symbolically, as in `Network.accelerations`).
     """
+    if adjoint not in ADJOINTS:
+        raise ValueError(f"`adjoint` must be one of {ADJOINTS}, got {adjoint!r}")
+    if not save and adjoint == "auto" and _adjoint.applies(net, comm, plan, saturation, noise):
+        # The same run, with the hand-written reverse pass (`formation_jax._adjoint`).
+        return _adjoint.delayed((gains, q0, p0, net, comm), plan, loop, rho, rollout)
     net = net.with_mass_inverse()  # once per run, not at every evaluation
     N, n = net.num_agents, net.n
     dt = plan.dt
@@ -311,7 +325,6 @@ def rollout(
     sat = saturation
     model, plant = net.model, net.plant
     K, F = gains.K, gains.F
-    Mm = model.M
     wiring = _channels.Wiring(net, gains, K, F, lead, loop, noisy)
     link = _channels.make_link(wiring, comm, plan, sat)
     key_noise = jax.random.PRNGKey(noise.seed) if noisy else None
@@ -319,15 +332,6 @@ def rollout(
     # pdot = -K q + F v + f exactly (see the doc) when nothing breaks the cancellation.
     cancel = wiring.exact and sat is None
     want_cost = not save
-
-    def feedback(qr, vr, ar, qm, vm, f):
-        """``f - K q + F v`` with the leaders' forcing ``K (q_r + f_i) - F qdot_r + M qddot_r`` and
-        the followers' ``f + K offsets``, as one product with K and one with F (each product with a
-        gain is a reduction in reverse mode)."""
-        q_target = jnp.where(lead, qr[None, :] + net.formation, net.mean_offsets)
-        v_target = jnp.where(lead, vr[None, :], 0.0)
-        m_ar = (Mm @ ar)[None, :] if Mm.ndim == 2 else _mv(Mm, jnp.broadcast_to(ar[None, :], (N, n)))
-        return _mv(K, q_target - qm) - _mv(F, v_target - vm) + jnp.where(lead, m_ar, f)
 
     def evaluate(t, y, d, win):
         """Right-hand side and what the packets need, at one instant (delayed reads through the
@@ -341,7 +345,7 @@ def rollout(
             a, u, recv = link.accelerations(t, q, p, qm, pm, vm, qr, vr, ar, d)
         else:
             f, dw, recv = link.receive(t, y, d, win, qm, pm)
-            lin = feedback(qr, vr, ar, qm, vm, f)
+            lin = _rates.feedback(net, K, F, lead, qr, vr, ar, qm, vm, f)
             if cancel:
                 a = lin
                 u = None
@@ -351,15 +355,11 @@ def rollout(
                 a = _drift(plant, q, wiring.v_true(p, vm)) + u
             if u is None and (want_cost or save):
                 u = a - _drift(plant, q, wiring.v_true(p, vm))
-        q_ref = qr[None, :] + net.formation
         dy = {"q": wiring.v_true(p, vm), "p": a}
         if dw is not None:
             dy["w"] = dw
         if "c" in y:
-            u_ff = net.feedforward(t)
-            # Per agent, summed once at the end: a reduction over agents at every evaluation costs
-            # more than the rest of the cost rate (XLA's CPU reductions; benchmarks/RESULTS.md).
-            dy["c"] = (_sq_rows(q - q_ref) + rho * _sq_rows(u - u_ff)) / N
+            dy["c"] = _rates.cost_rate(net, t, qr, q, u, rho)
         out = {"u": u, "a": a, "qm": qm, "pm": pm}
         if recv is not None:
             out["recv"] = recv
@@ -411,21 +411,11 @@ def rollout(
         t = k * dt
         written = reached = True  # the buffer row of t_k is written; the step reaches t_{k + 1}
         if period is not None:
-            # One sub-step: from t_k + off dt to the next event (a packet or a multiple of the delay;
-            # ``ei`` counts those passed) or to t_{k + 1}, whichever comes first, so no RK4 step
-            # straddles a jump of what the agents hold or receive.  An event within 1e-9 steps of a
-            # step's end is taken at that end (so a save there reports the control after a packet),
-            # decided the same way however XLA rounds k * dt and ei * period: events on the step grid
-            # are the common case.  A split step takes two calls (see `grid_step` and the scans
-            # below).  Past the run's end a call is idle: a step of length 0.
-            active = k < plan.num_steps
-            nxt = ei * (period / dt) - k  # the next event, in steps from t_k (> off: earlier ones counted)
-            within = active & (nxt <= 1.0 + 1e-9)
-            split = within & (nxt < 1.0 - 1e-9)
-            end = jnp.where(split, jnp.clip(nxt, 0.0, 1.0), 1.0)
-            s = t + off * dt
-            win = link.window(hist, d, s)
-            y2, aux = rk4(s, jnp.where(active, (end - off) * dt, 0.0), y, d, win)
+            # One sub-step (`formation_jax._clock.advance`); a split step takes two calls (see
+            # `grid_step` and the scans below).
+            tick = _clock.advance(k, ei, off, dt, period, plan.num_steps)
+            s, h, end, within = tick.s, tick.h, tick.end, tick.within
+            y2, aux = rk4(s, h, y, d, link.window(hist, d, s))
             if ticks:  # the packet under `lax.cond`: one evaluation more in a step that has one
 
                 def packet(d):
@@ -434,20 +424,24 @@ def rollout(
                     return on_tick(d, out, ei)
 
                 d = jax.lax.cond(within, packet, lambda d: d, d)
-            written, reached = off == 0.0, active & ~split
-            ei, off = ei + within.astype(ei.dtype), jnp.where(split, end, 0.0)
+            written, reached, ei, off = tick.written, tick.reached, tick.ei, tick.off
         else:
-            y2, aux = rk4(t, dt, y, d, link.window(hist, d, t))
+            s, h = t, dt
+            y2, aux = rk4(s, h, y, d, link.window(hist, d, s))
+        transmitted = None
         if hist is not None:
             slot = jnp.mod(k, plan.slots)
-            sent = link.transmit(aux["qm"], aux["pm"], aux["a"])
+            sent = transmitted = link.transmit(aux["qm"], aux["pm"], aux["a"])
             if period is not None:  # only a sub-step from t_k has what was sent at t_k
-                sent = tuple(jnp.where(written, x, h[slot]) for h, x in zip(hist, sent))
-            hist = tuple(h.at[slot].set(x) for h, x in zip(hist, sent))
+                sent = tuple(jnp.where(written, x, b[slot]) for b, x in zip(hist, sent))
+            hist = tuple(b.at[slot].set(x) for b, x in zip(hist, sent))
         # Each agent's own running max (elementwise, fused into the step): one reduction over the
         # agents at the end instead of one per step.
         peak = jnp.where(reached, jnp.maximum(peak, err_sq(t + dt, y2)), peak)
-        return (y2, d, hist, k + jnp.asarray(reached, k.dtype), ei, peak, off), None
+        # What a run recorded for its reverse pass keeps of the sub-step: its state and what it sent
+        # (the buffer row of step k when it starts at t_k; `formation_jax._clock.schedule`).
+        out = (y["q"], y["p"], transmitted) if record else None
+        return (y2, d, hist, k + jnp.asarray(reached, k.dtype), ei, peak, off), out
 
     def grid_step(carry, _):
         """One step of the grid: `step`, and where it stopped at an event, the rest of the step
@@ -495,8 +489,13 @@ def rollout(
         # Reverse mode keeps only the carry per step and recomputes the stages (memory O(steps * N)).
         # The split steps' second parts are iterations of their own (`Plan.splits` of them), not a
         # `lax.cond`: an RK4 step under `cond` doubled the gradient's compile time.
-        carry, _ = jax.lax.scan(jax.checkpoint(step), carry, None, length=plan.num_substeps)
+        # ``record`` (`formation_jax._adjoint`'s forward pass, not differentiated by JAX) keeps every
+        # step's start and what it sent instead.
+        body = step if record else jax.checkpoint(step)
+        carry, steps = jax.lax.scan(body, carry, None, length=plan.num_substeps)
         carry = completed(carry)
+        if record:
+            result["record"] = steps
         result["cost"] = jnp.sum(carry[0]["c"])
     result["peak"] = jnp.sqrt(jnp.max(carry[5]))
     result["final"] = err_norm(plan.t_final, carry[0])
@@ -522,6 +521,12 @@ class FixedStep(eqx.Module):
         model = FixedStep(net, Comm("delayed", delay=delays), t_final)
         losses = eqx.filter_vmap(lambda c: model(gains, q0, p0, comm=c)["loss"])(model.comm)
 
+    Reverse mode (``adjoint``): ``"auto"`` takes `formation_jax._adjoint`'s hand-written pass
+    where it applies (delayed links without drops, the controller's model the plant, no
+    saturation or noise; the gains and initial states differentiated) and JAX's otherwise;
+    ``"checkpoint"`` always JAX's, through the scan of checkpointed steps (also the one that
+    supports forward mode, ``jax.jvp``).  Both give the same gradient.
+
     A model whose run takes more than ``max_steps`` steps (default 1000000) or whose forward run
     does not fit in ``memory_limit`` (GiB or a size; default the memory available) is refused
     with a ``ValueError`` (`formation_jax.resources`).
@@ -534,6 +539,7 @@ class FixedStep(eqx.Module):
     saturation: Saturation | None = None
     noise: Noise | None = None
     rho: float = eqx.field(static=True, default=1e-2)
+    adjoint: str = eqx.field(static=True, default="auto")
 
     def __init__(
         self,
@@ -547,7 +553,11 @@ class FixedStep(eqx.Module):
         rho=1e-2,
         max_steps=None,
         memory_limit=None,
+        adjoint="auto",
     ):
+        if adjoint not in ADJOINTS:
+            raise ValueError(f"`adjoint` must be one of {ADJOINTS}, got {adjoint!r}")
+        self.adjoint = adjoint
         self.net = net
         self.comm = Comm() if comm is None else comm
         t_final = horizon(net, t_final)
@@ -569,7 +579,20 @@ class FixedStep(eqx.Module):
             self.saturation if saturation is None else _same_structure("saturation", saturation, self.saturation)
         )
         noise = self.noise if noise is None else _same_structure("noise", noise, self.noise)
-        r = rollout(self.net, gains, q0, p0, comm, self.plan, self.loop, saturation, noise, self.rho, save=False)
+        r = rollout(
+            self.net,
+            gains,
+            q0,
+            p0,
+            comm,
+            self.plan,
+            self.loop,
+            saturation,
+            noise,
+            self.rho,
+            save=False,
+            adjoint=self.adjoint,
+        )
         r["loss"] = r["cost"] / self.plan.t_final
         r["c_N"] = r["peak"] / r["peak0"]
         return r
