@@ -1305,6 +1305,79 @@ def _contractivity_section(lines, mesh):
     lines.append("")
 
 
+#: The robust losses of the gradient section: name -> the link setting (`formation_jax.Comm` keywords).
+ROBUST_GRADIENTS = {"delayed": dict(mode="delayed", delay=0.05), "estimated": dict(mode="estimated", filter_tau=0.05)}
+
+
+def worker_robust_grad(mesh, setting, repeats=5):
+    """The fixed-step loss (one state, one orbit) in ``setting``: its forward solve, and its value
+    and gradient with respect to K by the default reverse pass and by JAX's checkpointed one
+    (``FixedStep(adjoint=...)``), alternated in one process, best of ``repeats``."""
+    from formation_jax import cli as _cli
+
+    _cli.use_elemental_codegen()  # as the tuner sets it
+    import jax
+    import jax.numpy as jnp
+
+    import formation_jax as fj
+
+    sc = fj.paper_sff(_shape(mesh))
+    q0, p0 = (jnp.asarray(a) for a in sc.initial_state(0))
+    comm = fj.Comm(**ROBUST_GRADIENTS[setting])
+    K0 = jnp.asarray(sc.gains.K)
+
+    def loss(adjoint):
+        model = fj.FixedStep(sc.network, comm, sc.t_final, adjoint=adjoint)
+        return lambda K: model(fj.Gains(K=K, Jbar=sc.gains.Jbar, Rbar=sc.gains.Rbar), q0, p0)["loss"]
+
+    t = time.perf_counter()
+    runs = {"forward_s": jax.jit(loss("auto")).lower(K0).compile()}
+    runs["grad_s"] = jax.jit(jax.value_and_grad(loss("auto"))).lower(K0).compile()
+    compile_s = time.perf_counter() - t
+    runs["grad_checkpoint_s"] = jax.jit(jax.value_and_grad(loss("checkpoint"))).lower(K0).compile()
+    best = {k: float("inf") for k in runs}
+    for _ in range(int(repeats)):
+        for k, fn in runs.items():
+            t = time.perf_counter()
+            jax.block_until_ready(fn(K0))
+            best[k] = min(best[k], time.perf_counter() - t)
+    g, gc = np.asarray(runs["grad_s"](K0)[1]), np.asarray(runs["grad_checkpoint_s"](K0)[1])
+    plan = fj.FixedStep(sc.network, comm, sc.t_final).plan
+    res = dict(compile_s=compile_s, N=sc.graph.num_agents, substeps=plan.num_substeps, peak_mb=_peak_mb())
+    res.update(best, grad_rel_diff=float(np.abs(g - gc).max() / np.abs(gc).max()))
+    return res
+
+
+def _robust_gradient_section(lines, mesh):
+    """The robust losses' gradients at N = 1024 against their forward solves (issue target: 3x)."""
+    del mesh  # the target's size
+    mesh = "32x32"
+    lines += [
+        "## Gradient of the robust loss (N = 1024)\n",
+        "The fixed-step loss of one state over one orbit at 32x32 (the tuner's, `FixedStep(...)(gains, q0, p0)"
+        '["loss"]`), its value and gradient with respect to K, and the same by JAX\'s reverse mode of the '
+        'checkpointed scan (`adjoint="checkpoint"`), alternated in one process, best of 5 (`python -m '
+        "benchmarks.run --only robust-gradient`). The target is a gradient within 3x the forward solve. "
+        f"Measured {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.\n",
+        "| setting | sub-steps | forward s | gradient s | gradient / forward | JAX's pass s | its ratio "
+        "| largest difference | peak MB |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name in ROBUST_GRADIENTS:
+        r = _spawn("robust-grad", mesh, name)
+        print("robust gradient", name, r, flush=True)
+        if "error" in r:
+            lines.append(f"| {name} | error: {r['error']} |")
+            continue
+        f = r["forward_s"]
+        lines.append(
+            f"| {name} | {r['substeps']} | {f:.3f} | {r['grad_s']:.3f} | {r['grad_s'] / f:.2f}x "
+            f"| {r['grad_checkpoint_s']:.3f} | {r['grad_checkpoint_s'] / f:.2f}x | {r['grad_rel_diff']:.1e} "
+            f"| {r['peak_mb']:.0f} |"
+        )
+    lines.append("")
+
+
 #: The tuning runs users start (the README's), by name: the flags after ``--agents 64``.  Each runs
 #: with the default method (L-BFGS) and with ``--method adam``.
 TUNING_RUNS = {
@@ -1534,6 +1607,7 @@ WORKERS = {
     "forward-peer": worker_forward_peer,
     "grad-jax": worker_grad_jax,
     "fd-peer": worker_fd_peer,
+    "robust-grad": worker_robust_grad,
 }
 
 
@@ -1739,11 +1813,11 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "RESULTS.md"))
     ap.add_argument(
         "--only",
-        choices=["fixed", "explicit", "progress", "contractivity", "tuning"],
+        choices=["fixed", "explicit", "progress", "contractivity", "tuning", "robust-gradient"],
         help="run one section and replace it in --out (fixed: the off-ideal fixed-step settings at 128x128; "
         "explicit: per-agent gains, masses and model mismatch at 128x128; "
         "progress: the progress bar's cost; contractivity: the check of per-agent gains; tuning: the "
-        "README's tuning runs at 64 agents)",
+        "README's tuning runs at 64 agents; robust-gradient: the fixed-step loss's gradient at N = 1024)",
     )
     ap.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -1761,6 +1835,7 @@ def main(argv=None):
             "progress": _progress_section,
             "contractivity": _contractivity_section,
             "tuning": _tuning_section,
+            "robust-gradient": _robust_gradient_section,
         }
         sections[args.only](section, "32x32" if args.quick else "128x128")
         _replace_section(args.out, section)
@@ -1862,6 +1937,7 @@ def main(argv=None):
         _explicit_section(lines, "128x128")
     _contractivity_section(lines, "32x32" if args.quick else "128x128")
     if not args.quick:
+        _robust_gradient_section(lines, None)
         whole = _whole_processes(lines)
         _tuning_section(lines, None)
         big1 = _spawn("forward-jax", "1000x1000", 1)

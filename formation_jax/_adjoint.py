@@ -154,6 +154,8 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
     history = jnp.broadcast_to(first[None], (T + slots,) + first.shape)
     sends = written & (ks < T)
     history = history.at[jnp.where(sends, ks + slots, T + slots)].set(sent, mode="drop")  # else dropped
+    C = _chunk(N, subs)
+    history = jnp.concatenate([history, jnp.zeros((C + 8,) + first.shape, first.dtype)])  # a chunk's reads: in range
 
     KT, FT = _t(K), _t(F)
     MiT, GT, RT = _t(model.M_inv), _t(plant.G), _t(plant.R)
@@ -164,12 +166,13 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
         P = link.piece(s)
         return link._first_node(s - H, P), P
 
-    def rebuild(q, p, s, h):
+    def rebuild(q, p, s, h, block, b0):
         """A sub-step's stages from its start: per stage the recursion's additions (sources of the
         cotangents of q and v = M^-1 p, and of the received forcing) and the points the gains'
-        cotangents are taken at; and the first stage's momentum rate (what the step sent)."""
+        cotangents are taken at; and the first stage's momentum rate (what the step sent).  The
+        rows it reads are in ``block``, the history's rows from b0 on."""
         base, P = window(s)
-        rows = jax.lax.dynamic_slice_in_dim(history, base + slots, 5, axis=0)
+        rows = jax.lax.dynamic_slice_in_dim(block, base - b0, 5, axis=0)
         out, kq, kp = [], None, None
         for i in range(4):
             Yq = q if i == 0 else q + (c_in[i] * h) * kq
@@ -290,7 +293,11 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
     def chunk(carry, xs):
         lq, lp, ring, (gK, gF) = carry
         q, p, s, h, k, sends_k = xs
-        src_qv, src_f, x, beta, a1 = jax.vmap(rebuild)(q, p, s, h)
+        # The rows the chunk reads, in one slice: its sub-steps span at most C steps, and a step's
+        # window moves by at most one row (so a gather per sub-step never reads the whole history).
+        b0 = window(s[0])[0]
+        block = jax.lax.dynamic_slice_in_dim(history, b0 + slots, C + 8, axis=0)
+        src_qv, src_f, x, beta, a1 = jax.vmap(rebuild, in_axes=(0, 0, 0, 0, None, None))(q, p, s, h, block, b0)
         if shared:
             xs_ = ((src_qv, src_f), jax.vmap(reads)(s, h), jax.vmap(stage_map)(h), k, sends_k)
             (lq, lp, ring), (kap, r) = jax.lax.scan(recursion_shared, (lq, lp, ring), xs_, reverse=True)
@@ -318,7 +325,6 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
         return (lq, lp, ring, (gK, gF)), None
 
     # Chunks of sub-steps; the last one filled up with idle sub-steps (length 0, sending nothing).
-    C = _chunk(N, subs)
     pad = -subs % C
     xs = (qs, ps, starts, lengths, ks, sends)
     if pad:
