@@ -166,19 +166,17 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
         P = link.piece(s)
         return link._first_node(s - H, P), P
 
-    def rebuild(q, p, s, h, block, b0):
-        """A sub-step's stages from its start: per stage the recursion's additions (sources of the
-        cotangents of q and v = M^-1 p, and of the received forcing) and the points the gains'
-        cotangents are taken at; and the first stage's momentum rate (what the step sent).  The
-        rows it reads are in ``block``, the history's rows from b0 on."""
-        base, P = window(s)
-        rows = jax.lax.dynamic_slice_in_dim(block, base - b0, 5, axis=0)
+    def rebuild(q, p, s, h, fs):
+        """A sub-step's stages from its start and the forcing each stage received, ``fs``: per stage
+        the recursion's additions (sources of the cotangents of q and v = M^-1 p, and of the received
+        forcing) and the points the gains' cotangents are taken at; and the first stage's momentum
+        rate (what the step sent)."""
         out, kq, kp = [], None, None
         for i in range(4):
             Yq = q if i == 0 else q + (c_in[i] * h) * kq
             Yp = p if i == 0 else p + (c_in[i] * h) * kp
             si = s + c_in[i] * h
-            (f,) = link.read((base, P, (rows,)), si - H)
+            f = fs[i]
             qr, vr, ar = net.leader_state(si)
             kq = _materialized(_mv(model.M_inv, Yp))
             kp = _materialized(_rates.feedback(net, K, F, lead, qr, vr, ar, Yq, kq, f))
@@ -212,7 +210,7 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
             coef.append(
                 [sum(jnp.where(start == r - j, w[j], 0.0) for j in range(4) if 0 <= r - j <= 1) for r in range(5)]
             )
-        return jnp.asarray(coef).T, jnp.mod(base + jnp.arange(5), slots)
+        return jnp.asarray(coef).T, jnp.mod(base + jnp.arange(5), slots), base
 
     def recursion(carry, xs):
         """One sub-step of the recursion (last first): the transposed stages, linear in lambda.  The
@@ -293,13 +291,19 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
     def chunk(carry, xs):
         lq, lp, ring, (gK, gF) = carry
         q, p, s, h, k, sends_k = xs
-        # The rows the chunk reads, in one slice: its sub-steps span at most C steps, and a step's
-        # window moves by at most one row (so a gather per sub-step never reads the whole history).
-        b0 = window(s[0])[0]
+        # Every stage's received forcing in the chunk, as one product: the chunk's sub-steps span at
+        # most C steps and a step's window moves by at most one row, so the rows they read are one
+        # slice of the history (from b0), and each read is a weighted sum of 4 of its rows.
+        coef, rows_at, base = jax.vmap(reads)(s, h)
+        b0 = base[0]
         block = jax.lax.dynamic_slice_in_dim(history, b0 + slots, C + 8, axis=0)
-        src_qv, src_f, x, beta, a1 = jax.vmap(rebuild, in_axes=(0, 0, 0, 0, None, None))(q, p, s, h, block, b0)
+        at = (base - b0)[:, None] + jnp.arange(5)[None, :]  # (C, 5) rows of the block
+        onehot = (at[..., None] == jnp.arange(C + 8)[None, None, :]).astype(coef.dtype)
+        weights = jnp.einsum("cri,crb->cib", coef, onehot).reshape(-1, C + 8)
+        fs = (weights @ block.reshape(C + 8, -1)).reshape((-1, 4) + block.shape[1:])
+        src_qv, src_f, x, beta, a1 = jax.vmap(rebuild)(q, p, s, h, fs)
         if shared:
-            xs_ = ((src_qv, src_f), jax.vmap(reads)(s, h), jax.vmap(stage_map)(h), k, sends_k)
+            xs_ = ((src_qv, src_f), (coef, rows_at), jax.vmap(stage_map)(h), k, sends_k)
             (lq, lp, ring), (kap, r) = jax.lax.scan(recursion_shared, (lq, lp, ring), xs_, reverse=True)
             kap_p = jnp.moveaxis(kap.reshape(kap.shape[0], N, 4, n), 2, 1)
             # The gains' cotangents of the chunk as one contraction: at every stage a = K x_K + F x_F
@@ -313,7 +317,7 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
         src_v = jnp.moveaxis(src_qv[:, :, 4 * n :].reshape(-1, N, 4, n), 2, 1)
         x_K, x_F = x[..., :n], x[..., n:]
         (lq, lp, ring), (kap_p, rho_k) = jax.lax.scan(
-            recursion, (lq, lp, ring), ((src_q, src_v, src_f), jax.vmap(reads)(s, h), h, k, sends_k), reverse=True
+            recursion, (lq, lp, ring), ((src_q, src_v, src_f), (coef, rows_at), h, k, sends_k), reverse=True
         )
         # The gains' cotangents of the whole chunk: a = K x_K + F x_F + ... at every stage (alpha =
         # kappa_p + beta), and what each sub-step sent.

@@ -305,7 +305,7 @@ class Problem:
                 self.value_and_grad, self.optimizer, self.gains_of, cfg.margin_floor, cfg.max_shrink, link=self.link
             )
         else:
-            # A fixed-step loss's gradient costs about ten forward solves: the line search tries
+            # A fixed-step loss's gradient costs five to seven forward solves: the line search tries
             # candidates by their loss alone (the adaptive loss's gradient costs about two).
             self.tuner = guarded_lbfgs(
                 self.value_and_grad,

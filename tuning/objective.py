@@ -336,7 +336,8 @@ class RobustObjective(eqx.Module):
     """The same loss measured in a non-ideal setting (delays, sampling, estimation, drops,
     saturation, noise): the fixed-step simulator `formation_jax.FixedStep`, whose
     running cost is an RK4 state on the step grid.  Same interface as `Objective`;
-    reverse mode stores one state per step (``jax.checkpoint`` on the step)."""
+    reverse mode is the model's (`formation_jax.FixedStep`'s ``adjoint``: with delayed links
+    its own pass, else JAX's through the scan of checkpointed steps; one state per step)."""
 
     model: fj.FixedStep
 

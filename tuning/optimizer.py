@@ -181,7 +181,7 @@ def guarded_lbfgs(
     ``value(theta) -> loss``, if given, is the loss alone (equal to ``value_and_grad``'s loss):
     the line search then tries candidates by their loss and takes the gradient of the one it
     accepts only.  That pays where the gradient costs many forward solves (the fixed-step loss's
-    is about ten) and the line search often backtracks.
+    five to seven) and the line search often backtracks.
     """
     if memory < 1:
         raise ValueError(f"`memory` must be >= 1, got {memory!r}")
