@@ -996,6 +996,72 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   107 steps to 0.4556 against 110 to 0.4676, in 80.1 against 81.8 s. Both runs took 80 s where the
   same run took 65.6 s at 23:00: the machine's speed moved by a quarter within the hour. No clear gain in
   steps.
+
+### The delayed links' own reverse pass (2026-12-18, 00:55-02:10 UTC)
+
+- The target it serves: the delayed tuning run within 60 s (issue 18 item 3) and the robust loss's
+  gradient within 3x its forward at N = 1024 (issue 15 item 4). Before: JAX's reverse mode of the
+  checkpointed scan, about 7x the forward at the tuner's size and 5.8x at 32x32.
+- What it is (`formation_jax/_adjoint.py`, docs/computation.md): with delayed links, no drops, the
+  exact model and no saturation or noise, the loss's closed loop is linear in the state and in the
+  sent rows of the delay buffer, so RK4's discrete adjoint is written out. The forward records each
+  sub-step's start and sent row. The reverse pass takes chunks of sub-steps, last first: their
+  stages rebuilt together (batched over the chunk), the recursion over them one by one, the gains'
+  cotangents of the chunk as one contraction. A cotangent it does not cover (the network's arrays,
+  a traced delay, the peak) goes to JAX's pass. `FixedStep(adjoint="checkpoint")` keeps JAX's pass.
+- Same gradient: `tests/test_adjoint.py` against `adjoint="checkpoint"` to 1e-10 of the largest
+  entry (shared gains on a mesh with the delay off the grid, per-agent gains and masses with the
+  CW model and the delay on the grid, an edge list), the fallback to 1e-12; 1e-13 in the tuner's
+  setting. Mutation checked (the send's cotangent of the first stage dropped: the test fails).
+- How it got there. The quantity: the tuner's training value and gradient (8x8, batch 4, one
+  orbit, delayed 0.05 h, 1420 sub-steps), variants alternated in one process (`/tmp` A/B script
+  loading two versions of the module), best of 8; the machine's speed moved by about 1.5x over
+  the session, so only same-process ratios count:
+  1. `jax.vjp` of each stage in a reverse scan over sub-steps, with a cotangent buffer as long as
+     the history: 0.53 s against 0.35 s for JAX's pass.
+  2. The stages transposed by hand (products with K^T, F^T, M^-1^T and the cost's gradient): about
+     as fast as JAX's pass (0.49 against 0.51 s). The reverse scan ran 350 kernels per sub-step.
+  3. What does not depend on the cotangents batched over chunks of 32 sub-steps: 0.93 s at first.
+     The whole cotangent buffer was copied twice per sub-step; a ring of `slots` rows instead:
+     0.47 s. The rebuilt stages' states materialised (XLA fused the stage chain into each stacked
+     output and recomputed it): 0.29 s. The reads' transpose written row by row: 0.23 s (rev only).
+  4. With shared gains and mass every agent's transposed stages are one linear map: the recursion
+     is one (33, 18) product per sub-step (54 -> 32 kernels): 0.46 -> 0.42 s. The gains'
+     cotangents of a chunk as one contraction (four thin dots took 0.3-0.9 ms each): 0.405 ->
+     0.335 s. Against JAX's pass in the same process: 0.276 against 0.397 s.
+  5. The chunk's length by N: at 8x8 32 sub-steps against 8, 0.245 against 0.275 s; at 32x32
+     (2 h) 8 against 32, 0.185 against 0.263 s (rev only). Now about 8192 agent rows per chunk.
+  6. At 32x32 over one orbit the pass was no faster than JAX's (2.12 against 2.21 s): the vmapped
+     window gather padded the whole history for every chunk. One slice per chunk: 1.86 s. Every
+     stage's received forcing of a chunk as one product with that slice: 1.65 s; the tuner's 0.265
+     -> 0.251 s.
+- Tried, not kept: a ring with 4 spare rows so that a window is one update (a select over the
+  ring: 0.33 against 0.235 s); `unroll=2` in the recursion (no change); no materialisation in the
+  recursion (0.31 against 0.29 s); the consumed row materialised before it is cleared, to stop XLA
+  copying the ring twice per sub-step (it still does; a small scan with the same pattern does not,
+  and why it does here was not found: 2 x 393 KB per sub-step at 32x32); elementwise sums of outer
+  products (XLA turns them into the same slow thin dot).
+- Where the time goes now (profile, 32x32, one orbit): per sub-step about 32 kernels in the
+  recursion, the largest the (1024, 33) x (33, 18) product and the two ring copies; per chunk the
+  stages' rebuild, mostly the Hill potential's Hessian along the cost's cotangent.
+- `--only robust-gradient` (02:10 UTC, the table above; new section): delayed 1.74 s against JAX's
+  2.17 s, 4.60x the forward against 5.75x. Earlier runs of the section during the session, before
+  the last two changes: 2.12 against 2.21 s, then 2.36 against 2.19 s (an outlier: the worker
+  alone, twice, right after gave 1.79 and 1.84 against 2.18 and 2.11 s). Estimated accelerations
+  (JAX's pass in both columns) 3.34x. The 3x target is met by neither.
+- `--only tuning`, twice (the table above is the second):
+  - 01:53 UTC at 26ea83a: delayed L-BFGS 64.1 s, converged after 116 steps at 0.4686; Adam 76.2 s,
+    144 steps. The ideal run took 27.4 s there against 23.1 s at 23:00 the day before (same code):
+    the machine about a fifth slower.
+  - 02:11 UTC at 38f68eb: delayed L-BFGS 49.0 s, converged after 95 steps at 0.4722; Adam 63.7 s,
+    144 steps. The gradients of the two commits differ by round-off only; that was enough for
+    L-BFGS to take another path (95 against 116 steps). The estimated L-BFGS run took 36.8 s here
+    against 23.8 s at 01:53 with unchanged code: the machine's speed moved within the run.
+  - Whole delayed runs, 9d5da33 (before this work) and the new code back to back: 72.5 against
+    64.0 s at 01:20 UTC (the first chunked pass), 94.3 against 66.7 s at 01:40 UTC (the code of
+    e2277fa).
+- So the delayed tuning run is under 60 s in the last run, and over it in the one before; at the
+  step counts seen (95-116) and this machine's spread it lands between about 45 and 65 s.
 """
 
 
@@ -1354,10 +1420,12 @@ def _robust_gradient_section(lines, mesh):
     mesh = "32x32"
     lines += [
         "## Gradient of the robust loss (N = 1024)\n",
-        "The fixed-step loss of one state over one orbit at 32x32 (the tuner's, `FixedStep(...)(gains, q0, p0)"
-        '["loss"]`), its value and gradient with respect to K, and the same by JAX\'s reverse mode of the '
-        'checkpointed scan (`adjoint="checkpoint"`), alternated in one process, best of 5 (`python -m '
-        "benchmarks.run --only robust-gradient`). The target is a gradient within 3x the forward solve. "
+        "The fixed-step loss of one state over one orbit at 32x32 (`FixedStep(net, comm)(gains, q0, p0)"
+        '["loss"]`, what robust tuning differentiates), its value and gradient with respect to K, and the same '
+        'by JAX\'s reverse mode of the checkpointed scan (`adjoint="checkpoint"`), alternated in one process, '
+        "best of 5 (`python -m benchmarks.run --only robust-gradient`). The hand-written pass covers delayed "
+        "links; with estimated accelerations both columns are JAX's pass. The target is a gradient within 3x "
+        "the forward solve. "
         f"Measured {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.\n",
         "| setting | sub-steps | forward s | gradient s | gradient / forward | JAX's pass s | its ratio "
         "| largest difference | peak MB |",
