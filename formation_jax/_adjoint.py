@@ -328,11 +328,12 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
         gK, gF = gK + jnp.sum(g_s[0], axis=0), gF + jnp.sum(g_s[1], axis=0)
         return (lq, lp, ring, (gK, gF)), None
 
-    # Chunks of sub-steps; the last one filled up with idle sub-steps (length 0, sending nothing).
+    # Chunks of sub-steps; the last one filled up with idle sub-steps (length 0, sending nothing, at
+    # the last state: their stages are evaluated, with zero weight).
     pad = -subs % C
     xs = (qs, ps, starts, lengths, ks, sends)
     if pad:
-        idle = (zero, zero, starts[-1], 0.0, T, False)
+        idle = (qs[-1], ps[-1], starts[-1], 0.0, T, False)
         xs = tuple(
             jnp.concatenate([x, jnp.broadcast_to(jnp.asarray(v, x.dtype), (pad,) + x.shape[1:])])
             for x, v in zip(xs, idle)

@@ -51,7 +51,11 @@ def _setup(case):
     return net, gains, comm, q0, p0
 
 
-@pytest.mark.parametrize("case", list(CASES))
+@pytest.mark.parametrize(
+    "case",
+    # The edge list's neighbour mean is transposed by the same code as the mesh's (`jax.vjp`): slow only.
+    [c if c != "graph" else pytest.param(c, marks=pytest.mark.slow) for c in CASES],
+)
 def test_delayed_gradient_equals_jax_reverse_mode(case):
     """Gains (K, Jbar, Rbar, shared or per agent) and both initial states, over a batch of two."""
     net, gains, comm, q0, p0 = _setup(case)
