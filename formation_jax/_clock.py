@@ -9,22 +9,28 @@ it does not depend on the state, so under ``vmap`` it stays one schedule for the
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
 __all__ = ["Tick", "advance", "schedule"]
 
 
-class Tick:
+class Tick(NamedTuple):
     """One sub-step: start ``s`` and length ``h``; ``end`` (the event or step end, in steps from
     t_k); ``within`` (an event is reached), ``written`` (it starts at t_k, so it sends the buffer row
     of step k), ``reached`` (it ends at t_{k + 1}); and the clock after it (k, ei, off)."""
 
-    __slots__ = ("s", "h", "end", "within", "written", "reached", "k", "ei", "off")
-
-    def __init__(self, **kw):
-        for name, value in kw.items():
-            setattr(self, name, value)
+    s: jax.Array
+    h: jax.Array
+    end: jax.Array
+    within: jax.Array
+    written: jax.Array
+    reached: jax.Array
+    k: jax.Array
+    ei: jax.Array
+    off: jax.Array
 
 
 def advance(k, ei, off, dt: float, period, num_steps: int) -> Tick:
