@@ -89,7 +89,7 @@ def test_what_the_pass_does_not_cover_goes_to_jax_reverse_mode():
     ``adjoint="checkpoint"`` (JAX's pass, taken instead)."""
     net, gains, comm, q0, p0 = _setup("mesh, shared gains")
     q0, p0 = q0[0], p0[0]
-    model = {a: fj.FixedStep(net, comm, 1.0, adjoint=a) for a in _discrete.ADJOINTS}
+    model = {a: fj.FixedStep(net, comm, 0.25, adjoint=a) for a in _discrete.ADJOINTS}
 
     def peak_and_cost(g, a):
         r = model[a](g, q0, p0)
