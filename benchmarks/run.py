@@ -1039,8 +1039,10 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   ring: 0.33 against 0.235 s); `unroll=2` in the recursion (no change); no materialisation in the
   recursion (0.31 against 0.29 s); the consumed row materialised before it is cleared, to stop XLA
   copying the ring twice per sub-step (it still does; a small scan with the same pattern does not,
-  and why it does here was not found: 2 x 393 KB per sub-step at 32x32); elementwise sums of outer
-  products (XLA turns them into the same slow thin dot).
+  and why it does here was not found: 2 x 393 KB per sub-step at 32x32); the row taken out of the
+  ring at the end of the previous sub-step instead (carried; the neighbour mean's transpose then no
+  longer reads the ring): XLA still copies it twice, now before the row is cleared; elementwise sums
+  of outer products (XLA turns them into the same slow thin dot).
 - Where the time goes now (profile, 32x32, one orbit): per sub-step about 32 kernels in the
   recursion, the largest the (1024, 33) x (33, 18) product and the two ring copies; per chunk the
   stages' rebuild, mostly the Hill potential's Hessian along the cost's cotangent.
