@@ -45,7 +45,6 @@ import jax
 import jax.numpy as jnp
 
 from . import _channels, _clock, _rates
-from ._channels import _lagrange
 from ._rows import drift as _drift
 from ._rows import materialized as _materialized
 from ._rows import mv as _mv
@@ -149,22 +148,19 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
     # the sub-step from t_j sent) at index j + slots: the delay spans fewer than slots - 4 steps, so
     # no read reaches further back.  A sub-step from inside a step (after a split) or past the end
     # sends nothing.
+    # C + 8 rows more at the end keep a chunk's slice of the history (`chunk`) in range.
     zero = jnp.zeros_like(q0)
     first = send(KF, q0, p0, zero)
-    history = jnp.broadcast_to(first[None], (T + slots,) + first.shape)
-    sends = written & (ks < T)
-    history = history.at[jnp.where(sends, ks + slots, T + slots)].set(sent, mode="drop")  # else dropped
     C = _chunk(N, subs)
-    history = jnp.concatenate([history, jnp.zeros((C + 8,) + first.shape, first.dtype)])  # a chunk's reads: in range
+    rows = T + slots + C + 8
+    history = jnp.broadcast_to(first[None], (rows,) + first.shape)
+    sends = written & (ks < T)
+    history = history.at[jnp.where(sends, ks + slots, rows)].set(sent, mode="drop")  # else dropped
 
     KT, FT = _t(K), _t(F)
     MiT, GT, RT = _t(model.M_inv), _t(plant.G), _t(plant.R)
     c_in = (0.0, 0.5, 0.5, 1.0)
     w_rk = (1.0, 2.0, 2.0, 1.0)
-
-    def window(s):
-        P = link.piece(s)
-        return link._first_node(s - H, P), P
 
     def rebuild(q, p, s, h, fs):
         """A sub-step's stages from its start and the forcing each stage received, ``fs``: per stage
@@ -200,17 +196,34 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
     def reads(s, h):
         """How a sub-step's 4 stages read the sent rows: (5, 4) weights of the window's rows
         base + r in each stage's cubic (`Delayed.read`), and those rows' places in the ring."""
-        base, P = window(s)
+        base, P = link.window_start(s)
         coef = []
         for i in range(4):
-            si = s + c_in[i] * h - H
-            node0 = link._first_node(si, P)
-            w = _lagrange(si / plan.dt - node0 - 1)
-            start = node0 - base  # 0 or 1
+            start, w = link.weights(base, P, s + c_in[i] * h - H)  # start: 0 or 1
             coef.append(
                 [sum(jnp.where(start == r - j, w[j], 0.0) for j in range(4) if 0 <= r - j <= 1) for r in range(5)]
             )
         return jnp.asarray(coef).T, jnp.mod(base + jnp.arange(5), slots), base
+
+    def stages_t(lq, lp, dq, dp, s_a, src_q, src_v, h, mv, settle=lambda x: x):
+        """RK4's transposed stages of one sub-step (the module doc's kappa_i and mu_i), last first,
+        from the cotangent (lq, lp) of its end and the sent row's cotangent s_a of the first
+        stage's momentum rate: ``dq``, ``dp`` plus every stage's mu, and each stage's kappa_p.
+        ``mv`` is the product with a gain (`_mv` on (N, n) rows or a matrix product for one agent),
+        ``settle`` what each mu goes through (`_materialized` on rows)."""
+        mq = mp = None
+        kaps = [None] * 4
+        for i in (3, 2, 1, 0):
+            kap_q, kap_p = (h * w_rk[i] / 6.0) * lq, (h * w_rk[i] / 6.0) * lp
+            if i < 3:  # the next stage's state is y + c h k_i
+                kap_q, kap_p = kap_q + (c_in[i + 1] * h) * mq, kap_p + (c_in[i + 1] * h) * mp
+            if i == 0:
+                kap_p = kap_p + s_a
+            mq = settle(src_q[i] - mv(KT, kap_p))
+            mp = settle(mv(MiT, kap_q + mv(FT, kap_p) + src_v[i]))
+            kaps[i] = kap_p
+            dq, dp = dq + mq, dp + mp
+        return dq, dp, kaps
 
     def recursion(carry, xs):
         """One sub-step of the recursion (last first): the transposed stages, linear in lambda.  The
@@ -223,20 +236,8 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
         ring = ring.at[at].set(jnp.where(sends_k, 0.0, ring[at]))
         _, send_t = jax.vjp(lambda q, p, a: send(KF, q, p, a), zero, zero, zero)  # linear: any point
         s_q, s_p, s_a = send_t(rho_k)
-        dq, dp = lq + s_q, lp + s_p
-        mq = mp = None
-        kaps, cfs = [None] * 4, [None] * 4
-        for i in (3, 2, 1, 0):
-            kap_q, kap_p = (h * w_rk[i] / 6.0) * lq, (h * w_rk[i] / 6.0) * lp
-            if i < 3:  # the next stage's state is y + c h k_i
-                kap_q, kap_p = kap_q + (c_in[i + 1] * h) * mq, kap_p + (c_in[i + 1] * h) * mp
-            if i == 0:
-                kap_p = kap_p + s_a
-            mq = src_q[i] - _mv(KT, kap_p)
-            mp = _mv(MiT, kap_q + _mv(FT, kap_p) + src_v[i])
-            mq, mp = _materialized(mq), _materialized(mp)
-            kaps[i], cfs[i] = kap_p, jnp.where(lead, 0.0, kap_p) + src_f[i]
-            dq, dp = dq + mq, dp + mp
+        dq, dp, kaps = stages_t(lq, lp, lq + s_q, lp + s_p, s_a, src_q, src_v, h, _mv, _materialized)
+        cfs = [jnp.where(lead, 0.0, kaps[i]) + src_f[i] for i in range(4)]
         # The reads' transpose: each stage's forcing cotangent onto the 4 rows its cubic used.
         for r in range(5):
             row = coef[r, 0] * cfs[0] + coef[r, 1] * cfs[1] + coef[r, 2] * cfs[2] + coef[r, 3] * cfs[3]
@@ -253,19 +254,8 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
         lq, lp, r = x[0:n], x[n : 2 * n], x[2 * n : 3 * n]
         src_q = [x[(3 + i) * n : (4 + i) * n] for i in range(4)]
         src_v = [x[(7 + i) * n : (8 + i) * n] for i in range(4)]
-        dq, dp = lq + KT @ r, lp - MiT @ (FT @ r)  # the send K q - F M^-1 p + a, transposed
-        mq = mp = None
-        kaps = [None] * 4
-        for i in (3, 2, 1, 0):
-            kap_q, kap_p = (h * w_rk[i] / 6.0) * lq, (h * w_rk[i] / 6.0) * lp
-            if i < 3:
-                kap_q, kap_p = kap_q + (c_in[i + 1] * h) * mq, kap_p + (c_in[i + 1] * h) * mp
-            if i == 0:
-                kap_p = kap_p + r
-            mq = src_q[i] - KT @ kap_p
-            mp = MiT @ (kap_q + FT @ kap_p + src_v[i])
-            kaps[i] = kap_p
-            dq, dp = dq + mq, dp + mp
+        # The send K q - F M^-1 p + a, transposed: (K^T r, -M^-1^T F^T r, r).
+        dq, dp, kaps = stages_t(lq, lp, lq + KT @ r, lp - MiT @ (FT @ r), r, src_q, src_v, h, jnp.matmul)
         return jnp.concatenate([dq, dp] + kaps)
 
     def stage_map(h):

@@ -337,8 +337,7 @@ class Delayed(_Link):
         at packets, where steps end, so the stages read that forcing like the forcing without
         drops instead of forming every edge's delayed values (5 rows per step instead of 4
         evaluations)."""
-        P = self.piece(t)
-        base = self._first_node(t - self.comm.delay, P)
+        base, P = self.window_start(t)
         idx = jnp.mod(base + jnp.arange(5), self.slots)
         rows = tuple(h[idx] for h in hist)
         if self.drops is not None:
@@ -360,6 +359,17 @@ class Delayed(_Link):
             rows = rows + (jax.vmap(up)(*rows),)
         return base, P, rows
 
+    def window_start(self, t):
+        """(the first buffer row of `window`'s 5, the piece P) for a (sub)step from ``t``."""
+        P = self.piece(t)
+        return self._first_node(t - self.comm.delay, P), P
+
+    def weights(self, base, P, s):
+        """Where a read at ``s`` (in piece P) starts in the window from row ``base`` (0 or 1), and its
+        4 Lagrange weights (`read`)."""
+        node0 = self._first_node(s, P)
+        return node0 - base, _lagrange(s / self.dt - node0 - 1)
+
     def _first_node(self, s, P):
         """The first of the 4 buffer nodes a read at ``s`` in piece ``P`` interpolates: the nodes
         nearest ``s`` within the piece [P H, (P + 1) H) (one-sided next to its ends)."""
@@ -380,9 +390,7 @@ class Delayed(_Link):
         at the multiples (`formation_jax._discrete.rollout`) the run converges at RK4's fourth order.
         H >= 5 dt keeps the nodes on rows written before the step."""
         base, P, rows = win
-        node0 = self._first_node(s, P)
-        w = _lagrange(s / self.dt - node0 - 1)
-        start = node0 - base  # 0 or 1 within the window's step (`window`)
+        start, w = self.weights(base, P, s)  # start: 0 or 1 within the window's step (`window`)
         out = []
         for h in rows:  # a weighted sum of 4 slices, elementwise (a gather and a dot cost 2x)
             blk = jax.lax.dynamic_slice_in_dim(h, start, 4, axis=0)

@@ -257,6 +257,13 @@ def check_settings(comm: Comm, plan: Plan, noise: Noise | None = None):
 #: checkpointed steps, always).
 ADJOINTS = ("auto", "checkpoint")
 
+
+def _check_adjoint(adjoint):
+    if adjoint not in ADJOINTS:
+        raise ValueError(f"`adjoint` must be one of {ADJOINTS}, got {adjoint!r}")
+    return adjoint
+
+
 #: The delay spans at least this many steps, so that a cubic through 4 nodes of one smooth piece of
 #: the sent signals (between two multiples of the delay) is always on rows already written.
 MIN_DELAY_STEPS = 5
@@ -304,8 +311,7 @@ def rollout(
     saturation, ``pdot = drift + u = -K q + F v + f`` (the plant's grad U and (G + R) v cancel
     symbolically, as in `Network.accelerations`).
     """
-    if adjoint not in ADJOINTS:
-        raise ValueError(f"`adjoint` must be one of {ADJOINTS}, got {adjoint!r}")
+    _check_adjoint(adjoint)
     if not save and adjoint == "auto" and _adjoint.applies(net, comm, plan, saturation, noise):
         # The same run, with the hand-written reverse pass (`formation_jax._adjoint`).
         return _adjoint.delayed((gains, q0, p0, net, comm), plan, loop, rho, rollout)
@@ -555,9 +561,7 @@ class FixedStep(eqx.Module):
         memory_limit=None,
         adjoint="auto",
     ):
-        if adjoint not in ADJOINTS:
-            raise ValueError(f"`adjoint` must be one of {ADJOINTS}, got {adjoint!r}")
-        self.adjoint = adjoint
+        self.adjoint = _check_adjoint(adjoint)
         self.net = net
         self.comm = Comm() if comm is None else comm
         t_final = horizon(net, t_final)
