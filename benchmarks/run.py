@@ -1394,8 +1394,10 @@ def worker_robust_grad(mesh, setting, repeats=5):
     comm = fj.Comm(**ROBUST_GRADIENTS[setting])
     K0 = jnp.asarray(sc.gains.K)
 
+    models = {a: fj.FixedStep(sc.network, comm, sc.t_final, adjoint=a) for a in ("auto", "checkpoint")}
+
     def loss(adjoint):
-        model = fj.FixedStep(sc.network, comm, sc.t_final, adjoint=adjoint)
+        model = models[adjoint]
         return lambda K: model(fj.Gains(K=K, Jbar=sc.gains.Jbar, Rbar=sc.gains.Rbar), q0, p0)["loss"]
 
     t = time.perf_counter()
@@ -1410,7 +1412,7 @@ def worker_robust_grad(mesh, setting, repeats=5):
             jax.block_until_ready(fn(K0))
             best[k] = min(best[k], time.perf_counter() - t)
     g, gc = np.asarray(runs["grad_s"](K0)[1]), np.asarray(runs["grad_checkpoint_s"](K0)[1])
-    plan = fj.FixedStep(sc.network, comm, sc.t_final).plan
+    plan = models["auto"].plan
     res = dict(compile_s=compile_s, N=sc.graph.num_agents, substeps=plan.num_substeps, peak_mb=_peak_mb())
     res.update(best, grad_rel_diff=float(np.abs(g - gc).max() / np.abs(gc).max()))
     return res
