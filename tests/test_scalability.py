@@ -100,6 +100,31 @@ def test_robust_tuning_uses_the_setting():
     assert res.c_n_start is not None and res.c_n_final is not None
 
 
+def test_robust_gradient_reuses_the_line_search_trials_forward_solve(monkeypatch):
+    """A robust loss's `value` keeps the forward solve's pullback: `value_and_grad` at the same
+    point runs the reverse pass alone and gives one value-and-gradient program's loss and gradient;
+    at another point it runs its own forward solve."""
+    prob = _problem(TuneConfig(**ROBUST))
+    forward = prob._fwd
+    calls = []
+    monkeypatch.setattr(prob, "_fwd", lambda *a: calls.append(1) or forward(*a))
+    th0 = prob.theta0()
+    th1 = th0 * 1.01
+    value = prob.value(th1)
+    loss, grad = prob.value_and_grad(th1)
+    assert len(calls) == 1
+    ref_loss, ref_grad = prob._vg(th1, *prob.train)
+    b, gb = prob._barrier_vg(np.asarray(th1))
+    np.testing.assert_allclose(float(loss), float(ref_loss) + float(b), rtol=1e-14)
+    assert float(loss) == value
+    np.testing.assert_allclose(np.asarray(grad), np.asarray(ref_grad) + np.asarray(gb), rtol=1e-12, atol=0)
+    prob.value(th0)  # the last trial is another point: its pullback must not serve th1
+    loss2, grad2 = prob.value_and_grad(th1)
+    assert len(calls) == 3
+    np.testing.assert_array_equal(np.asarray(grad2), np.asarray(grad))
+    assert float(loss2) == float(loss)
+
+
 def test_robust_config_errors_name_the_flag(capsys):
     with pytest.raises(ValueError, match="--delay must be a positive number of hours with --comm 'delayed'"):
         TuneConfig(comm="delayed")

@@ -278,10 +278,17 @@ class Problem:
 
         self._vg = jax.jit(jax.value_and_grad(train_loss))
         self._v = jax.jit(train_loss)
+        # Robust losses: the forward solve with what its reverse pass needs, and that pass on its
+        # own (a jitted `jax.vjp` returns its pullback with the residuals as arrays).  A line
+        # search's accepted trial then has its gradient without a second forward solve
+        # (`value`, `value_and_grad`).
+        self._fwd = jax.jit(lambda th, q0, p0: jax.vjp(lambda t: train_loss(t, q0, p0), th))
+        self._bwd = jax.jit(lambda pullback, loss: pullback(jnp.ones_like(loss))[0])
+        self._pending = None  # (theta, loss, pullback) of the last robust forward solve
         mu = cfg.barrier
         if mu is None:  # relative to the loss at the start (the same on --resume)
             th0 = self.theta0()
-            start = self._v(th0, *self.train) if cfg.robust else self._vg(th0, *self.train)[0]
+            start = self._forward(th0) if cfg.robust else self._vg(th0, *self.train)[0]
             mu = BARRIER_FRACTION * abs(float(start))
         self.barrier_weight = float(mu)
         # The barrier depends on the gains alone: its own program, on one device.  Inside the
@@ -319,9 +326,29 @@ class Problem:
     def gains_of(self, theta):
         return self.param.gains(theta)
 
+    def _forward(self, theta):
+        """The batch's mean loss at ``theta`` by the robust loss's forward solve; its pullback is
+        kept for `value_and_grad` at the same ``theta`` (the last one only)."""
+        self._pending = None  # the last trial's residuals go before the next are made
+        loss, pullback = self._fwd(theta, *self.train)
+        self._pending = (np.asarray(theta), loss, pullback)
+        return loss
+
     def value_and_grad(self, theta):
-        """The training loss (the batch's mean loss plus the barrier) and its gradient."""
-        loss, grad = self._vg(theta, *self.train)
+        """The training loss (the batch's mean loss plus the barrier) and its gradient.
+
+        With a robust loss, the last `value` at the same ``theta`` (a line search's accepted trial)
+        has already run the forward solve: only the reverse pass runs (the loss and gradient of one
+        value-and-gradient program, to round-off)."""
+        if self.cfg.robust:
+            pending = self._pending
+            if pending is None or not np.array_equal(pending[0], np.asarray(theta)):
+                self._forward(theta)
+                pending = self._pending
+            self._pending = None
+            loss, grad = pending[1], self._bwd(pending[2], pending[1])
+        else:
+            loss, grad = self._vg(theta, *self.train)
         if self._barrier_vg is None:
             return loss, grad
         b, gb = self._barrier_vg(np.asarray(theta))  # on this process's default device
@@ -329,7 +356,7 @@ class Problem:
 
     def value(self, theta) -> float:
         """The training loss alone (as `value_and_grad`'s)."""
-        loss = float(self._v(theta, *self.train))
+        loss = float(self._forward(theta) if self.cfg.robust else self._v(theta, *self.train))
         if self._barrier_vg is None:
             return loss
         return loss + float(self._barrier_vg(np.asarray(theta))[0])
