@@ -281,16 +281,14 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
     def chunk(carry, xs):
         lq, lp, ring, (gK, gF) = carry
         q, p, s, h, k, sends_k = xs
-        # Every stage's received forcing in the chunk, as one product: the chunk's sub-steps span at
-        # most C steps and a step's window moves by at most one row, so the rows they read are one
-        # slice of the history (from b0), and each read is a weighted sum of 4 of its rows.
+        # Every stage's received forcing in the chunk: the chunk's sub-steps span at most C steps and
+        # a step's window moves by at most one row, so the rows they read are one slice of the
+        # history (from b0); each stage's read is a weighted sum of its sub-step's 5 window rows.
         coef, rows_at, base = jax.vmap(reads)(s, h)
         b0 = base[0]
         block = jax.lax.dynamic_slice_in_dim(history, b0 + slots, C + 8, axis=0)
-        at = (base - b0)[:, None] + jnp.arange(5)[None, :]  # (C, 5) rows of the block
-        onehot = (at[..., None] == jnp.arange(C + 8)[None, None, :]).astype(coef.dtype)
-        weights = jnp.einsum("cri,crb->cib", coef, onehot).reshape(-1, C + 8)
-        fs = (weights @ block.reshape(C + 8, -1)).reshape((-1, 4) + block.shape[1:])
+        window = block[(base - b0)[:, None] + jnp.arange(5)[None, :]]  # (C, 5, N, n)
+        fs = sum(coef[:, r, :, None, None] * window[:, r, None] for r in range(5))  # (C, 4, N, n)
         src_qv, src_f, x, beta, a1 = jax.vmap(rebuild)(q, p, s, h, fs)
         if shared:
             xs_ = ((src_qv, src_f), (coef, rows_at), jax.vmap(stage_map)(h), k, sends_k)
