@@ -20,8 +20,20 @@ import tempfile
 _FAST_COMPILE = "--xla_llvm_disable_expensive_passes=true --xla_cpu_use_fusion_emitters=false"
 if _FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FAST_COMPILE).strip()
+# In the pytest processes themselves, which compile many small programs and run each briefly, also
+# LLVM's optimisations off (`--xla_backend_optimization_level=0`): the whole suite 566 -> 438 s on
+# 2 cores (one run each).  XLA reads its flags once, when the backend starts: the flag is set for
+# that and taken out again, so that the notebook kernels and command-line subprocesses, which run
+# the longer jobs (a tuning run, a Monte Carlo batch over two processes: 20-50 % slower with it),
+# keep LLVM's optimisations.
+_NO_OPT = "--xla_backend_optimization_level=0"
+_FLAGS = os.environ["XLA_FLAGS"].replace(_NO_OPT, "").strip()
+os.environ["XLA_FLAGS"] = _FLAGS + " " + _NO_OPT
 
 import jax  # noqa: E402
+
+jax.devices()  # the backend starts here, with _NO_OPT
+os.environ["XLA_FLAGS"] = _FLAGS
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")

@@ -77,7 +77,8 @@ def test_delayed_gradient_equals_jax_reverse_mode(case):
 
     vg = {a: jax.jit(jax.value_and_grad(lambda d, a=a: loss(d, a))) for a in _discrete.ADJOINTS}
     (v_a, g_a), (v_c, g_c) = vg["auto"]((gains, q0, p0)), vg["checkpoint"]((gains, q0, p0))
-    assert float(v_a) == float(v_c)
+    # The same rollout; recording its steps adds outputs, so XLA may round its arithmetic differently.
+    np.testing.assert_allclose(float(v_a), float(v_c), rtol=1e-14)
     for a, c in zip(jax.tree_util.tree_leaves(g_a), jax.tree_util.tree_leaves(g_c)):
         scale = float(jnp.max(jnp.abs(c)))
         assert scale > 0

@@ -39,7 +39,8 @@ def _free_port() -> int:
 
 def _env():
     env = dict(os.environ, PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    env.pop("XLA_FLAGS", None)  # one CPU device per process
+    # One CPU device per process (no device count), with the session's compile flags (tests/conftest.py).
+    env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split() if "device_count" not in f)
     return env
 
 
@@ -211,7 +212,8 @@ print(json.dumps(out))
 
 
 def test_one_formation_sharded_over_four_devices_equals_one_device():
-    env = dict(_env(), XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    env = _env()
+    env["XLA_FLAGS"] += " --xla_force_host_platform_device_count=4"
     res = subprocess.run(
         [sys.executable, "-c", AGENT_SHARDS], capture_output=True, text=True, env=env, cwd=ROOT, timeout=600
     )
@@ -250,7 +252,8 @@ def test_cluster_launchers_are_detected_and_a_plain_run_is_not(monkeypatch):
 
 
 def test_uneven_tuning_batch_is_refused_not_left_unsharded(tmp_path):
-    env = dict(_env(), XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = _env()
+    env["XLA_FLAGS"] += " --xla_force_host_platform_device_count=2"
     res = subprocess.run(
         [sys.executable, "-m", "tuning.optimize", "--mesh", "2x2", "--batch", "3", "--out", str(tmp_path / "t")],
         capture_output=True,
@@ -272,7 +275,8 @@ def test_tuning_with_its_batch_over_two_devices_runs_and_equals_one_device(tmp_p
     gradient inside the sharded program never returned; it now runs in a program of its own."""
     from tuning._tune import Problem, TuneConfig
 
-    env = dict(_env(), XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = _env()
+    env["XLA_FLAGS"] += " --xla_force_host_platform_device_count=2"
     args = ["--mesh", "2x2", "--steps", "1", "--batch", "2", "--val-batch", "2", "--horizon", "0.5", "--no-plot"]
     res = subprocess.run(
         [sys.executable, "-m", "tuning.optimize", *args, "--out", str(tmp_path / "t")],

@@ -87,7 +87,9 @@ print(json.dumps({"devices": len(jax.devices()), "sharded": batch_sharding(8) is
 
 
 def _shard_run(devices):
-    env = dict(os.environ, PYTHONPATH=ROOT, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+    # The session's compile flags (tests/conftest.py) and the device count.
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}".strip()
+    env = dict(os.environ, PYTHONPATH=ROOT, XLA_FLAGS=flags)
     out = subprocess.run(
         [sys.executable, "-c", SHARD_SCRIPT], capture_output=True, text=True, env=env, cwd=ROOT, timeout=600
     )
