@@ -1466,10 +1466,10 @@ def _tuning_section(lines, mesh):
     del mesh  # the runs are the README's, at 64 agents
     lines += [
         "## Whole tuning runs (64 agents, cold compilation cache)\n",
-        "`python -m tuning.optimize --agents 64 FLAGS --no-plot --out DIR`, one run each, in fresh processes with "
-        "an empty compilation cache (`python -m benchmarks.run --only tuning`). There is no NumPy peer of the "
-        "tuner; the target is 60 s each. For the ideal run, the closed-form expected loss of the final gains "
-        "against the best identical gains' (`tuning.best_identical_gains`). Measured "
+        "`python -m tuning.optimize --agents 64 FLAGS --out DIR` (the figure included), one run each, in "
+        "fresh processes with an empty compilation cache (`python -m benchmarks.run --only tuning`). There is "
+        "no NumPy peer of the tuner; the target is 60 s each. For the ideal run, the closed-form expected loss "
+        "of the final gains against the best identical gains' (`tuning.best_identical_gains`). Measured "
         f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.\n",
         "| run | flags | method | wall s | peak MB | stopped | steps | validation loss start -> final "
         "| above the optimum |",
@@ -1483,7 +1483,7 @@ def _tuning_section(lines, mesh):
             key = name.split()[0] + "-" + method
             out, peak = os.path.join(tmp, key), os.path.join(tmp, key + ".kb")
             cmd = ["/usr/bin/time", "-f", "%M", "-o", peak, sys.executable, "-m", "tuning.optimize", "--agents", "64"]
-            cmd += [*flags, "--no-plot", "--out", out]
+            cmd += [*flags, "--out", out]
             wall, rc, stdout = _wall(cmd, env={CACHE_ENV: os.path.join(tmp, "xla-" + key)})
             print("tuning", name, method, wall, rc, stdout[-400:], flush=True)
             if rc:
