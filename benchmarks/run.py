@@ -1064,6 +1064,80 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
     e2277fa).
 - So the delayed tuning run is under 60 s in the last run, and over it in the one before; at the
   step counts seen (95-116) and this machine's spread it lands between about 45 and 65 s.
+
+### The line search's accepted trial keeps its forward solve (2026-12-18, 03:34-04:20 UTC)
+
+- Where a robust tuning run's time went (cProfile of `python -m tuning.optimize --agents 64 --comm
+  delayed --delay 0.05`, 57.6 s, 95 steps): 96 value-and-gradient calls 24.4 s (0.254 s each), 118
+  loss-only line-search trials 6.7 s (0.057 s each), compiling and tracing 11 s (the
+  value-and-gradient program 5.5 s of it), the figure 4.7 s (two adaptive simulations 2.5 s), the
+  validations 4.0 s, imports 2.9 s. 67 of the 95 steps took the full step, 28 backtracked.
+- Every accepted trial ran its forward solve twice: once for its loss, once more inside the
+  value-and-gradient program. `Problem` now runs the trial's forward as a jitted `jax.vjp`, which
+  returns the pullback with its residuals as arrays, and keeps the last one; `value_and_grad` at the
+  same point runs the reverse pass alone (a second jitted program). One tuner's gradient, 8x8 batch
+  4, in one process: value 0.051 s, value and gradient 0.245 s, the forward with residuals 0.055 s,
+  the reverse alone 0.166 s; the loss is the same to the bit, the gradient to 9e-19 (largest entry
+  0.024). The loss-only program is no longer compiled in a robust L-BFGS run (11.0 -> 8.3 s of
+  compiling and tracing, `JAX_LOG_COMPILES`).
+- Whole runs, new and old code alternated: warm compilation cache 41.5 / 42.9 s against 49.8 /
+  56.7 s; cold cache (`FORMATION_JAX_CACHE_DIR=off`, `--no-plot`) 55.6 / 46.4 s against 63.7 /
+  54.5 s; Adam (whose every step is a value and gradient, now the two programs) 58.4 against 73.0 s.
+  The same 95 steps, the same gains and history to every digit. Estimated links: 28.6 against
+  28.6 s (27 steps; the saving is 27 forward solves there).
+- The peak memory of the delayed runs grew (`--only tuning`: L-BFGS 465 -> 549 MB, Adam 457 -> 604
+  MB): the residuals now leave one program and enter the other, where XLA could free parts of them
+  as the reverse pass used them.
+- Tried on the delayed reverse pass in the same session, in one process against the code before
+  (32x32 one orbit, the reverse alone; the tuner's value and gradient):
+  - kept: each stage's received forcing from its sub-step's 5 window rows, gathered from the
+    chunk's slice of the history and weighted elementwise, instead of a dense product with one-hot
+    weights over the whole slice (10x the flops at the tuner's chunk of 32 sub-steps): 1.303 ->
+    1.256 s, 0.284 -> 0.273 s;
+  - not kept: every stage's (Yq, kq, kp) of a chunk from one product with the linear map of (q, p,
+    the stages' forcing) (an (18, 36) matrix per sub-step length, as the recursion's (33, 18)): 1.28
+    -> 1.56 s and 0.248 -> 0.294 s; the dense product has six times the flops of the stage chain
+    and runs at about 20 GFLOP/s;
+  - not kept: the rebuilt stages as a `lax.scan` over the four stages (the carry materialises each
+    stage's rates instead of an identity dot): 1.124 -> 1.099 s, 0.240 -> 0.243 s, within the noise;
+  - not kept: kq not materialised (1.357 -> 1.456 s), or kq and kp materialised as one (N, 6) array
+    (1.19 -> 1.58 s);
+  - the gains' cotangents of a chunk, one thin dot of (40960, 3) by (40960, 6) rows: as einsum 0.28
+    ms, blocked by 128 or 1024 rows 0.46 / 0.38 ms, transposed first 0.30 ms, as elementwise outer
+    products 0.55-1.96 ms (alone, N = 1024's chunk); left as it is.
+
+### The test suite back under 7 minutes (2026-12-18, 04:25-04:50 UTC)
+
+- `python -m pytest --durations=0` in the repository, 258 tests, 2 workers: 566 s; 1097 s of test
+  time, of which the notebooks 198 s, test_comm 144 s, test_tuning 142 s (the suite was 490-613 s in
+  the last session's fresh-clone runs, over the 6 minutes the docs issue asks for).
+- `--xla_backend_optimization_level=0` (LLVM's optimisations off): tests/test_comm.py and
+  tests/test_adjoint.py 105 -> 80 s, the whole suite with it everywhere 438 s; but the notebook
+  kernels and command subprocesses that run the longer jobs got slower (notebook 03 65 -> 85 s,
+  notebook 04 23 -> 36 s, the Monte Carlo over two processes 32 -> 47 s). Kept in the pytest
+  processes only: tests/conftest.py sets the flag for the backend's start and takes it out of
+  `XLA_FLAGS` again, so kernels and subprocesses inherit the other two compile flags alone. The
+  whole suite then 411 s. Two checks that a recorded and a plain rollout give bit-equal losses failed
+  under it (1 ulp: two programs may round differently) and now allow 1e-14.
+- The multi-device and multi-process tests' subprocesses replaced `XLA_FLAGS` by the device count
+  and so compiled with XLA's full optimisation; they now keep the session's compile flags: the four
+  tests 90 -> 77 s (one run each).
+
+### Benchmarks after these changes (2026-12-18, 04:52-05:08 UTC, at 24a39f5)
+
+- The tuning section now times the users' command itself, with its figure (it ran `--no-plot`).
+- The machine was in a slow spell: the ideal L-BFGS run, whose code did not change, took 23.7 s at
+  03:58 UTC (d4adf96), 29.0 s at 04:54 and 32.1 s at 05:02.
+- `--only robust-gradient`, twice: delayed 5.37x the forward (2.05 s; JAX's pass 2.15 s, 5.63x), then
+  5.61x (2.44 s; JAX's 2.59 s); estimated (JAX's pass) 4.70x, then 3.56x (its forward 0.415 and
+  0.598 s). Against 4.60x and 3.34x at 02:10 UTC: the forward and the gradient move differently with
+  the machine, so one run's ratio moves by a fifth. The 3x target is not met.
+- `--only tuning`, twice (the table above is the first): delayed L-BFGS 65.4 s, then 67.5 s, both
+  104 steps to 0.474377 (95 steps to 0.472192 before the window gather above: the gradients' round-off
+  changed L-BFGS's path); estimated L-BFGS 25.9, then 35.2 s; delayed Adam 81.2, then 73.9 s. In
+  both runs the delayed L-BFGS run took 2.1x the ideal one (51.2 / 23.7 s at 03:58 UTC, the same
+  ratio), so it is within 60 s when the ideal run takes under about 28 s, as in this machine's
+  faster hours; not in this spell.
 """
 
 
