@@ -123,6 +123,10 @@ def test_robust_gradient_reuses_the_line_search_trials_forward_solve(monkeypatch
     assert len(calls) == 3
     np.testing.assert_array_equal(np.asarray(grad2), np.asarray(grad))
     assert float(loss2) == float(loss)
+    prob.value(th0)
+    assert prob._pending is not None
+    prob.release()  # what `tune` calls when its steps end (a refused last step leaves a trial's)
+    assert prob._pending is None
 
 
 def test_robust_config_errors_name_the_flag(capsys):

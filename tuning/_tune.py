@@ -334,6 +334,10 @@ class Problem:
         self._pending = (np.asarray(theta), loss, pullback)
         return loss
 
+    def release(self):
+        """Drop the last forward solve's residuals (kept for a gradient at its point, `_forward`)."""
+        self._pending = None
+
     def value_and_grad(self, theta):
         """The training loss (the batch's mean loss plus the barrier) and its gradient.
 
@@ -606,6 +610,7 @@ def tune(
         if progress:
             progress(k, cfg.steps, row)
     stopped = "interrupted" if interrupted else _stop(cfg, history)
+    prob.release()
     # The final iterate is always validated (it may be the best).
     if not interrupted and history[-1]["val_loss"] == "" and history[-1]["accepted"]:
         val = prob.validation_loss(state.theta)
