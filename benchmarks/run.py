@@ -1088,6 +1088,11 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
 - The peak memory of the delayed runs grew (`--only tuning`: L-BFGS 465 -> 549 MB, Adam 457 -> 604
   MB): the residuals now leave one program and enter the other, where XLA could free parts of them
   as the reverse pass used them.
+- The figure (`tuning.png`): the default run with and without it, cold cache, 40.2 against 34.4 s;
+  alone, its first adaptive simulation 3.0-3.6 s (compilation), pyplot's import 0.7 s, the layout
+  and the PNG 1.0 s. Tried, not kept: the starting gains' simulation on a thread of its own while the
+  tuner works (it does not depend on the tuning): default run alternated with the code before, 35.9
+  / 31.2 s against 34.0 / 33.1 s, no gain (the same PNG to the byte).
 - Tried on the delayed reverse pass in the same session, in one process against the code before
   (32x32 one orbit, the reverse alone; the tuner's value and gradient):
   - kept: each stage's received forcing from its sub-step's 5 window rows, gathered from the
