@@ -1127,6 +1127,11 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
 - The multi-device and multi-process tests' subprocesses replaced `XLA_FLAGS` by the device count
   and so compiled with XLA's full optimisation; they now keep the session's compile flags: the four
   tests 90 -> 77 s (one run each).
+- Tried, not kept: the flag also in the kernels of notebooks 01 and 02 and in the command-line
+  subprocesses (all but notebooks 03 and 04 and the runs over several processes): 518 s in one run,
+  with tests that run in the pytest processes either way 20-30 % slower than in the run before (the
+  machine); inconclusive, and more to maintain.
+- Fresh-clone `bash .ci/run`: 451.7 s at 1826b07, 402.5 s at 090dde1 (258 tests, rc 0).
 
 ### Benchmarks after these changes (2026-12-18, 04:52-05:08 UTC, at 24a39f5)
 
