@@ -1234,6 +1234,27 @@ def worker_forward_peer(mesh, repeats):
     return dict(run_s=min(times), steps=steps, nfev=nfev, N=net.N, final_err=err, peak_mb=_peak_mb())
 
 
+def _best_alternated(runs, args, repeats):
+    """Seconds of each compiled program in ``runs`` (name -> program) called on ``args``: the
+    programs alternated, best of ``repeats`` each (single timings here vary by 10-20 %)."""
+    import jax
+
+    best = {k: float("inf") for k in runs}
+    for _ in range(int(repeats)):
+        for k, fn in runs.items():
+            t = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            best[k] = min(best[k], time.perf_counter() - t)
+    return best
+
+
+def _grad_difference(vg, vg_ref, args):
+    """The largest difference of two value-and-gradient programs' gradients at ``args``, relative to
+    the largest entry of the second's."""
+    g, ref = np.asarray(vg(*args)[1]), np.asarray(vg_ref(*args)[1])
+    return float(np.abs(g - ref).max() / np.abs(ref).max())
+
+
 def worker_grad_jax(mesh, batch, repeats=3, compare=1):
     """The loss's forward, and value+grad by the default (closed-form) reverse pass; with
     ``compare`` also by diffrax's checkpointed pass, all alternated in one process."""
@@ -1261,17 +1282,10 @@ def worker_grad_jax(mesh, batch, repeats=3, compare=1):
     runs = {"forward_s": fwd, "grad_s": vg}
     if int(compare):
         runs["grad_checkpoint_s"] = jax.jit(jax.value_and_grad(loss("checkpoint"))).lower(th, q0, p0).compile()
-    best = {k: float("inf") for k in runs}
-    for _ in range(int(repeats)):  # alternated, best of each: single timings here vary by 10-20 %
-        for k, fn in runs.items():
-            t = time.perf_counter()
-            jax.block_until_ready(fn(th, q0, p0))
-            best[k] = min(best[k], time.perf_counter() - t)
     res = dict(compile_s=compile_s, loss=float(fwd(th, q0, p0)), params=int(th.size), N=sc.graph.num_agents)
-    res.update(best)
+    res.update(_best_alternated(runs, (th, q0, p0), repeats))
     if int(compare):
-        g, gc = np.asarray(vg(th, q0, p0)[1]), np.asarray(runs["grad_checkpoint_s"](th, q0, p0)[1])
-        res["grad_rel_diff"] = float(np.abs(g - gc).max() / np.abs(gc).max())
+        res["grad_rel_diff"] = _grad_difference(vg, runs["grad_checkpoint_s"], (th, q0, p0))
     res["peak_mb"] = _peak_mb()
     return res
 
@@ -1489,16 +1503,10 @@ def worker_robust_grad(mesh, setting, repeats=5):
     runs["grad_s"] = jax.jit(jax.value_and_grad(loss("auto"))).lower(K0).compile()
     compile_s = time.perf_counter() - t
     runs["grad_checkpoint_s"] = jax.jit(jax.value_and_grad(loss("checkpoint"))).lower(K0).compile()
-    best = {k: float("inf") for k in runs}
-    for _ in range(int(repeats)):
-        for k, fn in runs.items():
-            t = time.perf_counter()
-            jax.block_until_ready(fn(K0))
-            best[k] = min(best[k], time.perf_counter() - t)
-    g, gc = np.asarray(runs["grad_s"](K0)[1]), np.asarray(runs["grad_checkpoint_s"](K0)[1])
+    best = _best_alternated(runs, (K0,), repeats)
     plan = models["auto"].plan
     res = dict(compile_s=compile_s, N=sc.graph.num_agents, substeps=plan.num_substeps, peak_mb=_peak_mb())
-    res.update(best, grad_rel_diff=float(np.abs(g - gc).max() / np.abs(gc).max()))
+    res.update(best, grad_rel_diff=_grad_difference(runs["grad_s"], runs["grad_checkpoint_s"], (K0,)))
     return res
 
 
