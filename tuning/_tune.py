@@ -345,12 +345,11 @@ class Problem:
         has already run the forward solve: only the reverse pass runs (the loss and gradient of one
         value-and-gradient program, to round-off)."""
         if self.cfg.robust:
-            pending = self._pending
-            if pending is None or not np.array_equal(pending[0], np.asarray(theta)):
+            if self._pending is None or not np.array_equal(self._pending[0], np.asarray(theta)):
                 self._forward(theta)
-                pending = self._pending
+            _, loss, pullback = self._pending
             self._pending = None
-            loss, grad = pending[1], self._bwd(pending[2], pending[1])
+            grad = self._bwd(pullback, loss)
         else:
             loss, grad = self._vg(theta, *self.train)
         if self._barrier_vg is None:
