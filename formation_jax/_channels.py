@@ -27,6 +27,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from . import _rates
 from ._edges import EdgeList, MeshSlots
 from ._rows import drift as _drift
 from ._rows import gyro as _gyro
@@ -291,6 +292,109 @@ class Ideal(_Link):
         if drops is not None:  # what each edge holds now (read at packets only)
             recv = jnp.concatenate(drops.over_edges(d, qm, vm_sent, alpha), axis=1)
         return a, a - drift, recv
+
+    # Between two packets of a lossy run whose loop is linear (the controller's model is the plant,
+    # exact measurements, no saturation), every agent's error against what it holds of its
+    # neighbours evolves on its own (docs/computation.md, "Packet drops with ideal links"):
+    #
+    #     z_i = x_i - (1/Q_i) (sum over edges up of x_j + sum over edges down of their held x_j),
+    #     zq_i' = V (zP_i + hP_i),   zP_i' = S (K_i (o_i - zq_i) + F_i V zP_i) + hA_i,
+    #
+    # with x = (q, P), P the sent momenta (velocities with per-agent masses), V their velocities
+    # (M^-1 P with a shared mass), S = M_i^-1 with per-agent masses (the identity otherwise), o_i
+    # the mean offsets and (hP_i, hA_i) = (1/Q_i) times the sum of what the edges that are down
+    # hold of (P, P'): constant between packets.  A leader (no in-edges) has z = x and its
+    # reference terms.  The map x -> z is affine and fixed between packets, and RK4 commutes with
+    # such a map, so a sub-step stepped in z and mapped back is the sub-step stepped in x, to
+    # round-off: one masked loop solve per sub-step instead of one per evaluation.
+
+    def errors_apply(self, cancel: bool) -> bool:
+        """Whether `to_errors` / `error_rates` / `from_errors` step this run (see above)."""
+        return self.drops is not None and self.sat is None and cancel
+
+    def _sent_v(self, x):
+        """V: velocities from sent momenta (M^-1 with shared mass; velocities are sent otherwise)."""
+        net = self.wiring.net
+        return x if net.hetero_mass else _mv(net.model.M_inv, x)
+
+    def to_errors(self, y, d):
+        """z (q, P) of the state ``y`` between packets, (N, 2n)."""
+        w, n = self.wiring, self.wiring.net.n
+        x = jnp.concatenate([y["q"], w.to_v(y["p"])], axis=1)
+        held = d["held_sum"][:, : 2 * n]
+        # Materialised: the step reads every column of it for every column it writes.
+        return _materialized(x - w.net.inv_degree[:, None] * (w.loop.edges.sum_sent(d["live"], x) + held))
+
+    def from_errors(self, z, d):
+        """The state {q, p} of errors ``z``: one masked loop solve over the edges that are up."""
+        w, n = self.wiring, self.wiring.net.n
+        b = z + w.net.inv_degree[:, None] * d["held_sum"][:, : 2 * n]
+        x = w.loop.masked(b, d["live"].astype(z.dtype) * w.loop.edges.weight)
+        return {"q": x[:, :n], "p": w.from_v(x[:, n:])}
+
+    def packet_from_errors(self, t, z, d):
+        """At a packet instant ``t``: the state {q, p} of errors ``z`` and what each edge then holds
+        (S, 3n), from one masked loop solve of positions, sent momenta and their rates
+        (``zP' = P' - (1/Q_i) sum over edges up of P'_j``, the held part being constant)."""
+        w, n = self.wiring, self.wiring.net.n
+        rate = self.error_rates(t, z, d)[:, n:]
+        b = jnp.concatenate([z + w.net.inv_degree[:, None] * d["held_sum"][:, : 2 * n], rate], axis=1)
+        x = w.loop.masked(b, d["live"].astype(z.dtype) * w.loop.edges.weight)
+        q, P, A = x[:, :n], x[:, n : 2 * n], x[:, 2 * n :]
+        return {"q": q, "p": w.from_v(P)}, jnp.concatenate(self.drops.over_edges(d, q, P, A), axis=1)
+
+    def error_step(self, t, h, z, d):
+        """z after one RK4 sub-step from ``t`` of length ``h``.
+
+        With shared gains and mass every agent's rates are one linear map, ``z' = A z + b_i(t)``
+        (A of size 2n x 2n; b_i constant between packets except the leaders' reference terms), and
+        the RK4 step is ``P z + (Q1 + Q2 + Q4) c_i + lead_i (Q1 g1 + Q2 g2 + Q4 g4)``: its
+        polynomials in ``h A`` formed once, ``c_i`` the constant part of ``b_i``, ``g`` the leaders'
+        reference forcing at the stages' times.  The same step as RK4's four evaluations, to
+        round-off.  Otherwise it is RK4 over `error_rates`."""
+        w = self.wiring
+        net, n = w.net, w.net.n
+        if w.gains.per_agent or net.hetero_mass:
+            return _rates.rk4(lambda s, z: (self.error_rates(s, z, d), None), t, h, z)[0]
+        Mi, M, K, F = net.model.M_inv, net.model.M, w.K, w.F
+        zero = jnp.zeros((n, n), z.dtype)
+        A = jnp.block([[zero, Mi], [-K, F @ Mi]])
+        m = 2 * n
+        eye, o = jnp.eye(m, dtype=z.dtype), jnp.zeros((m, m), z.dtype)
+        base = jnp.concatenate([eye, o, o, o], axis=1)  # coefficients of (z, b1, b2, b4)
+
+        def unit(j):
+            return jnp.concatenate([o] * j + [eye] + [o] * (3 - j), axis=1)
+
+        k1 = A @ base + unit(1)
+        k2 = A @ (base + (h / 2) * k1) + unit(2)
+        k3 = A @ (base + (h / 2) * k2) + unit(2)
+        k4 = A @ (base + h * k3) + unit(3)
+        step = base + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
+        P, Q1, Q2, Q4 = (step[:, j * m : (j + 1) * m] for j in range(4))
+
+        def g(s):  # the leaders' reference forcing (0; K q_r - F qdot_r + M qddot_r)
+            qr, vr, ar = net.leader_state(s)
+            return jnp.concatenate([jnp.zeros_like(qr), K @ qr - F @ vr + M @ ar])
+
+        lead_part = Q1 @ g(t) + Q2 @ g(t + h / 2) + Q4 @ g(t + h)
+        inv = net.inv_degree[:, None]
+        hs = d["held_sum"]
+        offs = jnp.where(w.lead, net.formation, net.mean_offsets)
+        c = jnp.concatenate([_mv(Mi, inv * hs[:, n : 2 * n]), _mv(K, offs) + inv * hs[:, 2 * n :]], axis=1)
+        return _mv(P, z) + _mv(Q1 + Q2 + Q4, c) + jnp.where(w.lead, lead_part[None, :], 0.0)
+
+    def error_rates(self, t, z, d):
+        """dz/dt at ``t`` (every agent on its own)."""
+        w = self.wiring
+        net, n = w.net, w.net.n
+        qr, vr, ar = net.leader_state(t)
+        inv = net.inv_degree[:, None]
+        hs = d["held_sum"]
+        zq, zp = z[:, :n], z[:, n:]
+        dq = self._sent_v(zp + inv * hs[:, n : 2 * n])
+        fb = _rates.feedback(net, w.K, w.F, w.lead, qr, vr, ar, zq, self._sent_v(zp), 0.0)
+        return jnp.concatenate([dq, w.to_v(fb) + inv * hs[:, 2 * n :]], axis=1)
 
 
 def _lagrange(theta):

@@ -338,6 +338,9 @@ def rollout(
     # pdot = -K q + F v + f exactly (see the doc) when nothing breaks the cancellation.
     cancel = wiring.exact and sat is None
     want_cost = not save
+    # Ideal links with drops and a linear loop: the sub-steps run on the agents' errors (no cost:
+    # its rate needs the agents' states at every stage).
+    errors = link.solves_loop and save and not record and link.errors_apply(cancel)
 
     def evaluate(t, y, d, win):
         """Right-hand side and what the packets need, at one instant (delayed reads through the
@@ -372,24 +375,8 @@ def rollout(
         return dy, out
 
     def rk4(t, h, y, d, win):
-        """One classical RK4 step; returns (y(t + h), the first stage's aux).
-
-        The three later stages run as a loop rather than unrolled: each evaluation's result is
-        then materialised once.  Unrolled, XLA on CPU fuses the cheap elementwise vector field
-        into every later stage and the final combination, recomputing it (7x slower at N = 16384).
-        """
-        k1, aux = evaluate(t, y, d, win)  # every stage reads the window's piece: the step start's
-        tree = jax.tree_util.tree_map
-
-        def stage(carry, coef):
-            acc, k = carry
-            c_in, w = coef[0], coef[1]
-            k, _ = evaluate(t + c_in * h, tree(lambda a, b: a + (c_in * h) * b, y, k), d, win)
-            return (tree(lambda a, b: a + w * b, acc, k), k), None
-
-        coefs = jnp.asarray([[0.5, 2.0], [0.5, 2.0], [1.0, 1.0]], dtype=jnp.result_type(h))
-        (acc, _), _ = jax.lax.scan(stage, (k1, k1), coefs)
-        return tree(lambda a, b: a + (h / 6) * b, y, acc), aux
+        """One classical RK4 step; returns (y(t + h), the first stage's aux)."""
+        return _rates.rk4(lambda s, y: evaluate(s, y, d, win), t, h, y)
 
     def on_tick(d, out, k):
         return sensor.on_packet(link.on_packet(d, out, k), k)
@@ -411,6 +398,8 @@ def rollout(
     if want_cost:
         y0["c"] = jnp.zeros((N,), q0.dtype)
     y0.update(y_link)
+    if errors:
+        y0["z"] = link.to_errors(y0, d0)
 
     def step(carry, _):
         y, d, hist, k, ei, peak, off = carry
@@ -421,8 +410,20 @@ def rollout(
             # `grid_step` and the scans below).
             tick = _clock.advance(k, ei, off, dt, period, plan.num_steps)
             s, h, end, within = tick.s, tick.h, tick.end, tick.within
-            y2, aux = rk4(s, h, y, d, link.window(hist, d, s))
-            if ticks:  # the packet under `lax.cond`: one evaluation more in a step that has one
+            if errors:
+                # The sub-step on the agents' errors ``y["z"]`` (`Ideal.error_step`), mapped back by
+                # one loop solve; after a packet the errors against what the edges now hold.
+                z2 = link.error_step(s, h, y["z"], d)
+
+                def packet(d):
+                    x, recv = link.packet_from_errors(t + end * dt, z2, d)
+                    d = on_tick(d, {"recv": recv}, ei)
+                    return {**x, "z": link.to_errors(x, d)}, d
+
+                y2, d = jax.lax.cond(within, packet, lambda d: ({**link.from_errors(z2, d), "z": z2}, d), d)
+            else:
+                y2, aux = rk4(s, h, y, d, link.window(hist, d, s))
+            if ticks and not errors:  # the packet under `lax.cond`: one evaluation more in a step that has one
 
                 def packet(d):
                     # Its own window: at the step's end the reads may lie in the next piece.

@@ -5,12 +5,13 @@ Shared by the stepper (`formation_jax._discrete.rollout`) and its reverse pass
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from ._rows import mv as _mv
 from .agents import _sq_rows
 
-__all__ = ["feedback", "cost_rate"]
+__all__ = ["feedback", "cost_rate", "rk4"]
 
 
 def feedback(net, K, F, lead, qr, vr, ar, qm, vm, f):
@@ -32,3 +33,25 @@ def cost_rate(net, t, qr, q, u, rho):
     than the rest of the cost rate (XLA's CPU reductions; benchmarks/RESULTS.md)."""
     q_ref = qr[None, :] + net.formation
     return (_sq_rows(q - q_ref) + rho * _sq_rows(u - net.feedforward(t))) / q.shape[0]
+
+
+def rk4(fn, t, h, y):
+    """One classical RK4 step of ``fn(t, y) -> (dy, aux)``; returns (y(t + h), the first stage's
+    aux).
+
+    The three later stages run as a loop rather than unrolled: each evaluation's result is then
+    materialised once.  Unrolled, XLA on CPU fuses the cheap elementwise vector field into every
+    later stage and the final combination, recomputing it (7x slower at N = 16384).
+    """
+    k1, aux = fn(t, y)
+    tree = jax.tree_util.tree_map
+
+    def stage(carry, coef):
+        acc, k = carry
+        c_in, w = coef[0], coef[1]
+        k, _ = fn(t + c_in * h, tree(lambda a, b: a + (c_in * h) * b, y, k))
+        return (tree(lambda a, b: a + w * b, acc, k), k), None
+
+    coefs = jnp.asarray([[0.5, 2.0], [0.5, 2.0], [1.0, 1.0]], dtype=jnp.result_type(h))
+    (acc, _), _ = jax.lax.scan(stage, (k1, k1), coefs)
+    return tree(lambda a, b: a + (h / 6) * b, y, acc), aux

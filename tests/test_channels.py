@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import formation_jax as fj
-from formation_jax import _channels, _discrete, _edges
+from formation_jax import _channels, _discrete, _edges, _rates, _rows
 
 from .helpers import scenario
 
@@ -184,3 +184,69 @@ def test_every_mode_builds_its_own_link_model(mode, kw):
     lossy = fj.Comm(mode, drop_prob=0.1, **kw)
     with pytest.raises(ValueError, match="`loop` with the per-edge layout"):
         _channels.make_link(_wiring(sc, comm), lossy, plan, None)  # built without the drops' slots
+
+
+def _lossy_state(sc, comm, seed=5):
+    """An `Ideal` lossy link with a random packet state: random edges up, random held values."""
+    w = _wiring(sc, comm)
+    link = _channels.make_link(w, comm, None, None)
+    edges, n = w.loop.edges, w.net.n
+    rng = np.random.default_rng(seed)
+    E = w.net.dst.shape[0]
+    held = edges.of_network(jnp.asarray(rng.normal(size=(E, 3 * n))))
+    d = link.drops.hold(held, edges.of_network(jnp.asarray(rng.random(E) < 0.6)))
+    q, p, _ = _state(sc, seed)
+    return w, link, d, {"q": jnp.asarray(q), "p": jnp.asarray(p)}
+
+
+@pytest.mark.parametrize(
+    "shape, spread", [(MESH, {}), (MESH, dict(gain_spread=0.2, mass_spread=0.3)), ((12,), {})], ids=str
+)
+def test_lossy_ideal_links_errors_map_the_states_and_their_rates(shape, spread):
+    """Between packets each agent's error against what it holds (`Ideal.to_errors`) is a fixed
+    linear map of the states: mapping back gives the states, `error_rates` is that map of the
+    states' rates from the loop solve (`Ideal.accelerations`), a sub-step (`error_step`) is RK4 of
+    those rates, and a packet's solve gives the loop's accelerations and what the edges hold."""
+    sc = fj.paper_sff(shape, **spread)
+    comm = fj.Comm("ideal", drop_prob=0.3)
+    w, link, d, y = _lossy_state(sc, comm)
+    assert link.errors_apply(True) and not link.errors_apply(False)
+    t = 0.3
+    z = link.to_errors(y, d)
+    back = link.from_errors(z, d)
+    for k in ("q", "p"):
+        np.testing.assert_allclose(np.asarray(back[k]), np.asarray(y[k]), rtol=0, atol=1e-9)
+    q, p = y["q"], y["p"]
+    vm = _rows.mv(w.net.model.M_inv, p)
+    a, _, recv = link.accelerations(t, q, p, q, p, vm, *w.net.leader_state(t), d)
+    rates = {"q": vm, "p": a}  # the states' rates; the map without its held part is linear
+    no_held = {**d, "held_sum": jnp.zeros_like(d["held_sum"])}
+    want = link.to_errors(rates, no_held)
+    np.testing.assert_allclose(np.asarray(link.error_rates(t, z, d)), np.asarray(want), rtol=1e-12, atol=1e-9)
+    h = 0.004
+    rk4 = _rates.rk4(lambda s, z: (link.error_rates(s, z, d), None), t, h, z)[0]
+    np.testing.assert_allclose(np.asarray(link.error_step(t, h, z, d)), np.asarray(rk4), rtol=1e-13, atol=1e-10)
+    x, recv_z = link.packet_from_errors(t, z, d)
+    np.testing.assert_allclose(np.asarray(x["p"]), np.asarray(p), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(recv_z), np.asarray(recv), rtol=1e-12, atol=1e-9)
+
+
+def test_lossy_ideal_runs_step_the_errors_like_the_states(monkeypatch):
+    """A lossy run with ideal links stepped on the agents' errors (one loop solve per sub-step)
+    gives the trajectory of the same run stepped on the states (a loop solve per evaluation),
+    with shared and with per-agent gains and masses."""
+    comm = fj.Comm("ideal", drop_prob=0.3, packet_period=0.02)
+    runs = {}
+    for errors in (True, False):
+        if not errors:
+            monkeypatch.setattr(_channels.Ideal, "errors_apply", lambda self, cancel: False)
+        for spread in ({}, dict(gain_spread=0.2, mass_spread=0.3)):
+            sc = fj.paper_sff(MESH, **spread)
+            tr = fj.simulate(sc.network, sc.initial_state(2), sc.gains, t_final=0.4, num_saves=5, comm=comm)
+            runs[errors, bool(spread)] = tr
+    for spread in (False, True):
+        new, old = runs[True, spread], runs[False, spread]
+        for k in ("q", "p", "u"):
+            a, b = np.asarray(getattr(new, k)), np.asarray(getattr(old, k))
+            assert np.max(np.abs(a - b)) <= 1e-12 * np.max(np.abs(b)), (spread, k)
+        assert not np.allclose(np.asarray(new.q), np.asarray(runs[True, not spread].q))
