@@ -171,9 +171,20 @@ class Sensor(eqx.Module):
         return self.noise is not None
 
     def draw(self, k):
-        """(N, 2n) the errors of packet period ``k``: standard normal times (q_std, p_std) per axis."""
+        """(N, 2n) the errors of packet period ``k``: standard normal times (q_std, p_std) per axis.
+
+        The normals are the Box-Muller transform of uniforms from ``fold_in(key, k)``: agent i's
+        axis j has ``r = sqrt(-2 ln(1 - u1))``, q error ``r cos(2 pi u2)`` and p error
+        ``r sin(2 pi u2)`` (independent standard normals).  `jax.random.normal`'s inverse error
+        function in float64 cost 3.3 ms per draw at N = 16384, this 2.1 ms, and a noisy run
+        spends most of its time drawing (benchmarks/RESULTS.md)."""
         N, n = self.shape
-        z = jax.random.normal(jax.random.fold_in(self.key, k), (N, 2 * n), self.dtype)
+        u = jax.random.uniform(jax.random.fold_in(self.key, k), (2, N, n), self.dtype)
+        # 1 - u is exact and in (0, 1]: r is finite, at most 8.6.  (Written with `log1p(-u)` and the
+        # deviations multiplied in before cos and sin, the same numbers made a noisy run 40 % slower.)
+        r = jnp.sqrt(-2.0 * jnp.log(1.0 - u[0]))
+        theta = (2.0 * jnp.pi) * u[1]
+        z = jnp.concatenate([r * jnp.cos(theta), r * jnp.sin(theta)], axis=1)
         return z * jnp.concatenate([jnp.full((n,), self.noise.q_std), jnp.full((n,), self.noise.p_std)])[None, :]
 
     def init(self):

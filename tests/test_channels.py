@@ -250,3 +250,24 @@ def test_lossy_ideal_runs_step_the_errors_like_the_states(monkeypatch):
             a, b = np.asarray(getattr(new, k)), np.asarray(getattr(old, k))
             assert np.max(np.abs(a - b)) <= 1e-12 * np.max(np.abs(b)), (spread, k)
         assert not np.allclose(np.asarray(new.q), np.asarray(runs[True, not spread].q))
+
+
+def test_measurement_errors_are_gaussian_with_the_given_deviations():
+    """`Sensor.draw` (Box-Muller of the seeded uniforms): every column of a draw, and one agent's
+    column over packets, is N(0, std^2) by Kolmogorov-Smirnov; q and p errors are uncorrelated;
+    the draws of two packets differ and a packet's draw repeats."""
+    import scipy.stats
+
+    N, n = 4096, 3
+    sensor = _channels.Sensor(fj.Noise(q_std=0.2, p_std=0.05, seed=4), jax.random.PRNGKey(4), (N, n), jnp.float64)
+    draw = jax.jit(lambda k: sensor.draw(k))
+    z = np.asarray(draw(7))
+    std = np.array([0.2] * n + [0.05] * n)
+    for j in range(2 * n):
+        assert scipy.stats.kstest(z[:, j] / std[j], "norm").pvalue > 1e-3, j
+    over_packets = np.stack([np.asarray(draw(k))[5] for k in range(400)]) / std
+    for j in range(2 * n):
+        assert scipy.stats.kstest(over_packets[:, j], "norm").pvalue > 1e-3, j
+    corr = np.corrcoef(z[:, :n].ravel(), z[:, n:].ravel())[0, 1]
+    assert abs(corr) < 4 / np.sqrt(N * n)
+    assert np.array_equal(z, np.asarray(draw(7))) and not np.allclose(z, np.asarray(draw(8)))
