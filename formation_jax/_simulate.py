@@ -430,7 +430,9 @@ def needs_discrete(comm, saturation, noise) -> bool:
 
 @eqx.filter_jit
 def _run_discrete(net, gains, q0, p0, comm, plan, loop, saturation, noise, progress=False):
-    return _discrete.rollout(net, gains, q0, p0, comm, plan, loop, saturation, noise, save=True, progress=progress)
+    """The saved trajectory only: the run's peak and final errors are then not computed."""
+    r = _discrete.rollout(net, gains, q0, p0, comm, plan, loop, saturation, noise, save=True, progress=progress)
+    return {k: r[k] for k in ("q", "p", "u")}
 
 
 def estimate(num_agents: int, n: int, num_saves: int, save_controls: bool = True, *, network: bool = True):
