@@ -337,6 +337,12 @@ Off the ideal network (`--only fixed`, 128x128, one orbit):
   peer took 7-47 % longer (delayed 80.3 -> 93.2 s, drops 173.6 -> 214.4 s) and ours 0-42 % (sampled
   1.43 -> 2.03 s, saturation 7.81 -> 10.5 s; delayed, whose window shrank, stayed at 3.38 s). Ratios:
   delayed 27.6x, sampled 51.4x, estimated 24.0x, drops 15.8x, saturation 22.2x, the combination 14.5x.
+* 2026-12-17 23:32 UTC (the delayed-with-drops window forcing in): delayed 34.2x, sampled 25.6x,
+  estimated 23.2x, drops 13.5x (10.33 s), saturation 27.1x, the combination 12.7x (11.18 s).
+* 2026-12-18 06:46 UTC, after drops with ideal links step the agents' errors and the noise is drawn
+  by Box-Muller (both below): drops 10.33 -> 4.37 s (32.9x), the combination 11.18 -> 9.11 s (16.6x).
+  The unchanged programs moved both ways with the machine: delayed 2.08 -> 4.33 s (20.2x), estimated
+  3.26 -> 4.62 s (18.7x), sampled 3.07 -> 1.60 s (53.5x); the peer 71-76 -> 86-87 s there.
 
 A cold run of ours spends about 1.4 s importing jax and diffrax, 1 to 1.7 s in XLA's compile, and
 0.16 s in the solve. Ratios move between runs on this machine: the same job's time varies by up to 2x
@@ -1148,6 +1154,50 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   both runs the delayed L-BFGS run took 2.1x the ideal one (51.2 / 23.7 s at 03:58 UTC, the same
   ratio), so it is within 60 s when the ideal run takes under about 28 s, as in this machine's
   faster hours; not in this spell.
+
+### Drops with ideal links on the agents' errors; noise by Box-Muller (2026-12-18, 06:10-07:15 UTC)
+
+- Ideal links with drops solved the masked acceleration loop (255 sequential wavefronts at 128x128)
+  at every evaluation: 4 + 1 per packet per step. Between two packets the edges that are up and what
+  the others hold are fixed; with the controller's model equal to the plant, exact measurements and
+  no saturation, each agent's error against what it holds of its neighbours then evolves on its own
+  (docs/computation.md), and RK4 commutes with that fixed affine map. `rollout` now steps the errors
+  (`Ideal.error_step`; with shared gains and mass one linear map per sub-step, RK4's polynomials in
+  hA formed once) and maps back by one masked solve per sub-step; at a packet one solve of width 3n
+  gives the positions, momenta and accelerations the edges then hold. The errors are carried between
+  packets (recomputed from the states only after a packet).
+- 128x128, 0.3 h, 21 saves, ms per step, the old and new programs in one process (best of 5-8, the
+  machine's spells moved both by 1.5x between runs): 3.95 / 5.57 / 5.39 -> 2.26 / 2.76 / 2.96 (first
+  version, then with the packet's solve merged, then with the errors carried; A/B of the last two
+  against each other 3.10 / 3.31 against 2.96 / 3.38 ms, best / median). Stepping the errors with
+  RK4's four evaluations instead of the linear map: 4.12 against 3.47 ms per step; pieces alone at
+  N = 16384: the error map 0.33 ms, the linear-map step 0.32, the masked solve of width 6 0.60-0.92,
+  a packet's solve with what the edges hold 1.17, the held sums 0.44.
+- `--worker fixed-jax 128x128 drops`, alternated with the code before, two cold processes each
+  (2400 steps): 9.12 / 7.86 s against 17.09 / 16.15 s (a slow spell; the last table had 10.33 s);
+  the peer 169.1 s in the same spell.
+- The same numbers: the trajectories of a 128x128 run agree with the old path to 3.0e-15 (q),
+  1.3e-12 (p) and 6.9e-14 (u) of their largest values; the final positions of the full orbit to
+  1e-15. Tests: the error map, its rates, the sub-step and the packet's solve against the states'
+  loop (`test_lossy_ideal_links_errors_map_the_states_and_their_rates`: a mesh, per-agent gains and
+  masses, a chain) and whole runs against the states' stepping (1e-12). Mutation checked (the
+  leader's forcing at the wrong stage time, the held accelerations added twice: both fail).
+- Not covered: runs without saves (`FixedStep`, the tuner's loss), whose running cost needs the
+  agents' states at every stage, still step the states.
+- Measurement noise: `jax.random.normal` in float64 (its inverse error function) cost 3.3 ms per
+  draw of (16384, 6); the uniforms alone 0.8 ms, their Box-Muller transform 2.1 ms, a float32 normal
+  2.0-2.4 ms (alone). In a run (delayed + noise, 128x128, one process): 4.70 ms per step with the
+  normal draw, 2.90 with Box-Muller, 2.50 with bare uniforms, 2.24 with no draw at all. Kept:
+  Box-Muller from the same stream of uniforms (`Sensor.draw`, docs/model.md; the noise numbers
+  change). Delayed + saturation + noise: 4.1-4.5 -> 3.0 ms per step, in one process. Tried: the same
+  transform written with `log1p(-u)` and the deviations multiplied in before cos and sin, the same
+  numbers to 1.7e-19, 4.3 ms per step (slower than the normal draw). Test: every column of a draw,
+  and one agent over 400 packets, passes Kolmogorov-Smirnov against the normal; q and p errors are
+  uncorrelated (mutation checked: a wrong radius, a shared uniform).
+- `--worker fixed-jax` for the combination, alternated (best of 2 per process): 11.75 / 7.88 s
+  against 9.76 / 10.27 s; the peer 159.3 s.
+- `simulate`'s fixed-step program now returns only the saved trajectory, so XLA drops the run's
+  peak and final errors that simulate never reads (every agent's error norm at every step).
 """
 
 
