@@ -173,11 +173,11 @@ class Sensor(eqx.Module):
     def draw(self, k):
         """(N, 2n) the errors of packet period ``k``: standard normal times (q_std, p_std) per axis.
 
-        The normals are the Box-Muller transform of uniforms from ``fold_in(key, k)``: agent i's
-        axis j has ``r = sqrt(-2 ln(1 - u1))``, q error ``r cos(2 pi u2)`` and p error
-        ``r sin(2 pi u2)`` (independent standard normals).  `jax.random.normal`'s inverse error
-        function in float64 cost 3.3 ms per draw at N = 16384, this 2.1 ms, and a noisy run
-        spends most of its time drawing (benchmarks/RESULTS.md)."""
+        The normals are the Box-Muller transform of uniforms ``u`` (2, N, n) from
+        ``fold_in(key, k)``: agent i's axis j has ``r = sqrt(-2 ln(1 - u0))``, q error
+        ``r cos(2 pi u1)`` and p error ``r sin(2 pi u1)`` (independent standard normals).
+        `jax.random.normal`'s float64 inverse error function cost 3.3 ms per draw at N = 16384,
+        half of a noisy fixed-step run; this costs 2.1 ms (benchmarks/RESULTS.md)."""
         N, n = self.shape
         u = jax.random.uniform(jax.random.fold_in(self.key, k), (2, N, n), self.dtype)
         # 1 - u is exact and in (0, 1]: r is finite, at most 8.6.  (Written with `log1p(-u)` and the

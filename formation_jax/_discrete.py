@@ -309,7 +309,9 @@ def rollout(
     rather than at every evaluation: once per step into the delay buffer (delayed), once per
     sample (sampled).  With the controller's model equal to the plant, exact measurements and no
     saturation, ``pdot = drift + u = -K q + F v + f`` (the plant's grad U and (G + R) v cancel
-    symbolically, as in `Network.accelerations`).
+    symbolically, as in `Network.accelerations`); with ideal links and drops a run with saves
+    then steps the agents' errors between packets instead (`Ideal.error_step`: one loop solve
+    per sub-step, the same trajectory to round-off).
     """
     _check_adjoint(adjoint)
     if not save and adjoint == "auto" and _adjoint.applies(net, comm, plan, saturation, noise):
