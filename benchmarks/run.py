@@ -343,6 +343,10 @@ Off the ideal network (`--only fixed`, 128x128, one orbit):
   by Box-Muller (both below): drops 10.33 -> 4.37 s (32.9x), the combination 11.18 -> 9.11 s (16.6x).
   The unchanged programs moved both ways with the machine: delayed 2.08 -> 4.33 s (20.2x), estimated
   3.26 -> 4.62 s (18.7x), sampled 3.07 -> 1.60 s (53.5x); the peer 71-76 -> 86-87 s there.
+* 2026-12-18 07:46 UTC, the same code (442c9eb), the table above: delayed 31.3x (2.07 s), sampled
+  31.5x, estimated 25.0x, drops 26.7x (5.74 s), saturation 18.1x (11.56 s against 6.49 s an hour
+  before, with the same program), the combination 18.3x (7.99 s). In the two runs every row but the
+  combination reached 20x once at least; drops in both; the combination 16.6x and 18.3x.
 
 A cold run of ours spends about 1.4 s importing jax and diffrax, 1 to 1.7 s in XLA's compile, and
 0.16 s in the solve. Ratios move between runs on this machine: the same job's time varies by up to 2x
@@ -1198,6 +1202,17 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   against 9.76 / 10.27 s; the peer 159.3 s.
 - `simulate`'s fixed-step program now returns only the saved trajectory, so XLA drops the run's
   peak and final errors that simulate never reads (every agent's error norm at every step).
+- Where the combination's time goes now (128x128, one process, ms per step): 3.94 with the
+  Box-Muller draw, 2.45 with a trivial draw, 2.57 with the noise never redrawn (the packet's `cond`
+  then does nothing): the draw is still about a third of the run. Its uniforms cost 1.5-1.7 ms per
+  (2, 16384, 3) draw under XLA's elemental emitters (0.8-0.9 ms under the default emitters, which the
+  fixed-step commands do not use), linear in the count; `rbg` keys draw them in 0.8-0.9 ms but their
+  bits are not guaranteed across JAX versions and backends, so not taken; two uniforms from one
+  64-bit draw would halve it at a resolution of 2^-32 (a tail cut at 6.7 sigma); not taken either.
+- The test suite: `python -m pytest --durations=40` in the repository 403.1 s (263 tests); with
+  `-n 3` on the 2 cores 437.7 s (not kept). Fresh-clone `bash .ci/run` at 2c8da31: 263 passed in
+  436.6 s, rc 0. The longest items: notebook 02 86 s (its sweep 30 s, the two continuum studies
+  16 + 13 s, the operator residuals 8 s), notebook 03 61 s, the two-process Monte Carlo 29 s.
 """
 
 
