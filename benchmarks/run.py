@@ -1209,6 +1209,11 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   fixed-step commands do not use), linear in the count; `rbg` keys draw them in 0.8-0.9 ms but their
   bits are not guaranteed across JAX versions and backends, so not taken; two uniforms from one
   64-bit draw would halve it at a resolution of 2^-32 (a tail cut at 6.7 sigma); not taken either.
+- The rest of the combination's extra cost (profile, 128x128, 60 steps, a trivial draw in place of
+  the noise): its kernels sum to 267 ms against 161 ms for delayed + saturation alone. The stages'
+  fusion 43 against 23 ms (measured and true states differ, so both are formed), the delay buffer's
+  row write 34 against 19 ms, the packet's `cond` 17 ms, copies inside the stage loop 10 + 9 against
+  3 + 3 ms. Not worked on.
 - The test suite: `python -m pytest --durations=40` in the repository 403.1 s (263 tests); with
   `-n 3` on the 2 cores 437.7 s (not kept). Fresh-clone `bash .ci/run` at 2c8da31: 263 passed in
   436.6 s, rc 0; at 1c73694 (docstrings and text since) 381.8 s, rc 0. The longest items: notebook 02 86 s (its sweep 30 s, the two continuum studies
