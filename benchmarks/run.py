@@ -1216,8 +1216,9 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   3 + 3 ms. Not worked on.
 - The test suite: `python -m pytest --durations=40` in the repository 403.1 s (263 tests); with
   `-n 3` on the 2 cores 437.7 s (not kept). Fresh-clone `bash .ci/run` at 2c8da31: 263 passed in
-  436.6 s, rc 0; at 1c73694 (docstrings and text since) 381.8 s, rc 0. The longest items: notebook 02 86 s (its sweep 30 s, the two continuum studies
-  16 + 13 s, the operator residuals 8 s), notebook 03 61 s, the two-process Monte Carlo 29 s.
+  436.6 s, rc 0; at 1c73694 (docstrings and text since) 381.8 s, rc 0. The longest items: notebook
+  02 86 s (its sweep 30 s, the two continuum studies 16 + 13 s, the operator residuals 8 s),
+  notebook 03 61 s, the two-process Monte Carlo 29 s.
 """
 
 
