@@ -276,7 +276,7 @@ class Ideal(_Link):
         edges = w.loop.edges
         if drops is not None:
             c = inv * d["held_sum"][:, 2 * n :]
-            ew = d["live"].astype(q.dtype) * edges.weight
+            ew = self._up_weights(d, q.dtype)
         else:
             c = jnp.zeros_like(q)
             ew = edges.weight
@@ -319,6 +319,16 @@ class Ideal(_Link):
     # such a map, so a sub-step stepped in z and mapped back is the sub-step stepped in x, to
     # round-off: one masked loop solve per sub-step instead of one per evaluation.
 
+    def _up_weights(self, d, dtype):
+        """(S,) the masked loop's edge weights: each edge's weight where its last packet arrived, else 0."""
+        return d["live"].astype(dtype) * self.wiring.loop.edges.weight
+
+    def _with_held(self, z, d):
+        """``z`` (N, 2n) plus each agent's (1/Q_i) sum of what its edges that are down hold of (q, P):
+        the right-hand side of the masked solve that maps errors back to states."""
+        n = self.wiring.net.n
+        return z + self.wiring.net.inv_degree[:, None] * d["held_sum"][:, : 2 * n]
+
     def errors_apply(self, cancel: bool) -> bool:
         """Whether `to_errors` / `error_rates` / `from_errors` step this run (see above)."""
         return self.drops is not None and self.sat is None and cancel
@@ -339,8 +349,7 @@ class Ideal(_Link):
     def from_errors(self, z, d):
         """The state {q, p} of errors ``z``: one masked loop solve over the edges that are up."""
         w, n = self.wiring, self.wiring.net.n
-        b = z + w.net.inv_degree[:, None] * d["held_sum"][:, : 2 * n]
-        x = w.loop.masked(b, d["live"].astype(z.dtype) * w.loop.edges.weight)
+        x = w.loop.masked(self._with_held(z, d), self._up_weights(d, z.dtype))
         return {"q": x[:, :n], "p": w.from_v(x[:, n:])}
 
     def packet_from_errors(self, t, z, d):
@@ -349,8 +358,8 @@ class Ideal(_Link):
         (``zP' = P' - (1/Q_i) sum over edges up of P'_j``, the held part being constant)."""
         w, n = self.wiring, self.wiring.net.n
         rate = self.error_rates(t, z, d)[:, n:]
-        b = jnp.concatenate([z + w.net.inv_degree[:, None] * d["held_sum"][:, : 2 * n], rate], axis=1)
-        x = w.loop.masked(b, d["live"].astype(z.dtype) * w.loop.edges.weight)
+        b = jnp.concatenate([self._with_held(z, d), rate], axis=1)
+        x = w.loop.masked(b, self._up_weights(d, z.dtype))
         q, P, A = x[:, :n], x[:, n : 2 * n], x[:, 2 * n :]
         return {"q": q, "p": w.from_v(P)}, jnp.concatenate(self.drops.over_edges(d, q, P, A), axis=1)
 
@@ -360,9 +369,9 @@ class Ideal(_Link):
         With shared gains and mass every agent's rates are one linear map, ``z' = A z + b_i(t)``
         (A of size 2n x 2n; b_i constant between packets except the leaders' reference terms), and
         the RK4 step is ``P z + (Q1 + Q2 + Q4) c_i + lead_i (Q1 g1 + Q2 g2 + Q4 g4)``: its
-        polynomials in ``h A`` formed once, ``c_i`` the constant part of ``b_i``, ``g`` the leaders'
-        reference forcing at the stages' times.  The same step as RK4's four evaluations, to
-        round-off.  Otherwise it is RK4 over `error_rates`."""
+        polynomials in ``h A`` formed once, ``c_i`` the constant part of ``b_i`` (the rates at z = 0
+        with the reference at rest), ``g`` the leaders' reference forcing at the stages' times.  The
+        same step as RK4's four evaluations, to round-off.  Otherwise it is RK4 over `error_rates`."""
         w = self.wiring
         net, n = w.net, w.net.n
         if w.gains.per_agent or net.hetero_mass:
@@ -389,17 +398,19 @@ class Ideal(_Link):
             return jnp.concatenate([jnp.zeros_like(qr), K @ qr - F @ vr + M @ ar])
 
         lead_part = Q1 @ g(t) + Q2 @ g(t + h / 2) + Q4 @ g(t + h)
-        inv = net.inv_degree[:, None]
-        hs = d["held_sum"]
-        offs = jnp.where(w.lead, net.formation, net.mean_offsets)
-        c = jnp.concatenate([_mv(Mi, inv * hs[:, n : 2 * n]), _mv(K, offs) + inv * hs[:, 2 * n :]], axis=1)
+        still = (jnp.zeros((n,), z.dtype),) * 3  # no reference motion: b_i's constant part
+        c = self._rates(still, jnp.zeros_like(z), d)
         return _mv(P, z) + _mv(Q1 + Q2 + Q4, c) + jnp.where(w.lead, lead_part[None, :], 0.0)
 
     def error_rates(self, t, z, d):
         """dz/dt at ``t`` (every agent on its own)."""
+        return self._rates(self.wiring.net.leader_state(t), z, d)
+
+    def _rates(self, reference, z, d):
+        """dz/dt with the leaders' reference (q_r, qdot_r, qddot_r) ``reference``."""
         w = self.wiring
         net, n = w.net, w.net.n
-        qr, vr, ar = net.leader_state(t)
+        qr, vr, ar = reference
         inv = net.inv_degree[:, None]
         hs = d["held_sum"]
         zq, zp = z[:, :n], z[:, n:]
