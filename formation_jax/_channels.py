@@ -173,18 +173,23 @@ class Sensor(eqx.Module):
     def draw(self, k):
         """(N, 2n) the errors of packet period ``k``: standard normal times (q_std, p_std) per axis.
 
-        The normals are the Box-Muller transform of uniforms ``u`` (2, N, n) from
-        ``fold_in(key, k)``: agent i's axis j has ``r = sqrt(-2 ln(1 - u0))``, q error
-        ``r cos(2 pi u1)`` and p error ``r sin(2 pi u1)`` (independent standard normals).
-        `jax.random.normal`'s float64 inverse error function cost 3.3 ms per draw at N = 16384,
-        half of a noisy fixed-step run; this costs 2.1 ms (benchmarks/RESULTS.md)."""
+        The normals are the Box-Muller transform of one 64-bit word ``b`` per agent and axis,
+        (N, n) from ``fold_in(key, k)``: its high 40 bits give ``u0 = (b >> 24 + 1/2) 2^-40`` and
+        its low 24 bits ``u1 = (b mod 2^24) 2^-24``; with ``r = sqrt(-2 ln u0)`` and
+        ``theta = 2 pi u1`` the q error is ``r cos(theta)`` and the p error ``r sin(theta)``
+        (independent standard normals, the radius cut at 7.5, beyond which the normal pair has
+        probability 2^-41).  The angle, its cos and its sin are in single precision: they move a
+        sample by at most about 3e-7 of its radius.  One word for both uniforms halves the threefry
+        work of drawing two, and the single-precision angle halves the trigonometry: a noisy
+        fixed-step run at N = 16384 took 2.92 ms per step with two float64 uniforms and the float64
+        transform, 2.26 ms with this (a run without the draw 1.69 ms; benchmarks/RESULTS.md)."""
         N, n = self.shape
-        u = jax.random.uniform(jax.random.fold_in(self.key, k), (2, N, n), self.dtype)
-        # 1 - u is exact and in (0, 1]: r is finite, at most 8.6.  (Written with `log1p(-u)` and the
-        # deviations multiplied in before cos and sin, the same numbers made a noisy run 40 % slower.)
-        r = jnp.sqrt(-2.0 * jnp.log(1.0 - u[0]))
-        theta = (2.0 * jnp.pi) * u[1]
-        z = jnp.concatenate([r * jnp.cos(theta), r * jnp.sin(theta)], axis=1)
+        b = jax.random.bits(jax.random.fold_in(self.key, k), (N, n), jnp.uint64)
+        radius = (b >> 24).astype(self.dtype)  # exact: < 2^40
+        angle = (b & ((1 << 24) - 1)).astype(jnp.float32)  # exact: < 2^24
+        r = jnp.sqrt(-2.0 * jnp.log((radius + 0.5) * 2.0**-40))
+        theta = jnp.float32(2.0 * 3.141592653589793 * 2.0**-24) * angle
+        z = jnp.concatenate([r * jnp.cos(theta).astype(self.dtype), r * jnp.sin(theta).astype(self.dtype)], axis=1)
         return z * jnp.concatenate([jnp.full((n,), self.noise.q_std), jnp.full((n,), self.noise.p_std)])[None, :]
 
     def init(self):

@@ -271,3 +271,10 @@ def test_measurement_errors_are_gaussian_with_the_given_deviations():
     corr = np.corrcoef(z[:, :n].ravel(), z[:, n:].ravel())[0, 1]
     assert abs(corr) < 4 / np.sqrt(N * n)
     assert np.array_equal(z, np.asarray(draw(7))) and not np.allclose(z, np.asarray(draw(8)))
+    # docs/model.md's formula from the packet's 64-bit words, in NumPy (cos and sin in float64 here:
+    # the single-precision angle and its cos and sin move a sample by up to about 3e-7 of its radius).
+    b = np.asarray(jax.random.bits(jax.random.fold_in(jax.random.PRNGKey(4), 7), (N, n), jnp.uint64))
+    r = np.sqrt(-2.0 * np.log(((b >> np.uint64(24)).astype(np.float64) + 0.5) * 2.0**-40))
+    theta = 2.0 * np.pi * (b & np.uint64(2**24 - 1)).astype(np.float64) * 2.0**-24
+    ref = np.concatenate([r * np.cos(theta), r * np.sin(theta)], axis=1)
+    assert np.all(np.abs(z / std - ref) <= 5e-7 * np.concatenate([r, r], axis=1))  # theta to 2.4e-7 rad
