@@ -1805,7 +1805,7 @@ def _fixed_step(lines, mesh, whole=True):
     lines += [
         f"## Off the ideal network: fixed-step RK4 ({mesh}, one orbit, 201 saves)\n",
         "`formation_jax.simulate` with a non-ideal setting (the compiled solve: second call, best of 2, with "
-        "XLA's elemental emitters as the commands set them, `formation_jax.cli.use_elemental_codegen`) "
+        "the XLA flags the commands set, `formation_jax.cli.use_elemental_codegen`) "
         "against `benchmarks.peer.PeerFixedStep`, a NumPy RK4 of the same semantics on the same grid "
         "(dt = 0.005 h or less, steps split at packets and at the multiples of the delay; drops and noise from "
         "NumPy's generator). Whole "

@@ -76,31 +76,43 @@ def enable_compilation_cache() -> str | None:
 
 #: The XLA CPU flag `use_elemental_codegen` sets (its older elemental code generator).
 ELEMENTAL_FLAG = "--xla_cpu_use_fusion_emitters=false"
+#: ... and the one that keeps dots in XLA's own code instead of YNNPACK's fusions.
+NO_YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type="
+FIXED_STEP_FLAGS = (ELEMENTAL_FLAG, NO_YNN_FLAG)
 
 
 def use_elemental_codegen() -> bool:
-    """Have XLA's CPU backend generate code with its elemental emitters instead of its fusion
-    emitters, for the commands whose programs are the fixed-step simulator's (the SAS sweep, and
-    simulate, tuning and Monte Carlo in a non-ideal setting); returns whether set.
+    """Have XLA's CPU backend generate the code of the fixed-step simulator's programs its own way,
+    for the commands that run only those (the SAS sweep, and simulate, tuning and Monte Carlo in a
+    non-ideal setting); returns whether a flag was set.
 
-    Measured on 2 cores (benchmarks/RESULTS.md): the default SAS sweep 121.1 -> 96.9 s whole
-    process with every c_N equal to round-off (within 2.7e-16), its programs compiling about a
-    third faster and running as fast or faster.  The two code generators compile the same
-    program and round differently only in the last bit.  Not for the adaptive solve of the
-    paper's setting, which it makes 20 % slower.
+    Two XLA flags (`FIXED_STEP_FLAGS`), measured on 2 cores (benchmarks/RESULTS.md):
 
-    It is an XLA flag, read when JAX creates its CPU backend: this adds it to ``XLA_FLAGS``
-    before that, and does nothing if the backend already exists or ``XLA_FLAGS`` already says
-    which emitters to use (``--xla_cpu_use_fusion_emitters=true`` keeps XLA's default).
+    - its elemental emitters instead of its fusion emitters (``--xla_cpu_use_fusion_emitters=false``):
+      the default SAS sweep 121.1 -> 96.9 s whole process with every c_N equal to round-off
+      (within 2.7e-16), its programs compiling about a third faster and running as fast or faster;
+    - dots in XLA's own code instead of YNNPACK's fusions (``--xla_cpu_experimental_ynn_fusion_type=``):
+      the thin dots these programs are full of (a (16384, 3) by (3, 3) product, the identity dot
+      of `formation_jax._rows.materialized`) took 365 against 109 us; estimated links 1.36-1.41 ->
+      1.06-1.12 ms per step at 128x128, saturation 2.68-2.71 -> 2.13-2.46 ms, the delayed tuning
+      run 52-67 -> 45-60 s.
+
+    The code generators compile the same program and round differently only in the last bit.  Not
+    for the adaptive solve of the paper's setting, which they make about 20 % slower.
+
+    They are XLA flags, read when JAX creates its CPU backend: this adds them to ``XLA_FLAGS``
+    before that, and does nothing if the backend already exists; a flag ``XLA_FLAGS`` already
+    gives a value (``--xla_cpu_use_fusion_emitters=true`` keeps XLA's default emitters) is kept.
     """
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_use_fusion_emitters" in flags:
-        return False
     from jax._src import xla_bridge
 
     if xla_bridge.backends_are_initialized():
         return False
-    os.environ["XLA_FLAGS"] = (flags + " " + ELEMENTAL_FLAG).strip()
+    flags = os.environ.get("XLA_FLAGS", "")
+    new = [f for f in FIXED_STEP_FLAGS if f.split("=")[0] not in flags]
+    if not new:
+        return False
+    os.environ["XLA_FLAGS"] = " ".join([flags, *new]).strip()
     return True
 
 

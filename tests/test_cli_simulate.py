@@ -171,21 +171,31 @@ import jax.numpy as jnp
 jnp.ones(2).block_until_ready()  # the backend now exists: too late for an XLA flag
 os.environ["XLA_FLAGS"] = ""
 late = cli.use_elemental_codegen()
-print(first, repr(flags), late, repr(os.environ["XLA_FLAGS"]))
+print(first, repr(flags), late, repr(os.environ["XLA_FLAGS"]), sep="|")
 """
 
 
-@pytest.mark.parametrize("given", ["", "--xla_cpu_use_fusion_emitters=true"])
+@pytest.mark.parametrize(
+    "given",
+    [
+        "",
+        "--xla_cpu_use_fusion_emitters=true",
+        "--xla_cpu_use_fusion_emitters=true --xla_cpu_experimental_ynn_fusion_type=dot",
+    ],
+)
 def test_the_sweep_command_sets_the_elemental_codegen_before_jax_starts(given):
-    """`cli.use_elemental_codegen` (called by the sweep command) adds its XLA flag before JAX creates
-    its backend, keeps a choice already in XLA_FLAGS, and does nothing once the backend exists."""
+    """`cli.use_elemental_codegen` (called by the sweep command) adds its XLA flags before JAX creates
+    its backend, keeps a value already in XLA_FLAGS, and does nothing once the backend exists."""
     env = dict(os.environ, PYTHONPATH=ROOT, XLA_FLAGS=given)
     out = subprocess.run([sys.executable, "-c", _CODEGEN], capture_output=True, text=True, env=env, cwd=ROOT)
     assert out.returncode == 0, out.stderr
-    first, flags, late, after = out.stdout.split()
-    if given:
-        assert (first, flags) == ("False", repr(given))
+    first, flags, late, after = out.stdout.strip().split("|")
+    if not given:
+        want = "--xla_cpu_use_fusion_emitters=false --xla_cpu_experimental_ynn_fusion_type="
+        assert (first, flags) == ("True", repr(want))
+    elif "ynn" not in given:
+        assert (first, flags) == ("True", repr(given + " --xla_cpu_experimental_ynn_fusion_type="))
     else:
-        assert (first, flags) == ("True", repr("--xla_cpu_use_fusion_emitters=false"))
+        assert (first, flags) == ("False", repr(given))
     assert (late, after) == ("False", "''")
     assert "_cli.use_elemental_codegen()" in open(os.path.join(ROOT, "formation_jax", "scalability.py")).read()
