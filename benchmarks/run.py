@@ -1219,6 +1219,65 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   436.6 s, rc 0; at 1c73694 (docstrings and text since) 381.8 s, rc 0. The longest items: notebook
   02 86 s (its sweep 30 s, the two continuum studies 16 + 13 s, the operator residuals 8 s),
   notebook 03 61 s, the two-process Monte Carlo 29 s.
+
+### Noise from one 64-bit word; XLA's own dots for the fixed-step commands (2026-12-18, 08:41-10:10 UTC)
+
+- The noise draw, alone under the commands' flags (N = 16384, n = 3, best of 20): 32-bit words are
+  no cheaper than 64-bit ones (2 x (N, n) uint32 0.83 ms, (N, n) uint64 0.55 ms): JAX's threefry
+  gives a 64-bit word per counter, the same work. On CPU it runs as a rolled `while` loop (0.59 ms
+  per draw in a profile of the run); the float64 transform (log, sqrt, cos, sin) took 0.96 ms more.
+- Variants of `Sensor.draw` in one process, delayed 0.05 h + umax 3 + noise 0.001, 128x128, 0.3 h,
+  ms per step (best of 8): two float64 uniforms (before) 2.916; one uint64 word, its high 40 bits
+  the radius and its low 24 the angle, float64 transform 2.514; the same with the angle, cos and
+  sin in float32 2.259; a trivial draw 1.690. Also tried: two 32-bit words (3.065 against 3.087),
+  the float32 transform of two 32-bit words (2.786 against 2.889), cos and sqrt(1 - cos^2) instead
+  of cos and sin (2.936 against 2.889).
+- Kept: one 64-bit word, the angle in single precision. The radius is cut at 7.54 (beyond it the
+  normal pair has probability 2^-41); the single-precision angle moves a sample by at most about
+  3e-7 of its radius. The noise numbers change. The test now also checks the draw against the
+  formula of docs/model.md applied to the packet's words in NumPy. Mutation checked: the radius's
+  40 bits scaled by 2^-32, or an angle of 23 bits, fails it.
+- `--worker fixed-jax 128x128 "delayed + saturation + noise"`, the code before and after
+  alternated: 7.51 / 7.63 s against 5.94 / 5.82 s.
+- `--only fixed` at 08:51 UTC (the noise change only): delayed 24.7x, sampled 56.4x, estimated
+  19.0x, drops 27.6x, saturation 24.0x, the combination 20.0x (6.65 s against 133.3 s); whole
+  process 7.7x to 18.0x.
+- Then a profile of the estimated links (128x128, 60 steps): the 4 identity dots per step that keep
+  the neighbour mean's argument in a buffer of its own (`formation_jax._rows.materialized`) ran as
+  YNNPACK fusions at about 105 us each, a quarter of the step. Alone at (16384, 3): such a dot took
+  365 us, and 109 us as XLA's own dot (`--xla_cpu_experimental_ynn_fusion_type=`, empty); a copy
+  77 us. In front of a consumer that reads rows shifted, 1301 against 690 us (1.5 ms unmaterialised).
+  Tried as barriers instead of the dot: a `while_loop` and a `cond` on a data-dependent predicate.
+  XLA fused through both (the unmaterialised time).
+- The flag, in separate processes alternated (128x128, 0.3 h, ms per step, two runs each):
+  estimated 1.356 / 1.409 -> 1.063 / 1.119; saturation 2.682 / 2.707 -> 2.125 / 2.463; delayed
+  0.847 / 0.874 -> 0.840 / 0.849; drops 1.223 / 1.316 -> 1.230 / 1.443; the combination
+  1.766 / 1.843 -> 1.743 / 1.974.
+  - The robust gradient at 32x32, one orbit: delayed value and gradient 1.72 -> 1.51 s (4.74x ->
+    4.05x its forward); estimated forward 0.516 -> 0.387 s and value and gradient 1.92 -> 1.83 s
+    (3.72x -> 4.74x: the forward gained more).
+  - `python -m tuning.optimize --agents 64 --comm delayed --delay 0.05`, cold cache, alternated:
+    67.4 / 52.3 s without, 59.6 / 44.6 s with (104 and 108 steps: the gradients' round-off moved
+    L-BFGS's path).
+  - The paper's adaptive solve (128x128, 201 saves) is slower with it: 0.67-0.90 -> 0.81-1.15 s.
+  - The test session (tests/conftest.py's flags): tests/test_comm.py and tests/test_adjoint.py
+    67 s without, 70 s with. Not added there.
+- Kept: `formation_jax.cli.use_elemental_codegen` sets it next to the elemental emitters' flag, for
+  the commands that run only fixed-step programs (docs/computation.md). A value already in
+  `XLA_FLAGS` is kept.
+- `--only fixed` at 09:32 UTC (the table above): every row at or above 20x: delayed 27.8x, sampled
+  60.5x, estimated 28.8x, drops 21.4x, saturation 30.9x, the combination 26.0x; whole process 7.8x
+  to 13.6x. The drops row's 8.56 s was a slow moment. The same program alternated with the code
+  before the flag right after: 4.38 / 3.81 s against 4.25 / 4.89 s.
+- `--only robust-gradient` at 10:00 UTC: delayed 3.70x its forward (1.60 s; JAX's pass 6.33x),
+  estimated 4.93x (JAX's pass in both columns, 4.76x). The 3x target is not met.
+- `--only tuning` at 10:02 UTC: delayed L-BFGS 53.7 s (108 steps), Adam 67.5 s; estimated 21.6 /
+  43.8 s; ideal 25.0 / 27.6 s (0.55 % and 0.56 % above the optimum).
+- Where the delayed reverse pass goes now (profile, 32x32, one orbit, the reverse alone 0.96 s):
+  per sub-step about 130 us (the recursion's (1024, 33) x (33, 18) product 41 us, two copies of
+  the cotangent ring 15 us each, its six row updates 6 us each); per chunk of 8 sub-steps about
+  2 ms (the rebuilt stages' sources 0.53 ms, the gains' contraction 0.2 ms plus 0.27 ms to lay out
+  its two operands).
 """
 
 
