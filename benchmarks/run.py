@@ -1757,6 +1757,9 @@ def worker_explicit_jax(mesh, setting, repeats):
     """The compiled adaptive solve (201 saves, one orbit, Tsit5) of a setting without the loop's closed
     form (per-agent gains or masses, a model that is not the plant: formation_jax integrates the agents'
     errors there, the peer solves the loop at every evaluation)."""
+    from formation_jax import cli as _cli
+
+    _cli.use_elemental_codegen()  # as the simulate command sets it for these settings
     import jax.numpy as jnp
 
     import formation_jax as fj

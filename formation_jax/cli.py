@@ -82,9 +82,11 @@ FIXED_STEP_FLAGS = (ELEMENTAL_FLAG, NO_YNN_FLAG)
 
 
 def use_elemental_codegen() -> bool:
-    """Have XLA's CPU backend generate the code of the fixed-step simulator's programs its own way,
-    for the commands that run only those (the SAS sweep, and simulate, tuning and Monte Carlo in a
-    non-ideal setting); returns whether a flag was set.
+    """Have XLA's CPU backend generate code its own way for the commands that run only programs
+    other than the closed form of the paper's setting (the SAS sweep; simulate, tuning and Monte
+    Carlo in a non-ideal setting, the fixed-step simulator's programs; simulate with per-agent
+    gains or masses or a plant that is not the model, the explicit loop's); returns whether a flag
+    was set.
 
     Two XLA flags (`FIXED_STEP_FLAGS`), measured on 2 cores (benchmarks/RESULTS.md):
 
@@ -96,6 +98,10 @@ def use_elemental_codegen() -> bool:
       of `formation_jax._rows.materialized`) took 365 against 109 us; estimated links 1.36-1.41 ->
       1.06-1.12 ms per step at 128x128, saturation 2.68-2.71 -> 2.13-2.46 ms, the delayed tuning
       run 52-67 -> 45-60 s.
+
+    With both, simulate's explicit runs at 128x128 also compile and run faster: the whole process
+    with per-agent masses 7.5-9.2 -> 6.9-7.2 s, with the CW model on the nonlinear truth
+    8.4-11.0 -> 7.1-8.2 s.
 
     The code generators compile the same program and round differently only in the last bit.  Not
     for the adaptive solve of the paper's setting, which they make about 20 % slower.

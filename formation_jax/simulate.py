@@ -133,6 +133,12 @@ def size_up(args, comm, noise, discrete):
     _cli.check_fits(est, args, args.max_steps if discrete else None)
 
 
+def _without_closed_form(args) -> bool:
+    """Whether the flags ask for a network without the loop's closed form (per-agent gains or
+    masses, a plant that is not the controller's model), before anything is built."""
+    return args.gain_spread > 0 or args.mass_spread > 0 or args.truth not in (None, args.model)
+
+
 class _ArgError(Exception):
     pass
 
@@ -171,7 +177,9 @@ def run(argv=None) -> int:
         if args.max_steps is not None and args.max_steps < 1:
             raise ValueError(f"--max-steps must be >= 1, got {args.max_steps}")
         discrete = fj.needs_discrete(comm, saturation, noise)
-        if discrete:  # the fixed-step simulator's programs compile and run faster (set before JAX starts)
+        if discrete or _without_closed_form(args):
+            # Programs other than the closed form of the paper's setting compile and run faster with
+            # these XLA flags (set before JAX starts).
             _cli.use_elemental_codegen()
         size_up(args, comm, noise, discrete)  # before anything is built or compiled
         sc, gains = scenario_from_args(args)

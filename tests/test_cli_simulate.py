@@ -199,3 +199,36 @@ def test_the_sweep_command_sets_the_elemental_codegen_before_jax_starts(given):
         assert (first, flags) == ("False", repr(given))
     assert (late, after) == ("False", "''")
     assert "_cli.use_elemental_codegen()" in open(os.path.join(ROOT, "formation_jax", "scalability.py")).read()
+
+
+_EXPLICIT_FLAGS = """
+import os, sys
+from formation_jax.simulate import run
+from jax._src import xla_bridge
+code = run(sys.argv[1:] + ["--mesh", "2x2", "--t-final", "0.2", "--num-saves", "3"])
+print(code, xla_bridge.backends_are_initialized(), repr(os.environ.get("XLA_FLAGS", "")), sep="|")
+"""
+
+
+@pytest.mark.parametrize("flags, sets", [([], False), (["--mass-spread", "0.2"], True)])
+def test_simulate_sets_the_codegen_flags_for_runs_without_the_closed_form(flags, sets):
+    """simulate sets `cli.FIXED_STEP_FLAGS` before JAX starts for per-agent masses (gains) or a plant
+    that is not the model, and leaves XLA's defaults for the paper's closed form."""
+    from formation_jax.simulate import _without_closed_form, build_parser
+
+    for argv, want in [
+        ([], False),
+        (["--gain-spread", "0.1"], True),
+        (["--mass-spread", "0.1"], True),
+        (["--model", "cw", "--truth", "nonlinear"], True),
+        (["--model", "cw", "--truth", "cw"], False),
+        (["--model", "j2"], False),
+    ]:
+        assert _without_closed_form(build_parser().parse_args(argv)) is want, argv
+    env = dict(os.environ, PYTHONPATH=ROOT, XLA_FLAGS="")
+    cmd = [sys.executable, "-c", _EXPLICIT_FLAGS, *flags]
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    code, started, flags_after = out.stdout.strip().splitlines()[-1].split("|")
+    want = "--xla_cpu_use_fusion_emitters=false --xla_cpu_experimental_ynn_fusion_type=" if sets else ""
+    assert (code, started, flags_after) == ("0", "True", repr(want))
