@@ -1278,6 +1278,17 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   the cotangent ring 15 us each, its six row updates 6 us each); per chunk of 8 sub-steps about
   2 ms (the rebuilt stages' sources 0.53 ms, the gains' contraction 0.2 ms plus 0.27 ms to lay out
   its two operands).
+- Then the same two flags for `simulate`'s runs without the closed form (per-agent gains or
+  masses, a plant that is not the model; decided from the flags before JAX starts). Whole
+  processes at 128x128, 201 saves, cold cache, alternated, two each: per-agent masses 9.24 / 7.54 s
+  without, 7.19 / 6.91 s with; the CW model on the nonlinear truth 11.03 / 8.45 s without, 8.17 /
+  7.05 s with. `fj.simulate` in one process, first call / best later call: per-agent gains 3.88-4.00
+  / 1.38-1.54 s without, 3.18-3.45 / 1.36-1.40 s with; masses 3.76-4.08 / 1.64-1.94 s without,
+  3.23-3.25 / 1.50-1.57 s with; CW 4.96-5.92 / 2.70-2.80 s without, 4.20-4.31 / 2.21-2.37 s with;
+  the final positions the same to 12 digits. Kept; the explicit benchmark's worker sets them too.
+- `--only explicit` at 10:28 UTC (the table above), in a slow spell (the peer 25.4-32.9 s against
+  22.2-26.5 s at 23:25 yesterday): the compiled solve 51.5x, 22.9x and 11.8x the peer; the whole
+  process 4.4x, 3.9x and 3.3x (4.1x, 3.2x and 3.2x before).
 """
 
 
