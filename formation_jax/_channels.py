@@ -188,7 +188,7 @@ class Sensor(eqx.Module):
         radius = (b >> 24).astype(self.dtype)  # exact: < 2^40
         angle = (b & ((1 << 24) - 1)).astype(jnp.float32)  # exact: < 2^24
         r = jnp.sqrt(-2.0 * jnp.log((radius + 0.5) * 2.0**-40))
-        theta = jnp.float32(2.0 * 3.141592653589793 * 2.0**-24) * angle
+        theta = jnp.float32(2.0 * jnp.pi * 2.0**-24) * angle
         z = jnp.concatenate([r * jnp.cos(theta).astype(self.dtype), r * jnp.sin(theta).astype(self.dtype)], axis=1)
         return z * jnp.concatenate([jnp.full((n,), self.noise.q_std), jnp.full((n,), self.noise.p_std)])[None, :]
 

@@ -78,7 +78,7 @@ def enable_compilation_cache() -> str | None:
 ELEMENTAL_FLAG = "--xla_cpu_use_fusion_emitters=false"
 #: ... and the one that keeps dots in XLA's own code instead of YNNPACK's fusions.
 NO_YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type="
-FIXED_STEP_FLAGS = (ELEMENTAL_FLAG, NO_YNN_FLAG)
+CODEGEN_FLAGS = (ELEMENTAL_FLAG, NO_YNN_FLAG)
 
 
 def use_elemental_codegen() -> bool:
@@ -88,7 +88,7 @@ def use_elemental_codegen() -> bool:
     gains or masses or a plant that is not the model, the explicit loop's); returns whether a flag
     was set.
 
-    Two XLA flags (`FIXED_STEP_FLAGS`), measured on 2 cores (benchmarks/RESULTS.md):
+    Two XLA flags (`CODEGEN_FLAGS`), measured on 2 cores (benchmarks/RESULTS.md):
 
     - its elemental emitters instead of its fusion emitters (``--xla_cpu_use_fusion_emitters=false``):
       the default SAS sweep 121.1 -> 96.9 s whole process with every c_N equal to round-off
@@ -115,7 +115,7 @@ def use_elemental_codegen() -> bool:
     if xla_bridge.backends_are_initialized():
         return False
     flags = os.environ.get("XLA_FLAGS", "")
-    new = [f for f in FIXED_STEP_FLAGS if f.split("=")[0] not in flags]
+    new = [f for f in CODEGEN_FLAGS if f.split("=")[0] not in flags]
     if not new:
         return False
     os.environ["XLA_FLAGS"] = " ".join([flags, *new]).strip()

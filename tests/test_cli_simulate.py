@@ -212,7 +212,7 @@ print(code, xla_bridge.backends_are_initialized(), repr(os.environ.get("XLA_FLAG
 
 @pytest.mark.parametrize("flags, sets", [([], False), (["--mass-spread", "0.2"], True)])
 def test_simulate_sets_the_codegen_flags_for_runs_without_the_closed_form(flags, sets):
-    """simulate sets `cli.FIXED_STEP_FLAGS` before JAX starts for per-agent masses (gains) or a plant
+    """simulate sets `cli.CODEGEN_FLAGS` before JAX starts for per-agent masses (gains) or a plant
     that is not the model, and leaves XLA's defaults for the paper's closed form."""
     from formation_jax.simulate import _without_closed_form, build_parser
 
