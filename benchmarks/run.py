@@ -1289,6 +1289,16 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
 - `--only explicit` at 10:28 UTC (the table above), in a slow spell (the peer 25.4-32.9 s against
   22.2-26.5 s at 23:25 yesterday): the compiled solve 51.5x, 22.9x and 11.8x the peer; the whole
   process 4.4x, 3.9x and 3.3x (4.1x, 3.2x and 3.2x before).
+- Tried on the delayed reverse pass afterwards, not kept (32x32, one orbit, the tuner's flags, old
+  and new in one process, value and gradient best of 6):
+  - the gains' contraction of a chunk as three dots without the concatenations of its operands:
+    1.513 against 1.449 s;
+  - the ring's row materialised before it is cleared: XLA still copies the ring twice per
+    sub-step, although in the HLO the only reader of the ring parameter is then the row's own
+    fusion (1.656 against 1.628 s);
+  - chunks of 4 or 16 sub-steps instead of 8: 1.455 and 1.477 against 1.463 s.
+- `python -m tuning.optimize --agents 64 --gains-kind per_agent --steps 10 --no-plot` (ideal setting,
+  the explicit loop) with the two flags: 48.4 against 51.6 s, one run each; not taken.
 """
 
 
