@@ -1300,7 +1300,7 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
 - `python -m tuning.optimize --agents 64 --gains-kind per_agent --steps 10 --no-plot` (ideal setting,
   the explicit loop) with the two flags: 48.4 against 51.6 s, one run each; not taken.
 - The default sweep with both flags, `FORMATION_JAX_CACHE_DIR=off python -m formation_jax.scalability
-  --out DIR` (10:47 UTC): 89.6 s whole process (the target is 2 minutes; 96-97 s with the elemental
+  --out DIR` (10:45 UTC): 89.6 s whole process (the target is 2 minutes; 96-97 s with the elemental
   emitters alone). Its c_N agree with docs/scalability.csv (written at 2bd165d) to 1e-12 in every
   row but the delayed ones, which moved by up to 1.5 % (N = 16) with the changes to the delayed links
   since (their fourth-order reads among them); docs/scalability.csv, the figure and the guide's table
