@@ -1676,8 +1676,8 @@ def _robust_gradient_section(lines, mesh):
         "The fixed-step loss of one state over one orbit at 32x32 (`FixedStep(net, comm)(gains, q0, p0)"
         '["loss"]`, what robust tuning differentiates), its value and gradient with respect to K, and the same '
         'by JAX\'s reverse mode of the checkpointed scan (`adjoint="checkpoint"`), alternated in one process, '
-        "best of 5 (`python -m benchmarks.run --only robust-gradient`). The hand-written pass covers delayed "
-        "links; with estimated accelerations both columns are JAX's pass. The target is a gradient within 3x "
+        "best of 5 (`python -m benchmarks.run --only robust-gradient`). Both settings have a hand-written "
+        "pass (`formation_jax/_adjoint.py`, `formation_jax/_adjoint_estimated.py`). The target is a gradient within 3x "
         "the forward solve. "
         f"Measured {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.\n",
         "| setting | sub-steps | forward s | gradient s | gradient / forward | JAX's pass s | its ratio "

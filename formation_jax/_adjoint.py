@@ -1,5 +1,6 @@
-"""The reverse pass of the fixed-step loss over delayed links, written out: RK4's discrete adjoint
-with the delay buffer.
+"""Hand-written reverse passes of the fixed-step loss (`fixed_step`, `reverse_pass`), and the one
+over delayed links: RK4's discrete adjoint with the delay buffer (estimated accelerations have
+theirs in `formation_jax._adjoint_estimated`).
 
 Where it applies (`applies`: delayed links without drops, the controller's model equal to the
 plant, no saturation or noise) every sub-step of `formation_jax._discrete.rollout` (steps are
@@ -44,16 +45,27 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from . import _channels, _clock, _rates
+from . import _adjoint_estimated, _channels, _clock, _rates
 from ._rows import drift as _drift
 from ._rows import materialized as _materialized
 from ._rows import mv as _mv
 
-__all__ = ["applies", "delayed"]
+__all__ = ["applies", "reverse_pass", "fixed_step"]
+
+
+def reverse_pass(net, gains, comm, plan, saturation, noise):
+    """The hand-written reverse pass for a run without saves in these settings (`_reverse` here
+    for delayed links, `formation_jax._adjoint_estimated.reverse` for estimated accelerations), or
+    None where JAX's reverse mode serves it."""
+    if applies(net, comm, plan, saturation, noise):
+        return _reverse
+    if _adjoint_estimated.applies(net, gains, comm, plan, saturation, noise):
+        return _adjoint_estimated.reverse
+    return None
 
 
 def applies(net, comm, plan, saturation, noise) -> bool:
-    """Whether `delayed`'s reverse pass serves a run without saves (see the module doc)."""
+    """Whether the delayed links' reverse pass serves a run without saves (see the module doc)."""
     return (
         comm.mode == "delayed"
         and not comm.lossy
@@ -69,21 +81,22 @@ def _checkpointed(diff, plan, loop, rho, run, record=False):
 
 
 @eqx.filter_custom_vjp
-def delayed(diff, plan, loop, rho, run):
+def fixed_step(diff, plan, loop, rho, run, reverse):
     """`formation_jax._discrete.rollout`'s summary without saves of diff = (gains, q0, p0, net,
-    comm), with the reverse pass of the module doc (``run`` is `rollout` itself)."""
+    comm), with the hand-written reverse pass ``reverse`` (`reverse_pass`; ``run`` is `rollout`
+    itself)."""
     return _checkpointed(diff, plan, loop, rho, run)
 
 
-@delayed.def_fwd
-def _delayed_fwd(perturbed, diff, plan, loop, rho, run):
+@fixed_step.def_fwd
+def _fixed_step_fwd(perturbed, diff, plan, loop, rho, run, reverse):
     result = _checkpointed(diff, plan, loop, rho, run, record=True)
     steps = result.pop("record")
     return result, steps
 
 
-@delayed.def_bwd
-def _delayed_bwd(steps, grads, perturbed, diff, plan, loop, rho, run):
+@fixed_step.def_bwd
+def _fixed_step_bwd(steps, grads, perturbed, diff, plan, loop, rho, run, reverse):
     others = [v for k, v in grads.items() if k != "cost" and v is not None]
     if others or any(jax.tree_util.tree_leaves(perturbed[3:])):
         # Not what this pass covers: JAX's reverse mode of the same run.
@@ -94,7 +107,7 @@ def _delayed_bwd(steps, grads, perturbed, diff, plan, loop, rho, run):
         return _only(out, perturbed)
     if grads.get("cost") is None:
         return jax.tree_util.tree_map(lambda _: None, perturbed)
-    g_gains, g_q0, g_p0 = _reverse(steps, grads["cost"], diff, plan, loop, rho)
+    g_gains, g_q0, g_p0 = reverse(steps, grads["cost"], diff, plan, loop, rho)
     return _only((g_gains, g_q0, g_p0, perturbed[3], perturbed[4]), perturbed)
 
 
@@ -125,7 +138,7 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
     per stage), and the gains' cotangents of the whole chunk as one contraction."""
     gains, q0, p0, net, comm = diff
     net = net.with_mass_inverse()
-    qs, ps, (sent,) = steps  # every sub-step's state and what it sent
+    qs, ps, (sent,), _ = steps  # every sub-step's state and what it sent
     N, n = q0.shape
     slots, H, T, subs = plan.slots, comm.delay, plan.num_steps, plan.num_substeps
     # Where each sub-step starts, its length, its step and whether it sent that step's row: the same

@@ -294,7 +294,7 @@ def rollout(
     ``save``: ``q``, ``p``, ``u`` on the save grid (T, N, n).  ``progress`` (with ``save``) feeds
     `formation_jax._progress.report` at about 50 save points (a host callback; not under vmap).
     ``adjoint`` picks reverse mode without saves (`ADJOINTS`); ``record`` (internal, for that
-    pass) adds ``record``: every sub-step's start state and what it sent.
+    pass) adds ``record``: every sub-step's start state, what it sent and the link's own state.
 
     How a follower's control is formed (docs/model.md, "Controller"): with
     ``q*, v*, a*`` the means of what it received (positions, velocities, accelerations),
@@ -314,9 +314,10 @@ def rollout(
     per sub-step, the same trajectory to round-off).
     """
     _check_adjoint(adjoint)
-    if not save and adjoint == "auto" and _adjoint.applies(net, comm, plan, saturation, noise):
-        # The same run, with the hand-written reverse pass (`formation_jax._adjoint`).
-        return _adjoint.delayed((gains, q0, p0, net, comm), plan, loop, rho, rollout)
+    reverse = None if save or adjoint != "auto" else _adjoint.reverse_pass(net, gains, comm, plan, saturation, noise)
+    if reverse is not None:
+        # The same run, with a hand-written reverse pass (`formation_jax._adjoint`).
+        return _adjoint.fixed_step((gains, q0, p0, net, comm), plan, loop, rho, rollout, reverse)
     net = net.with_mass_inverse()  # once per run, not at every evaluation
     N, n = net.num_agents, net.n
     dt = plan.dt
@@ -447,9 +448,10 @@ def rollout(
         # Each agent's own running max (elementwise, fused into the step): one reduction over the
         # agents at the end instead of one per step.
         peak = jnp.where(reached, jnp.maximum(peak, err_sq(t + dt, y2)), peak)
-        # What a run recorded for its reverse pass keeps of the sub-step: its state and what it sent
-        # (the buffer row of step k when it starts at t_k; `formation_jax._clock.schedule`).
-        out = (y["q"], y["p"], transmitted) if record else None
+        # What a run recorded for its reverse pass keeps of the sub-step: its state, what it sent
+        # (the buffer row of step k when it starts at t_k; `formation_jax._clock.schedule`) and the
+        # estimator's filter state.
+        out = (y["q"], y["p"], transmitted, y.get("w")) if record else None
         return (y2, d, hist, k + jnp.asarray(reached, k.dtype), ei, peak, off), out
 
     def grid_step(carry, _):
@@ -530,8 +532,9 @@ class FixedStep(eqx.Module):
         model = FixedStep(net, Comm("delayed", delay=delays), t_final)
         losses = eqx.filter_vmap(lambda c: model(gains, q0, p0, comm=c)["loss"])(model.comm)
 
-    Reverse mode (``adjoint``): ``"auto"`` takes `formation_jax._adjoint`'s hand-written pass
-    where it applies (delayed links without drops, the controller's model the plant, no
+    Reverse mode (``adjoint``): ``"auto"`` takes a hand-written pass where one applies (delayed
+    links, `formation_jax._adjoint`, or estimated accelerations with shared gains and mass,
+    `formation_jax._adjoint_estimated`; without drops, the controller's model the plant, no
     saturation or noise; the gains and initial states differentiated) and JAX's otherwise;
     ``"checkpoint"`` always JAX's, through the scan of checkpointed steps (also the one that
     supports forward mode, ``jax.jvp``).  Both give the same gradient.

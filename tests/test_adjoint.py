@@ -1,5 +1,6 @@
-"""The hand-written reverse pass of the fixed-step loss over delayed links (`formation_jax._adjoint`)
-against JAX's reverse mode of the same run (``adjoint="checkpoint"``)."""
+"""The hand-written reverse passes of the fixed-step loss, over delayed links (`formation_jax._adjoint`)
+and estimated accelerations (`formation_jax._adjoint_estimated`), against JAX's reverse mode of the
+same run (``adjoint="checkpoint"``)."""
 
 import equinox as eqx
 import jax
@@ -8,7 +9,7 @@ import numpy as np
 import pytest
 
 import formation_jax as fj
-from formation_jax import _adjoint, _discrete
+from formation_jax import _adjoint, _adjoint_estimated, _discrete
 
 from .helpers import scenario
 
@@ -34,6 +35,9 @@ CASES = {
         "5dt",
     ),
     "graph": (_graph_network, 0.05),
+    # estimated accelerations: the nonlinear plant on the mesh, and on the edge list
+    "estimated, mesh": (lambda: (scenario(MESH, "nonlinear").network, scenario(MESH, "nonlinear").gains), "tau"),
+    "estimated, graph": (_graph_network, "tau"),
 }
 
 
@@ -42,7 +46,7 @@ def _setup(case):
     net, gains = make()
     if delay == "5dt":
         delay = 5 * _discrete.make_plan(fj.Comm("delayed", delay=0.05), 1.0, 2).dt
-    comm = fj.Comm("delayed", delay=delay)
+    comm = fj.Comm("estimated", filter_tau=0.05) if delay == "tau" else fj.Comm("delayed", delay=delay)
     rng = np.random.default_rng(1)
     N = net.num_agents
     q_ref, p_ref = net.reference(0.0)
@@ -54,13 +58,14 @@ def _setup(case):
 @pytest.mark.parametrize(
     "case",
     # The edge list's neighbour mean is transposed by the same code as the mesh's (`jax.vjp`): slow only.
-    [c if c != "graph" else pytest.param(c, marks=pytest.mark.slow) for c in CASES],
+    [c if "graph" not in c else pytest.param(c, marks=pytest.mark.slow) for c in CASES],
 )
-def test_delayed_gradient_equals_jax_reverse_mode(case):
+def test_hand_written_gradient_equals_jax_reverse_mode(case):
     """Gains (K, Jbar, Rbar, shared or per agent) and both initial states, over a batch of two."""
     net, gains, comm, q0, p0 = _setup(case)
     plan = _discrete.make_plan(comm, 1.0, 2)
-    assert _adjoint.applies(net, comm, plan, None, None)
+    want = _adjoint_estimated.reverse if comm.mode == "estimated" else _adjoint._reverse
+    assert _adjoint.reverse_pass(net, gains, comm, plan, None, None) is want
     if case == "mesh, shared gains":
         assert plan.splits > 0
     if case == "per-agent gains and masses":
@@ -110,3 +115,25 @@ def test_adjoint_validation():
     net = scenario(MESH, "nonlinear").network
     with pytest.raises(ValueError, match=r"`adjoint` must be one of \('auto', 'checkpoint'\), got 'exact'"):
         fj.FixedStep(net, fj.Comm("delayed", delay=0.05), 1.0, adjoint="exact")
+
+
+def test_which_runs_the_hand_written_passes_serve():
+    """Estimated accelerations with shared gains and mass, without drops, noise or saturation; delayed
+    links without drops; JAX's pass for everything else."""
+    sc = scenario(MESH, "nonlinear")
+    net, gains = sc.network, sc.gains
+    spread = fj.paper_sff((5,), gain_spread=0.2)
+    est, late = fj.Comm("estimated", filter_tau=0.05), fj.Comm("delayed", delay=0.05)
+    lossy = fj.Comm("estimated", filter_tau=0.05, drop_prob=0.2)
+    noise = fj.Noise(q_std=1e-3)
+
+    def pick(net, gains, comm, sat=None, noise=None):
+        return _adjoint.reverse_pass(net, gains, comm, _discrete.make_plan(comm, 1.0, 2, None, noise), sat, noise)
+
+    assert pick(net, gains, est) is _adjoint_estimated.reverse
+    assert pick(net, gains, late) is _adjoint._reverse
+    assert pick(spread.network, spread.gains, est) is None  # per-agent gains
+    assert pick(net, gains, lossy) is None
+    assert pick(net, gains, est, noise=noise) is None
+    assert pick(net, gains, est, sat=fj.Saturation(20.0)) is None
+    assert pick(net, gains, fj.Comm()) is None
