@@ -1305,6 +1305,66 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   row but the delayed ones, which moved by up to 1.5 % (N = 16) with the changes to the delayed links
   since (their fourth-order reads among them); docs/scalability.csv, the figure and the guide's table
   are this run's now.
+
+### Estimated accelerations' own reverse pass (2026-12-18, 11:15-12:25 UTC)
+
+- The target it serves: the robust loss's gradient within 3x its forward at N = 1024 (issue 15
+  item 4). Before: JAX's pass, 4.76-4.93x with estimated accelerations.
+- What it is (`formation_jax/_adjoint_estimated.py`, docs/computation.md): with shared gains and
+  mass, no drops, noise or saturation and the exact model, the loop is linear in (q, p, w); RK4's
+  discrete adjoint is written out as for delayed links, without the delay buffer: the forward
+  records each sub-step's start and filter state, the stages of a chunk of sub-steps are rebuilt at
+  once (batched), the transposed stages run sub-step by sub-step, and a chunk's gains' cotangents
+  are two products. `_adjoint.fixed_step` (the custom VJP) now takes the pass as an argument.
+- How it got there (32x32, one orbit, 2368 sub-steps; value and gradient with respect to K;
+  variants of the module alternated in one process after `jax.clear_caches()`, best of 4-8; the
+  forward took 0.41-0.67 s in these runs, so ratios are within one process only):
+  1. JAX's reverse mode of one sub-step, vmapped over chunks of 8 (the sources and the gains'
+     cotangents), with a sequential recursion: 3.42 s against JAX's whole pass 2.06 s. XLA fused
+     the unrolled stages and the neighbour mean's shifts into fusions of 250-430 HLO lines (1.2-1.4
+     ms each per chunk for (8, 1024, 3) arrays).
+  2. Everything by hand, with the recursion in the network's structure: the step matrix is
+     A(h) = sum_j L^j (x) B_j(h) (I (x) J_0 and L (x) J_1 multiply as powers of L), so the
+     sequential part is one (1024, 9) x (9, 45) product and four transposed neighbour means per
+     sub-step; the running cost's part and the gains' cotangents from batched stage chains. 4.4 s
+     at first; the transposed stages' results materialised: 2.2 s; 4.4-4.5x the forward, against
+     4.8x for JAX's pass. The batched chains (two per chunk, 8 transposed stages) cost more than
+     the recursion saved.
+  3. The transposed stages sub-step by sub-step instead (as for delayed links), only the rebuild
+     batched: 3.6x. Ablations (one process): the rebuild 1.16 s of 2.27 (the feedforward at every
+     stage 0.49, the drift's vector-Jacobian product 0.37, the neighbour mean 0.31), the recursion
+     0.55, the gains' contraction 0.32.
+  4. The contraction as two products instead of one of concatenated operands (their copy was
+     most of it): 3.36 -> 2.83x in one run (4.3 -> 4.1x in others). The first transposed product
+     of each stage not materialised: 3-5 % faster (kept).
+  5. Then `--worker robust-grad 32x32 estimated` twice, alternated with JAX's pass: 1.48 / 1.39 s
+     against 1.85 / 1.90 s, forward 0.41 / 0.42 s: 3.60x / 3.30x against 4.49x / 4.51x.
+- Tried, not kept:
+  - every stage's q, p and u - u_ff recorded by the forward pass instead of rebuilt (the stages'
+    rebuild then a few products): the record is 4x larger and its writing cost the forward
+    0.42 s (0.51 -> 0.93 s; one array of (2368, 4, 1024, 3) about 0.1 s), so 1.67 / 1.84 s against
+    JAX's 1.93 / 2.83 s, no faster than the rebuild, with twice the peak memory (981 MB);
+  - the recursion as Horner's scheme of the Taylor polynomial, lambda + h J^T (lambda + h/2 J^T
+    (...)), with the coupling through L^T on the n momentum columns only: 93-143 us per sub-step
+    alone against 107 us for the B_j form;
+  - chunks of 4 or 32 sub-steps instead of 8 (no gain); the feedforward evaluated once per distinct
+    stage time of a chunk (no gain in one run);
+  - fewer materialisations in the rebuild (kq and beta: 5.0x against 3.75x).
+- Same gradient: tests/test_adjoint.py against `adjoint="checkpoint"` to 1e-10 of the largest entry
+  on the 4x3 mesh (default suite) and the edge list (slow); 2e-13 at 32x32. Mutations checked: the
+  filter's initial state's cotangent dropped from p0's, the send's cotangent dropped from q's, the
+  drift's velocity cotangent dropped: each fails the test.
+- `--only robust-gradient` twice (12:29 and 12:36 UTC; the table above is the second): delayed
+  4.50x and 4.93x (2.02 and 2.18 s; 1.60 s, 3.70x at 10:00 with the same pass), estimated 3.97x
+  and 4.34x (1.78 and 2.05 s) against JAX's 5.16x and 4.59x. A slow spell: the delayed pass of
+  cdac244 (before this change) and of this commit alternated right after, twice each, 1.54 / 1.77 s
+  and 1.42 / 1.98 s, the same. So with estimated accelerations the gradient is now 3.3-4.3x its
+  forward in today's runs (4.8-4.9x before), delayed 3.7-4.9x; the 3x target is met by neither.
+- `--only tuning` at 12:30 UTC, in the same slow spell (the ideal runs, whose code did not change,
+  took 40.0 / 42.4 s against 25.0 / 27.6 s at 10:02): estimated L-BFGS 25.8 s (27 steps), Adam
+  52.3 s; delayed L-BFGS 72.0 s, Adam 84.8 s. Not put in the tables above.
+- Also measured, the test suite with three workers instead of two on the 2 cores (`python -m pytest
+  -n 3`): 556 s against 381-450 s; not taken.
 """
 
 
