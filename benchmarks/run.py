@@ -1363,6 +1363,14 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
 - `--only tuning` at 12:30 UTC, in the same slow spell (the ideal runs, whose code did not change,
   took 40.0 / 42.4 s against 25.0 / 27.6 s at 10:02): estimated L-BFGS 25.8 s (27 steps), Adam
   52.3 s; delayed L-BFGS 72.0 s, Adam 84.8 s. Not put in the tables above.
+- At the tuner's size (8x8, a batch of 4, one orbit; value and gradient of the batch's mean loss,
+  `adjoint="auto"` against `"checkpoint"` in one process, best of 6): 0.453 against 0.564 s, the
+  forward 0.116 s. Chunks of 16 or 32 sub-steps there instead of 64: 0.566 and 0.473 against 0.435 s.
+  Whole runs of `python -m tuning.optimize --agents 64 --comm estimated --filter-tau 0.05 --no-plot`
+  (cold cache), cdac244 and this commit alternated: 26.5 / 21.8 s against 24.4 / 20.7 s (27 steps
+  each, the same losses); most of such a run is compiling and the line search's forward solves.
+- `--only robust-gradient` once more at 13:00 UTC (the table above): delayed 4.25x (1.65 s; JAX's
+  6.79x), estimated 3.85x (1.94 s, its forward 0.50 s; JAX's 4.14x).
 - Also measured, the test suite with three workers instead of two on the 2 cores (`python -m pytest
   -n 3`): 556 s against 381-450 s; not taken.
 """
