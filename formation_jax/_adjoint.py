@@ -2,8 +2,8 @@
 over delayed links: RK4's discrete adjoint with the delay buffer (estimated accelerations have
 theirs in `formation_jax._adjoint_estimated`).
 
-Where it applies (`applies`: delayed links without drops, the controller's model equal to the
-plant, no saturation or noise) every sub-step of `formation_jax._discrete.rollout` (steps are
+Where it applies (`reverse_pass`: delayed links without drops, the controller's model equal to
+the plant, no saturation or noise) every sub-step of `formation_jax._discrete.rollout` (steps are
 split at the multiples of the delay, `formation_jax._clock`) is
 
     k_1 = g(t, y, f(t)),  k_2 = g(t + h/2, y + h/2 k_1, f(t + h/2)),  k_3 = ...,  k_4 = g(t + h, y + h k_3, f(t + h)),
@@ -50,29 +50,22 @@ from ._rows import drift as _drift
 from ._rows import materialized as _materialized
 from ._rows import mv as _mv
 
-__all__ = ["applies", "reverse_pass", "fixed_step"]
+__all__ = ["reverse_pass", "fixed_step"]
 
 
 def reverse_pass(net, gains, comm, plan, saturation, noise):
-    """The hand-written reverse pass for a run without saves in these settings (`_reverse` here
-    for delayed links, `formation_jax._adjoint_estimated.reverse` for estimated accelerations), or
-    None where JAX's reverse mode serves it."""
-    if applies(net, comm, plan, saturation, noise):
+    """The hand-written reverse pass for a run without saves in these settings, or None where
+    JAX's reverse mode serves it.  Both passes need a loop that is linear in the state: no drops,
+    saturation or noise, and the controller's model equal to the plant.  Then delayed links take
+    `_reverse` here (see the module doc), estimated accelerations with shared gains and mass
+    `formation_jax._adjoint_estimated.reverse`."""
+    if comm.lossy or saturation is not None or (noise is not None and noise.active) or not net.exact_model:
+        return None
+    if comm.mode == "delayed":
         return _reverse
-    if _adjoint_estimated.applies(net, gains, comm, plan, saturation, noise):
+    if _adjoint_estimated.applies(net, gains, comm, plan):
         return _adjoint_estimated.reverse
     return None
-
-
-def applies(net, comm, plan, saturation, noise) -> bool:
-    """Whether the delayed links' reverse pass serves a run without saves (see the module doc)."""
-    return (
-        comm.mode == "delayed"
-        and not comm.lossy
-        and saturation is None
-        and (noise is None or not noise.active)
-        and net.exact_model
-    )
 
 
 def _checkpointed(diff, plan, loop, rho, run, record=False):

@@ -1,8 +1,9 @@
 """The reverse pass of the fixed-step loss over estimated accelerations, written out: RK4's
 discrete adjoint through the acceleration filter.
 
-Where it applies (`applies`: estimated links without drops, the controller's model equal to the
-plant, shared gains and mass, no saturation, noise or packets) each agent's state is
+Where it applies (`applies` and `formation_jax._adjoint.reverse_pass`: estimated links without
+drops, the controller's model equal to the plant, shared gains and mass, no saturation, noise or
+packets) each agent's state is
 y_i = (q_i, p_i, w_i), w the filter's, and `formation_jax._discrete.rollout` integrates
 
     q_i' = M^-1 p_i,   p_i' = -K q_i + F M^-1 p_i + f_i + r_i(t),   w_i' = e_i = (p_i - w_i) / tau,
@@ -44,18 +45,11 @@ from ._rows import mv as _mv
 __all__ = ["applies", "reverse"]
 
 
-def applies(net, gains, comm, plan, saturation, noise) -> bool:
-    """Whether `reverse` serves a run without saves (see the module doc)."""
-    return (
-        comm.mode == "estimated"
-        and not comm.lossy
-        and saturation is None
-        and (noise is None or not noise.active)
-        and net.exact_model
-        and not gains.per_agent
-        and not net.hetero_mass
-        and plan.splits == 0
-    )
+def applies(net, gains, comm, plan) -> bool:
+    """Whether `reverse` serves a run without saves whose loop is linear in the state (no drops,
+    saturation or noise, the controller's model the plant: `formation_jax._adjoint.reverse_pass`):
+    estimated accelerations with shared gains and mass, sub-steps of the step grid."""
+    return comm.mode == "estimated" and not gains.per_agent and not net.hetero_mass and plan.splits == 0
 
 
 #: Sub-steps rebuilt per chunk: about this many agent rows (8 to 64 sub-steps), as for delayed links.
