@@ -3,8 +3,8 @@ discrete adjoint through the acceleration filter.
 
 Where it applies (`applies` and `formation_jax._adjoint.reverse_pass`: estimated links without
 drops, the controller's model equal to the plant, shared gains and mass, no saturation, noise or
-packets) each agent's state is
-y_i = (q_i, p_i, w_i), w the filter's, and `formation_jax._discrete.rollout` integrates
+packets) each agent's state is y_i = (q_i, p_i, w_i), w the filter's, and
+`formation_jax._discrete.rollout` integrates
 
     q_i' = M^-1 p_i,   p_i' = -K q_i + F M^-1 p_i + f_i + r_i(t),   w_i' = e_i = (p_i - w_i) / tau,
     f = L x,   x_j = K q_j - F M^-1 p_j + e_j,
@@ -25,8 +25,8 @@ and xi (x) (what was sent).
 The forward pass records each sub-step's start (3 arrays of (sub-steps, N, n), as much as JAX's
 checkpoints).  What does not depend on the cotangents (the stages' states, beta, sigma, the
 points the gains' cotangents are taken at) is rebuilt for chunks of sub-steps at once, the
-recursion runs over them one by one, and the gains' cotangents of a chunk are one contraction,
-as in `formation_jax._adjoint`'s pass for delayed links.  It is the same gradient as JAX's reverse
+recursion runs over them one by one, and the gains' cotangents of a chunk are two products, as
+in `formation_jax._adjoint`'s pass for delayed links.  It is the same gradient as JAX's reverse
 mode of the checkpointed scan (tests compare them to round-off); a cotangent it does not cover
 sends the whole pass there (`formation_jax._adjoint.fixed_step`).
 """
@@ -65,7 +65,7 @@ def reverse(steps, ct_cost, diff, plan, loop, rho):
 
     Chunks of sub-steps (`_chunk`), last first, in three passes: their stages rebuilt from the
     recorded starts, with the running cost's cotangents there (batched over the chunk); the
-    recursion over them one by one; and the gains' cotangents of the chunk as one contraction."""
+    recursion over them one by one; and the gains' cotangents of the chunk as two products."""
     del loop
     gains, q0, p0, net, comm = diff
     net = net.with_mass_inverse()
@@ -147,7 +147,7 @@ def reverse(steps, ct_cost, diff, plan, loop, rho):
         lam, (alpha, xi) = jax.lax.scan(recursion, lam, (h, beta, dq, dv), reverse=True)  # (C, 4, N, n)
         # The gains' cotangents of the chunk: at every stage the feedback's K x_K + F x_F (cotangent
         # alpha) and what it sends, K q - F v (cotangent xi).  Two products rather than one of
-        # concatenated operands, whose copy cost more than the products (3.4x -> 2.8x the forward).
+        # concatenated operands, whose copy cost more than the products (benchmarks/RESULTS.md).
         pa, pb = pts  # (C, 4, N, 2n) each
         gk = alpha.reshape(-1, n).T @ pa.reshape(-1, 2 * n) + xi.reshape(-1, n).T @ pb.reshape(-1, 2 * n)
         return (lam, g + gk), None
