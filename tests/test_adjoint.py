@@ -133,7 +133,13 @@ def test_which_runs_the_hand_written_passes_serve():
     assert pick(net, gains, est) is _adjoint_estimated.reverse
     assert pick(net, gains, late) is _adjoint._reverse
     assert pick(spread.network, spread.gains, est) is None  # per-agent gains
+    heavy = fj.paper_sff((5,), mass_spread=0.2)
+    assert pick(heavy.network, heavy.gains, est) is None  # per-agent masses
+    assert pick(heavy.network, heavy.gains, late) is _adjoint._reverse
+    mismatch = fj.paper_sff((5,), model="cw", truth="nonlinear")
+    assert pick(mismatch.network, mismatch.gains, est) is None and pick(mismatch.network, mismatch.gains, late) is None
     assert pick(net, gains, lossy) is None
+    assert pick(net, gains, fj.Comm("delayed", delay=0.05, drop_prob=0.2)) is None
     assert pick(net, gains, est, noise=noise) is None
     assert pick(net, gains, est, sat=fj.Saturation(20.0)) is None
     assert pick(net, gains, fj.Comm()) is None
