@@ -1306,7 +1306,7 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   since (their fourth-order reads among them); docs/scalability.csv, the figure and the guide's table
   are this run's now.
 
-### Estimated accelerations' own reverse pass (2026-12-18, 11:15-12:25 UTC)
+### Estimated accelerations' own reverse pass (2026-12-18, 11:15-13:10 UTC)
 
 - The target it serves: the robust loss's gradient within 3x its forward at N = 1024 (issue 15
   item 4). Before: JAX's pass, 4.76-4.93x with estimated accelerations.
@@ -1347,14 +1347,15 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   - the recursion as Horner's scheme of the Taylor polynomial, lambda + h J^T (lambda + h/2 J^T
     (...)), with the coupling through L^T on the n momentum columns only: 93-143 us per sub-step
     alone against 107 us for the B_j form;
-  - chunks of 4 or 32 sub-steps instead of 8 (no gain); the feedforward evaluated once per distinct
-    stage time of a chunk (no gain in one run);
+  - chunks of 4, 16 or 32 sub-steps instead of 8 (16: 10 % faster in one run, no faster in the
+    next); the feedforward evaluated once per distinct stage time of a chunk (no gain in one run);
   - fewer materialisations in the rebuild (kq and beta: 5.0x against 3.75x).
 - Same gradient: tests/test_adjoint.py against `adjoint="checkpoint"` to 1e-10 of the largest entry
   on the 4x3 mesh (default suite) and the edge list (slow); 2e-13 at 32x32. Mutations checked: the
   filter's initial state's cotangent dropped from p0's, the send's cotangent dropped from q's, the
-  drift's velocity cotangent dropped: each fails the test.
-- `--only robust-gradient` twice (12:29 and 12:36 UTC; the table above is the second): delayed
+  drift's velocity cotangent dropped: each fails the test. Which runs each pass serves is tested too
+  (the shared-mass or the exact-model condition dropped: that test fails).
+- `--only robust-gradient` twice (12:29 and 12:36 UTC): delayed
   4.50x and 4.93x (2.02 and 2.18 s; 1.60 s, 3.70x at 10:00 with the same pass), estimated 3.97x
   and 4.34x (1.78 and 2.05 s) against JAX's 5.16x and 4.59x. A slow spell: the delayed pass of
   cdac244 (before this change) and of this commit alternated right after, twice each, 1.54 / 1.77 s
@@ -1362,7 +1363,8 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   forward in today's runs (4.8-4.9x before), delayed 3.7-4.9x; the 3x target is met by neither.
 - `--only tuning` at 12:30 UTC, in the same slow spell (the ideal runs, whose code did not change,
   took 40.0 / 42.4 s against 25.0 / 27.6 s at 10:02): estimated L-BFGS 25.8 s (27 steps), Adam
-  52.3 s; delayed L-BFGS 72.0 s, Adam 84.8 s. Not put in the tables above.
+  52.3 s; delayed L-BFGS 72.0 s, Adam 84.8 s. Again at 12:50 UTC: ideal 28.1 / 32.9 s, estimated
+  25.2 / 53.1 s, delayed 63.1 / 76.6 s. Neither put in the tables above (the 10:02 run stays).
 - At the tuner's size (8x8, a batch of 4, one orbit; value and gradient of the batch's mean loss,
   `adjoint="auto"` against `"checkpoint"` in one process, best of 6): 0.453 against 0.564 s, the
   forward 0.116 s. Chunks of 16 or 32 sub-steps there instead of 64: 0.566 and 0.473 against 0.435 s.
@@ -1373,6 +1375,10 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   6.79x), estimated 3.85x (1.94 s, its forward 0.50 s; JAX's 4.14x).
 - Also measured, the test suite with three workers instead of two on the 2 cores (`python -m pytest
   -n 3`): 556 s against 381-450 s; not taken.
+- Fresh-clone `bash .ci/run`: 268 passed in 490.9 s at 2f0841d and 492.5 s at 321ecce (rc 0; 8 m 25 s
+  with the install, 15 m 26 s of CPU against 13 m 14 s for 266 tests this morning). The two new
+  default tests take about 11 s of it; the rest is the machine's afternoon (the same programs ran
+  10-60 % slower in the benchmarks above). Over the 6 minutes.
 """
 
 
