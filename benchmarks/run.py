@@ -1348,7 +1348,8 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
     (...)), with the coupling through L^T on the n momentum columns only: 93-143 us per sub-step
     alone against 107 us for the B_j form;
   - chunks of 4, 16 or 32 sub-steps instead of 8 (16: 10 % faster in one run, no faster in the
-    next); the feedforward evaluated once per distinct stage time of a chunk (no gain in one run);
+    next; three more runs at the end, 8 against 16: 1.376 / 1.500 / 1.417 against 1.435 / 1.486 /
+    1.658 s); the feedforward evaluated once per distinct stage time of a chunk (no gain in one run);
   - fewer materialisations in the rebuild (kq and beta: 5.0x against 3.75x).
 - Same gradient: tests/test_adjoint.py against `adjoint="checkpoint"` to 1e-10 of the largest entry
   on the 4x3 mesh (default suite) and the edge list (slow); 2e-13 at 32x32. Mutations checked: the
