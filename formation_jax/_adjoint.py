@@ -324,15 +324,7 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
 
     # Chunks of sub-steps; the last one filled up with idle sub-steps (length 0, sending nothing, at
     # the last state: their stages are evaluated, with zero weight).
-    pad = -subs % C
-    xs = (qs, ps, starts, lengths, ks, sends)
-    if pad:
-        idle = (qs[-1], ps[-1], starts[-1], 0.0, T, False)
-        xs = tuple(
-            jnp.concatenate([x, jnp.broadcast_to(jnp.asarray(v, x.dtype), (pad,) + x.shape[1:])])
-            for x, v in zip(xs, idle)
-        )
-    xs = tuple(x.reshape((-1, C) + x.shape[1:]) for x in xs)
+    xs = _clock.chunks((qs, ps, starts, lengths, ks, sends), (qs[-1], ps[-1], starts[-1], 0.0, T, False), C)
     carry = (zero, zero, jnp.zeros((slots,) + first.shape, first.dtype), (jnp.zeros_like(K), jnp.zeros_like(F)))
     (lq, lp, ring, g), _ = jax.lax.scan(chunk, carry, xs, reverse=True)
     # What the ring still holds is the rows "sent" before t = 0: the initial one.

@@ -37,7 +37,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from . import _rates
+from . import _clock, _rates
 from ._rows import drift as _drift
 from ._rows import materialized as _materialized
 from ._rows import mv as _mv
@@ -156,15 +156,7 @@ def reverse(steps, ct_cost, diff, plan, loop, rho):
     C = _chunk(N, T)
     starts = dt * jnp.arange(T, dtype=q0.dtype)
     lengths = jnp.full((T,), dt, q0.dtype)
-    pad = -T % C
-    xs = (qs, ps, ws, starts, lengths)
-    if pad:
-        idle = (qs[-1], ps[-1], ws[-1], starts[-1], 0.0)
-        xs = tuple(
-            jnp.concatenate([x, jnp.broadcast_to(jnp.asarray(v, x.dtype), (pad,) + x.shape[1:])])
-            for x, v in zip(xs, idle)
-        )
-    xs = tuple(x.reshape((-1, C) + x.shape[1:]) for x in xs)
+    xs = _clock.chunks((qs, ps, ws, starts, lengths), (qs[-1], ps[-1], ws[-1], starts[-1], 0.0), C)
     carry = (jnp.zeros((N, 3 * n), q0.dtype), jnp.zeros((n, 2 * n), q0.dtype))
     (lam, g), _ = jax.lax.scan(chunk, carry, xs, reverse=True)
     _, gains_vjp = eqx.filter_vjp(lambda gn: (gn.K, gn.F), gains)
