@@ -95,8 +95,8 @@ def feedback(model: Agents, gains: Gains, q, p, q_star, p_star):
     )
 
 
-def gains_from_dict(data: dict, source: str = "gains") -> Gains:
-    """Gains from docs/model.md's JSON layout {"K": [[...]], "Jbar": [[...]], "Rbar": [[...]]}."""
+def _matrices(data: dict, source: str, ndim: int, what: str) -> dict:
+    """K, Jbar, Rbar of ``data`` as float arrays of ``ndim`` dimensions whose last two are square."""
     missing = [k for k in ("K", "Jbar", "Rbar") if k not in data]
     if missing:
         raise ValueError(f"{source}: missing key(s) {missing}; expected 'K', 'Jbar', 'Rbar'")
@@ -105,21 +105,47 @@ def gains_from_dict(data: dict, source: str = "gains") -> Gains:
         try:
             a = np.asarray(data[k], dtype=float)
         except (TypeError, ValueError):
-            raise ValueError(f"{source}: `{k}` must be a numeric n x n matrix") from None
-        if a.ndim != 2 or a.shape[0] != a.shape[1]:
-            raise ValueError(f"{source}: `{k}` must be a square n x n matrix, got shape {a.shape}")
+            raise ValueError(f"{source}: `{k}` must be {what} of numbers") from None
+        if a.ndim != ndim or a.shape[-1] != a.shape[-2]:
+            raise ValueError(f"{source}: `{k}` must be {what}, got shape {a.shape}")
         mats[k] = a
     shapes = {a.shape for a in mats.values()}
     if len(shapes) != 1:
         raise ValueError(f"{source}: K, Jbar, Rbar must have the same shape, got {sorted(shapes)}")
+    return mats
+
+
+def gains_from_dict(data: dict, source: str = "gains", num_agents: int | None = None) -> Gains:
+    """Gains from docs/model.md's JSON layout {"K": [[...]], "Jbar": [[...]], "Rbar": [[...]]}.
+
+    With a ``per_agent`` key (the tuner's per-agent and field gains: {"K": [[[...]]], ...}, each
+    (N, n, n); ``K``, ``Jbar``, ``Rbar`` are then their agent mean) the per-agent gains are returned,
+    and ``num_agents``, when given, must equal their N.
+    """
+    mats = _matrices(data, source, 2, "a square n x n matrix")
+    per = data.get("per_agent")
+    if per is not None:
+        where = f"{source}: `per_agent`"
+        if not isinstance(per, dict):
+            raise ValueError(f"{where} must be an object with 'K', 'Jbar', 'Rbar', got {type(per).__name__}")
+        mats = _matrices(per, where, 3, "an (N, n, n) array of per-agent matrices")
+        N = mats["K"].shape[0]
+        if num_agents is not None and N != int(num_agents):
+            raise ValueError(
+                f"{source} holds per-agent gains of {N} agents (key `per_agent`); the network has {num_agents}"
+            )
     try:
         return Gains(**mats)
     except ValueError as exc:
         raise ValueError(f"{source}: {exc}") from None
 
 
-def load_gains(path: str | os.PathLike) -> Gains:
-    """Read gains.json (docs/model.md format; extra metadata keys are ignored)."""
+def load_gains(path: str | os.PathLike, num_agents: int | None = None) -> Gains:
+    """Read gains.json (docs/model.md format; metadata keys other than ``per_agent`` are ignored).
+
+    A file with ``per_agent`` arrays gives those per-agent gains (`gains_from_dict`); with
+    ``num_agents`` given, their number of agents must equal it.
+    """
     try:
         with open(path) as fh:
             data = json.load(fh)
@@ -129,12 +155,24 @@ def load_gains(path: str | os.PathLike) -> Gains:
         raise ValueError(f"gains file {str(path)!r} is not valid JSON: {exc}") from None
     if not isinstance(data, dict):
         raise ValueError(f"gains file {str(path)!r} must hold a JSON object")
-    return gains_from_dict(data, f"gains file {str(path)!r}")
+    return gains_from_dict(data, f"gains file {str(path)!r}", num_agents)
 
 
 def save_gains(path: str | os.PathLike, gains: Gains, **metadata):
-    """Write gains.json: K, Jbar, Rbar (n x n lists) plus metadata keys."""
-    out = gains.to_dict()
-    out.update(metadata)
+    """Write gains.json: K, Jbar, Rbar (n x n lists) plus metadata keys.
+
+    Per-agent gains are written whole under ``per_agent`` (each (N, n, n)), with their agent mean as
+    K, Jbar, Rbar (and a ``note`` saying so) for readers of shared gains; `load_gains` reads them
+    back per agent.
+    """
+    out = dict(metadata)
+    if gains.per_agent:
+        names = ("K", "Jbar", "Rbar")
+        shape = np.broadcast_shapes(*(np.shape(getattr(gains, k)) for k in names))
+        arrays = [np.broadcast_to(np.asarray(getattr(gains, k), dtype=float), shape) for k in names]
+        out["per_agent"] = {k: a.tolist() for k, a in zip(names, arrays)}
+        out["note"] = "K/Jbar/Rbar: agent mean"
+        gains = Gains(*(a.mean(axis=0) for a in arrays))
+    out = {**gains.to_dict(), **out}
     with open(path, "w") as fh:
         json.dump(out, fh, indent=2)

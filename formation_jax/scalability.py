@@ -291,6 +291,13 @@ def run(argv=None) -> int:
             except ValueError as exc:
                 raise ValueError(_cli._flag(str(exc))) from None
         gains = None if args.gains is None else load_gains(args.gains)
+        if gains is not None and gains.per_agent:
+            N = int(gains.K.shape[0])
+            if any(int(s) != N for s in sizes):
+                raise ValueError(
+                    f"--gains: {args.gains!r} holds per-agent gains of {N} agents; --sizes must then all be {N}, "
+                    f"got {','.join(map(str, sizes))}"
+                )
         plant = _cli.plant_kwargs(args)
         if not (np.isfinite(args.alpha) and args.alpha > 0):
             raise ValueError(f"--alpha must be > 0, got {args.alpha}")

@@ -8,6 +8,7 @@ exits non-zero with one line on stderr and writes nothing.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import warnings
@@ -73,7 +74,7 @@ def scenario_from_args(args):
     if args.gains is not None and args.gain_spread > 0:
         raise ValueError("--gain-spread spreads the paper gains; it cannot be combined with --gains")
     sc = fj.paper_sff(shape, offsets=offsets, **_cli.plant_kwargs(args))
-    gains = sc.gains if args.gains is None else fj.load_gains(args.gains)
+    gains = sc.gains if args.gains is None else fj.load_gains(args.gains, sc.graph.num_agents)
     if gains.n != 3:
         raise ValueError(f"gains must be 3 x 3 for spacecraft, got {gains.n} x {gains.n}")
     return sc, gains
@@ -134,9 +135,22 @@ def size_up(args, comm, noise, discrete):
 
 
 def _without_closed_form(args) -> bool:
-    """Whether the flags ask for a network without the loop's closed form (per-agent gains or
-    masses, a plant that is not the controller's model), before anything is built."""
-    return args.gain_spread > 0 or args.mass_spread > 0 or args.truth not in (None, args.model)
+    """Whether the flags ask for a network without the loop's closed form (per-agent gains, from
+    ``--gain-spread`` or a gains file, per-agent masses, a plant that is not the controller's
+    model), before anything is built."""
+    spread = args.gain_spread > 0 or args.mass_spread > 0 or args.truth not in (None, args.model)
+    return spread or (args.gains is not None and _holds_per_agent_gains(args.gains))
+
+
+def _holds_per_agent_gains(path) -> bool:
+    """Whether the gains file at ``path`` holds per-agent gains (a file that cannot be read counts as
+    not: `fj.load_gains` reports why when the run reads it)."""
+    try:
+        with open(path) as fh:
+            data = json.load(fh)
+    except (OSError, ValueError):
+        return False
+    return isinstance(data, dict) and "per_agent" in data
 
 
 class _ArgError(Exception):

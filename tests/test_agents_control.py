@@ -1,3 +1,5 @@
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -179,6 +181,29 @@ def test_gains_json_roundtrip(tmp_path):
         np.testing.assert_array_equal(getattr(back, k), getattr(g, k))
     path.write_text('{"K": [[1, 0], [0, 1]], "Jbar": [[0, 0], [0, 0]]}')
     with pytest.raises(ValueError, match="missing key"):
+        fj.load_gains(path)
+
+
+def test_per_agent_gains_json_roundtrip(tmp_path):
+    """Per-agent gains are written whole (``per_agent``) with their agent mean as K, Jbar, Rbar, and
+    read back per agent; a reader that gives the network's size gets a one-line refusal on another."""
+    g = fj.paper_gains()
+    scale = np.array([0.8, 1.0, 1.3])[:, None, None]
+    per = fj.Gains(K=scale * np.asarray(g.K), Jbar=g.Jbar, Rbar=scale[::-1] * np.asarray(g.Rbar))  # Jbar shared
+    path = tmp_path / "gains.json"
+    fj.save_gains(path, per, step=3)
+    data = json.loads(path.read_text())
+    assert data["step"] == 3 and np.shape(data["per_agent"]["Jbar"]) == (3, 3, 3)
+    np.testing.assert_allclose(data["K"], np.asarray(per.K).mean(axis=0), rtol=1e-15)
+    back = fj.load_gains(path, num_agents=3)
+    assert back.per_agent
+    for k in ("K", "Jbar", "Rbar"):
+        np.testing.assert_array_equal(getattr(back, k), np.broadcast_to(getattr(per, k), (3, 3, 3)))
+    with pytest.raises(ValueError, match=r"per-agent gains of 3 agents \(key `per_agent`\); the network has 4$"):
+        fj.load_gains(path, num_agents=4)
+    data["per_agent"]["K"] = data["K"]  # (n, n) where (N, n, n) belongs
+    path.write_text(json.dumps(data))
+    with pytest.raises(ValueError, match=r"`per_agent`: `K` must be an \(N, n, n\) array .*got shape \(3, 3\)"):
         fj.load_gains(path)
 
 

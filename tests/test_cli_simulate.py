@@ -7,6 +7,7 @@ import sys
 import numpy as np
 import pytest
 
+import formation_jax as fj
 from formation_jax.simulate import run
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -232,3 +233,32 @@ def test_simulate_sets_the_codegen_flags_for_runs_without_the_closed_form(flags,
     code, started, flags_after = out.stdout.strip().splitlines()[-1].split("|")
     want = "--xla_cpu_use_fusion_emitters=false --xla_cpu_experimental_ynn_fusion_type=" if sets else ""
     assert (code, started, flags_after) == ("0", "True", repr(want))
+
+
+def test_a_gains_file_of_per_agent_gains_runs_them(tmp_path, capsys):
+    """`--gains` with a file of per-agent gains (what the tuner writes for `--gains-kind per_agent`
+    or `field`) runs those gains, not their agent mean: the same trajectory as `--gain-spread`, whose
+    gains the file holds; a mesh of another size is refused in one line."""
+    from formation_jax.simulate import _without_closed_form, build_parser
+
+    sc = fj.paper_sff((2, 2), gain_spread=0.2)
+    per, shared = tmp_path / "per.json", tmp_path / "shared.json"
+    fj.save_gains(per, sc.gains)
+    data = json.loads(per.read_text())
+    del data["per_agent"]  # the agent mean alone, what `--gains` ran before it read `per_agent`
+    shared.write_text(json.dumps(data))
+    assert _without_closed_form(build_parser().parse_args(["--gains", str(per)]))
+    assert not _without_closed_form(build_parser().parse_args(["--gains", str(shared)]))
+    common = ["--mesh", "2x2", "--t-final", "1.0", "--num-saves", "5"]
+    runs = {}
+    for name, flags in (("file", ["--gains", str(per)]), ("spread", ["--gain-spread", "0.2"]),
+                        ("mean", ["--gains", str(shared)])):  # fmt: skip
+        out = tmp_path / f"{name}.npz"
+        assert run([*common, *flags, "--out", str(out)]) == 0, capsys.readouterr().err
+        runs[name] = np.load(out)["q"]
+    np.testing.assert_array_equal(runs["file"], runs["spread"])
+    assert np.abs(runs["file"] - runs["mean"]).max() > 1e-6
+    assert run(["--mesh", "3x2", "--gains", str(per), "--out", str(tmp_path / "no.npz")]) == 2
+    err = capsys.readouterr().err
+    assert err.strip().count("\n") == 0 and "per-agent gains of 4 agents" in err and "has 6" in err, err
+    assert not (tmp_path / "no.npz").exists()

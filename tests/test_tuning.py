@@ -651,3 +651,24 @@ def test_a_run_whose_best_identical_gains_are_infeasible_reports_without_the_com
     e = _expected_losses(TuneConfig(mesh=(2, 2), horizon=1.0), sc.gains, sc.gains, 1.0)
     assert e["best"] is None and "fail the checks" in e["best_note"]
     assert e["start"] == e["final"] > 0
+
+
+def test_a_per_agent_gains_file_is_refused_where_it_does_not_fit(tmp_path, capsys):
+    """A gains file of per-agent gains (4 agents) is read per agent: the tuner's `--start` refuses
+    it for shared gains and for a mesh of another size, the sweep for sizes other than its own,
+    each in one line naming the flag, before anything is written."""
+    from formation_jax import scalability
+
+    path = tmp_path / "per.json"
+    fj.save_gains(path, fj.paper_sff((2, 2), gain_spread=0.2).gains)
+    cases = [
+        (optimize_run, ["--mesh", "2x2", "--start", str(path)], "--start: "),  # --gains-kind shared
+        (optimize_run, ["--mesh", "3x2", "--gains-kind", "per_agent", "--start", str(path)], "the network has 6"),
+        (scalability.run, ["--sizes", "4,16", "--gains", str(path)], "--sizes must then all be 4, got 4,16"),
+    ]
+    for cli, argv, msg in cases:
+        out = tmp_path / "never"
+        assert cli([*argv, "--out", str(out)]) == 2, argv
+        err = capsys.readouterr().err
+        assert err.strip().count("\n") == 0 and msg in err, (argv, err)
+        assert not out.exists() or not any(out.iterdir()), argv

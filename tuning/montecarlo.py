@@ -319,7 +319,7 @@ def run(argv=None) -> int:
         except ValueError as exc:
             raise ValueError(str(exc) if args.mesh else str(exc).replace("--mesh", "--agents")) from None
         sc = fj.paper_sff(shape, model=args.model, truth=args.truth)
-        gains = sc.gains if args.gains is None else fj.load_gains(args.gains)
+        gains = sc.gains if args.gains is None else fj.load_gains(args.gains, sc.graph.num_agents)
         fixed = None
         T = args.t_final or sc.t_final
         if args.fixed_step or fj.needs_discrete(comm, saturation, noise):

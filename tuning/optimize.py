@@ -232,12 +232,23 @@ def write_outputs(out_dir, result, plot=True):
 
         fj.cli.atomic_write(os.path.join(out_dir, "tuning.png"), lambda path: tuning_figure(result, path))
     # gains.json last, under a temporary name until complete: it marks a finished run.
-    if g.per_agent:
-        meta["per_agent"] = {k: np.asarray(getattr(g, k)).tolist() for k in ("K", "Jbar", "Rbar")}
-        mean = fj.Gains(*(np.asarray(getattr(g, k)).mean(axis=0) for k in ("K", "Jbar", "Rbar")))
-        meta["note"] = "K/Jbar/Rbar: agent mean"
-        g = mean
     fj.cli.atomic_write(os.path.join(out_dir, "gains.json"), lambda path: fj.save_gains(path, g, **meta))
+
+
+def _start_gains(start, cfg):
+    """The gains of ``--start`` (None: the paper's), read for the configuration's mesh and kind."""
+    if not start:
+        return None
+    try:
+        gains = fj.load_gains(start, int(np.prod(cfg.mesh)))
+    except ValueError as exc:
+        raise ValueError(f"--start: {exc}") from None
+    if gains.per_agent and cfg.gains_kind != "per_agent":
+        raise ValueError(
+            f"--start: {start!r} holds per-agent gains (key `per_agent`); --gains-kind {cfg.gains_kind} "
+            "starts from shared gains"
+        )
+    return gains
 
 
 def size_up(cfg, args):
@@ -280,6 +291,7 @@ def run(argv=None) -> int:
         fj.distributed.initialize_from_args(args)
         main = fj.distributed.is_main()  # process 0 writes every file; the others only compute
         size_up(cfg, args)  # before anything is written
+        start_gains = _start_gains(start, cfg)  # before anything is written
         if not args.resume:
             # Batches must divide over the devices (refused here, before anything is written).
             batch_sharding(cfg.batch, "batch (--batch)")
@@ -288,7 +300,6 @@ def run(argv=None) -> int:
                 os.makedirs(out_dir, exist_ok=True)
                 with open(os.path.join(out_dir, "config.json"), "w") as fh:
                     json.dump({"config": cfg.to_json(), "start": start}, fh, indent=2)
-        start_gains = fj.load_gains(start) if start else None
         fj.resources.on_interrupt(f"interrupted; continue with: python -m tuning.optimize --resume {out_dir}")
         comm, saturation, noise = cfg.setting()
         where = comm.describe() + ("" if saturation is None else f", umax {saturation.umax}")
