@@ -20,20 +20,17 @@ import tempfile
 _FAST_COMPILE = "--xla_llvm_disable_expensive_passes=true --xla_cpu_use_fusion_emitters=false"
 if _FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FAST_COMPILE).strip()
-# In the pytest processes themselves, which compile many small programs and run each briefly, also
-# LLVM's optimisations off (`--xla_backend_optimization_level=0`): the whole suite 566 -> 438 s on
-# 2 cores (one run each).  XLA reads its flags once, when the backend starts: the flag is set for
-# that and taken out again, so that the notebook kernels and command-line subprocesses, which run
-# the longer jobs (a tuning run, a Monte Carlo batch over two processes: 20-50 % slower with it),
-# keep LLVM's optimisations.
+# LLVM's optimisations off too (`--xla_backend_optimization_level=0`), in the pytest processes and
+# the command-line subprocesses of the tests, which compile many small programs and run each
+# briefly: the whole suite 566 -> 438 s on 2 cores (one run each); six of the subprocess tests
+# (sharded and two-process Monte Carlo, the sweep on two processes, the compilation cache) 76-83 ->
+# 69-71 s.  The notebook kernels run longer programs (a tuning run, a Monte Carlo batch: notebooks
+# 03 and 04 took 37 and 13 s with LLVM's optimisations, 50 and 23 s without) and keep them:
+# tests/test_notebooks.py takes the flag out of their environment.
 _NO_OPT = "--xla_backend_optimization_level=0"
-_FLAGS = os.environ["XLA_FLAGS"].replace(_NO_OPT, "").strip()
-os.environ["XLA_FLAGS"] = _FLAGS + " " + _NO_OPT
+os.environ["XLA_FLAGS"] = os.environ["XLA_FLAGS"].replace(_NO_OPT, "").strip() + " " + _NO_OPT
 
 import jax  # noqa: E402
-
-jax.devices()  # the backend starts here, with _NO_OPT
-os.environ["XLA_FLAGS"] = _FLAGS
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")

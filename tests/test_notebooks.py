@@ -11,6 +11,7 @@ import pytest
 from nbclient import NotebookClient
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+NO_OPT = "--xla_backend_optimization_level=0"
 NOTEBOOKS = sorted(glob.glob(os.path.join(ROOT, "notebooks", "*.ipynb")))
 
 
@@ -23,12 +24,15 @@ def test_there_are_notebooks():
 def test_notebook_executes(path, tmp_path):
     book = nbformat.read(path, as_version=4)
     client = NotebookClient(book, timeout=900, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}})
-    env_path = os.environ.get("PYTHONPATH", "")
-    os.environ["PYTHONPATH"] = ROOT + (os.pathsep + env_path if env_path else "")
+    # The kernel inherits this environment: the repository on its path, and the session's XLA flags
+    # without `--xla_backend_optimization_level=0` (tests/conftest.py: notebooks run longer programs).
+    saved = {k: os.environ.get(k, "") for k in ("PYTHONPATH", "XLA_FLAGS")}
+    os.environ["PYTHONPATH"] = ROOT + (os.pathsep + saved["PYTHONPATH"] if saved["PYTHONPATH"] else "")
+    os.environ["XLA_FLAGS"] = " ".join(f for f in saved["XLA_FLAGS"].split() if f != NO_OPT)
     try:
         client.execute()
     finally:
-        os.environ["PYTHONPATH"] = env_path
+        os.environ.update(saved)
     errors = [o for c in book.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.output_type == "error"]
     assert errors == []
 
