@@ -284,12 +284,13 @@ def rollout(
     progress: bool = False,
     adjoint: str = "auto",
     record: bool = False,
+    cost: bool = True,
 ):
     """One fixed-step run (pure; jit/grad/vmap it).
 
     Returns a dict of scalars: ``final`` (max_i |(qt_i, pt_i)(t_final)|), ``final_q``
     (max_i |qt_i(t_final)|), ``cost`` (the integral over [0, t_final] of
-    (1/N) sum_i |qt_i|^2 + rho |u_i - u_i^ff|^2; only without ``save``), ``peak`` (sup over
+    (1/N) sum_i |qt_i|^2 + rho |u_i - u_i^ff|^2; only without ``save`` and with ``cost``), ``peak`` (sup over
     the step grid of max_i |(qt_i, pt_i)|), ``peak0`` (max_i |(qt_i, pt_i)(0)|); and when
     ``save``: ``q``, ``p``, ``u`` on the save grid (T, N, n).  ``progress`` (with ``save``) feeds
     `formation_jax._progress.report` at about 50 save points (a host callback; not under vmap).
@@ -311,10 +312,13 @@ def rollout(
     saturation, ``pdot = drift + u = -K q + F v + f`` (the plant's grad U and (G + R) v cancel
     symbolically, as in `Network.accelerations`); with ideal links and drops a run with saves
     then steps the agents' errors between packets instead (`Ideal.error_step`: one loop solve
-    per sub-step, the same trajectory to round-off).
+    per sub-step, the same trajectory to round-off), and so does a run without saves that does
+    not integrate the cost (``cost=False``: the peak and final errors only, as the SAS sweep
+    needs; the cost's rate needs the agents' states at every stage).
     """
     _check_adjoint(adjoint)
-    reverse = None if save or adjoint != "auto" else _adjoint.reverse_pass(net, gains, comm, plan, saturation, noise)
+    hand = not save and cost and adjoint == "auto"
+    reverse = _adjoint.reverse_pass(net, gains, comm, plan, saturation, noise) if hand else None
     if reverse is not None:
         # The same run, with a hand-written reverse pass (`formation_jax._adjoint`).
         return _adjoint.fixed_step((gains, q0, p0, net, comm), plan, loop, rho, rollout, reverse)
@@ -340,10 +344,10 @@ def rollout(
     sensor = _channels.Sensor(noise if noisy else None, key_noise, (N, n), q0.dtype)
     # pdot = -K q + F v + f exactly (see the doc) when nothing breaks the cancellation.
     cancel = wiring.exact and sat is None
-    want_cost = not save
+    want_cost = not save and cost
     # Ideal links with drops and a linear loop: the sub-steps run on the agents' errors (no cost:
     # its rate needs the agents' states at every stage).
-    errors = link.solves_loop and save and not record and link.errors_apply(cancel)
+    errors = link.solves_loop and not want_cost and not record and link.errors_apply(cancel)
 
     def evaluate(t, y, d, win):
         """Right-hand side and what the packets need, at one instant (delayed reads through the
@@ -507,7 +511,8 @@ def rollout(
         carry = completed(carry)
         if record:
             result["record"] = steps
-        result["cost"] = jnp.sum(carry[0]["c"])
+        if want_cost:
+            result["cost"] = jnp.sum(carry[0]["c"])
     result["peak"] = jnp.sqrt(jnp.max(carry[5]))
     result["final"] = err_norm(plan.t_final, carry[0])
     q_ref_T, _ = net.reference(plan.t_final)
@@ -539,6 +544,11 @@ class FixedStep(eqx.Module):
     ``"checkpoint"`` always JAX's, through the scan of checkpointed steps (also the one that
     supports forward mode, ``jax.jvp``).  Both give the same gradient.
 
+    ``cost=False`` leaves the cost out (no ``cost`` or ``loss``: the peak, ``c_N`` and the final
+    errors, what the SAS sweep reads); with ideal links and drops such a run then steps the
+    agents' errors between packets, one loop solve per sub-step instead of one per evaluation
+    (`rollout`).
+
     A model whose run takes more than ``max_steps`` steps (default 1000000) or whose forward run
     does not fit in ``memory_limit`` (GiB or a size; default the memory available) is refused
     with a ``ValueError`` (`formation_jax.resources`).
@@ -552,6 +562,7 @@ class FixedStep(eqx.Module):
     noise: Noise | None = None
     rho: float = eqx.field(static=True, default=1e-2)
     adjoint: str = eqx.field(static=True, default="auto")
+    cost: bool = eqx.field(static=True, default=True)
 
     def __init__(
         self,
@@ -566,8 +577,12 @@ class FixedStep(eqx.Module):
         max_steps=None,
         memory_limit=None,
         adjoint="auto",
+        cost=True,
     ):
         self.adjoint = _check_adjoint(adjoint)
+        if not isinstance(cost, bool):
+            raise ValueError(f"`cost` must be True or False, got {cost!r}")
+        self.cost = cost
         self.net = net
         self.comm = Comm() if comm is None else comm
         t_final = horizon(net, t_final)
@@ -602,8 +617,10 @@ class FixedStep(eqx.Module):
             self.rho,
             save=False,
             adjoint=self.adjoint,
+            cost=self.cost,
         )
-        r["loss"] = r["cost"] / self.plan.t_final
+        if self.cost:
+            r["loss"] = r["cost"] / self.plan.t_final
         r["c_N"] = r["peak"] / r["peak0"]
         return r
 

@@ -135,7 +135,7 @@ def sweep(
             for comm in comms:
                 model = _discrete.FixedStep(
                     sc.network, comm, T, saturation=saturation, noise=noise, dt=dt, max_steps=max_steps,
-                    memory_limit=memory_limit,
+                    memory_limit=memory_limit, cost=False,
                 )  # fmt: skip
                 mine = len(rows) % count == me
                 start = time.perf_counter()

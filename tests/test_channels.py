@@ -278,3 +278,26 @@ def test_measurement_errors_are_gaussian_with_the_given_deviations():
     theta = 2.0 * np.pi * (b & np.uint64(2**24 - 1)).astype(np.float64) * 2.0**-24
     ref = np.concatenate([r * np.cos(theta), r * np.sin(theta)], axis=1)
     assert np.all(np.abs(z / std - ref) <= 5e-7 * np.concatenate([r, r], axis=1))  # theta to 2.4e-7 rad
+
+
+def test_a_run_without_the_cost_steps_the_errors_and_keeps_the_peak(monkeypatch):
+    """`FixedStep(cost=False)` (the SAS sweep's runs): with ideal links and drops it steps the
+    agents' errors (`Ideal.error_step` is traced) and gives the peak, c_N and final errors of the
+    run that integrates the cost on the states, with no cost or loss; with delayed links it is the
+    same run without the cost."""
+    traced = []
+    step = _channels.Ideal.error_step
+    monkeypatch.setattr(_channels.Ideal, "error_step", lambda self, *a: traced.append(1) or step(self, *a))
+    sc = fj.paper_sff(MESH)
+    q0, p0 = sc.initial_state(2)
+    for comm in (fj.Comm("ideal", drop_prob=0.3, packet_period=0.02), fj.Comm("delayed", delay=0.05, drop_prob=0.3)):
+        out = {}
+        for cost in (True, False):
+            traced.clear()
+            out[cost] = fj.FixedStep(sc.network, comm, 0.4, cost=cost)(sc.gains, q0, p0)
+            assert bool(traced) == (comm.mode == "ideal" and not cost), (comm, cost)
+        assert "loss" not in out[False] and "cost" not in out[False] and float(out[True]["loss"]) > 0
+        for k in ("peak", "peak0", "c_N", "final", "final_q"):
+            np.testing.assert_allclose(float(out[False][k]), float(out[True][k]), rtol=1e-12, err_msg=k)
+    with pytest.raises(ValueError, match="`cost` must be True or False, got 0"):
+        fj.FixedStep(sc.network, None, 0.4, cost=0)
