@@ -1380,6 +1380,47 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   with the install, 15 m 26 s of CPU against 13 m 14 s for 266 tests this morning). The two new
   default tests take about 11 s of it; the rest is the machine's afternoon (the same programs ran
   10-60 % slower in the benchmarks above). Over the 6 minutes.
+
+### Tuning under 60 s, per-agent gains files, the sweep with drops, the suite (2026-12-18, 13:41-14:45 UTC)
+
+- `--only tuning` at 13:56 UTC (the table above): every run within 60 s. Ideal L-BFGS 23.0 s (0.55 %
+  above the optimum), Adam 28.6 s; estimated 19.7 / 34.7 s; delayed L-BFGS 44.0 s (108 steps, to
+  0.468482), Adam 49.2 s (144 steps, to 0.448931). Before it, at 13:50, `python -m tuning.optimize
+  --agents 64 --comm delayed --delay 0.05 --no-plot` (cold cache) took 42.0 s, 158 % CPU.
+  - The same commands ran 63-72 s (delayed) and 28-40 s (ideal) in the slow spells of 12:30 and
+    12:50 UTC: the machine, not the code (the ideal run's code did not change).
+  - Where such a run's time goes (`cProfile` of a 3-step run, and its `Problem` timed alone at 8x8,
+    a batch of 4): about 10 s before the first step (imports 2 s, tracing 6 s, XLA 5 s, partly at
+    once); then per step a forward solve of 0.061 s, its reverse pass 0.134 s (2.2x the forward),
+    the barrier 2.4 ms, the validation program 0.178 s every 10 steps.
+- The default `python -m formation_jax.scalability` (both graphs, 16 to 10000 agents, 4 modes): 72.4 s
+  whole process at 14:27 UTC (target 2 minutes).
+- The robust gradient's cores (32x32, one orbit, `time.process_time` against the wall clock): the
+  forward uses 1.3 cores, the value and gradient 1.55-1.64 (delayed and estimated). XLA's CPU runtime
+  already runs some of the pass's independent kernels at once.
+  - Tried, not kept: the estimated pass software-pipelined, each chunk's stages rebuilt in the
+    iteration before its recursion (carried), so that the next chunk's rebuild and this chunk's
+    recursion are independent. XLA did not overlap them: 1.507 against 1.338 s in one process (the
+    same gradient), 1.61 against 1.55 cores.
+- gains.json of per-agent gains: `--gains` (simulate, Monte Carlo, sweep) and the tuner's `--start`
+  ran the file's agent mean without a word. They now run the per-agent gains (`fj.load_gains`), and
+  refuse a file of another size in one line. Tested against `--gain-spread 0.2` (the same
+  trajectory bit for bit from the file of its gains; the mean's differs).
+- The sweep with drops (`FixedStep(cost=False)`: the sweep reads the peak and final errors only, so
+  with ideal links and drops its runs step the agents' errors, one loop solve per sub-step instead
+  of one per evaluation):
+  - 64x64, 10 % drops, one orbit, compiled: 5.17 -> 2.03 s; peak, c_N and final errors the same to
+    1e-13. Delayed links with 20 % drops: 5.99 -> 5.13 s (the cost left out; the same numbers bit for
+    bit).
+  - `python -m formation_jax.scalability --sizes 4096,16384 --graphs mesh --modes ideal --drop-prob
+    0.1`, whole process, the commit before and this one alternated: 17.7 / 23.8 s against 10.1 /
+    13.3 s.
+  - The tuner's loss with drops still steps the states: its running cost needs them at every stage.
+- The test suite: `python -m pytest` took 381.0 s at 13:43 UTC (268 tests; 12 m 29 s of CPU). The
+  command-line subprocesses of the tests now compile with LLVM's optimisations off like the pytest
+  processes (only the notebook kernels keep them): six subprocess tests 75.7 / 83.2 -> 69.0 /
+  70.8 s (alternated, serial), the notebooks 03 and 04 37.2 and 12.5 s with the optimisations and
+  49.5 and 23.3 s without. Then 271 tests in 357.2 s at 14:21 UTC (11 m 41 s of CPU).
 """
 
 
