@@ -672,3 +672,20 @@ def test_a_per_agent_gains_file_is_refused_where_it_does_not_fit(tmp_path, capsy
         err = capsys.readouterr().err
         assert err.strip().count("\n") == 0 and msg in err, (argv, err)
         assert not out.exists() or not any(out.iterdir()), argv
+
+
+@pytest.mark.slow  # two whole robust tuning runs at the command's defaults, about 70 s
+@pytest.mark.parametrize("setting", [dict(comm="delayed", delay=0.05), dict(comm="estimated", filter_tau=0.05)])
+def test_robust_tuning_converges_to_a_loss_that_holds_on_fresh_states(setting):
+    """`python -m tuning.optimize --agents 64` in a robust setting (its defaults) converges, and the
+    validation loss it reports is within 15 % of the same gains' loss on 8 fresh initial states
+    (seeds neither of training nor of validation, `tuning.gain_study.evaluate`); the tuned gains
+    beat the paper's there."""
+    from tuning.gain_study import evaluate
+
+    res = tune(TuneConfig(mesh=(8, 8), **setting))
+    assert res.stopped == "converged"
+    fresh = evaluate(res.scenario, res.gains, setting, batch=8)
+    paper = evaluate(res.scenario, res.scenario.gains, setting, batch=8)
+    assert abs(fresh["loss"] / res.loss_final - 1) <= 0.15, (fresh["loss"], res.loss_final)
+    assert fresh["loss"] < 0.8 * paper["loss"]
