@@ -1421,6 +1421,32 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   processes (only the notebook kernels keep them): six subprocess tests 75.7 / 83.2 -> 69.0 /
   70.8 s (alternated, serial), the notebooks 03 and 04 37.2 and 12.5 s with the optimisations and
   49.5 and 23.3 s without. Then 271 tests in 357.2 s at 14:21 UTC (11 m 41 s of CPU).
+- Where the estimated pass's time goes (32x32, one orbit, module variants alternated in one process,
+  `/tmp` script; the numbers of the variants that drop a part are wrong, only their times count):
+  the whole value and gradient 1.91 s against a forward of 0.42 s; without the reverse pass (the
+  forward that records, alone) 0.42 s; without the recursion (the rebuild and the gains'
+  contraction alone) 1.70 s. In a second run (forward 0.37 s, that variant 1.18 s), dropping one
+  part of it at a time: the drift's vector-Jacobian product -0.21 s, the feedforward -0.13 s, the
+  gains' contraction -0.30 s; without the materialisations 2.48 s. So the recursion is the small
+  part (about 0.2 s); the rebuild of the stages (about 0.5 s) and the contraction are what the
+  pass costs beyond its forward.
+  - The contraction is two products (C 4 N, 3)^T (C 4 N, 6) per chunk, memory- and shape-bound:
+    alone (32768 rows) 196-232 us for XLA's dot, 203 us for NumPy's, 166-195 us as a batch of
+    blocks, 230 us with both operands transposed first; not worth a change.
+  - Tried, not kept: the contraction as elementwise products summed per agent ((N, n, 2n)
+    accumulated over the run, summed over agents at the end): 2.51 against 1.99 s.
+  - A dot with both operands contiguous along the contracted rows (`dot_general` of two (n, K)
+    arrays) inside the pass: at 32x32 the variant had not finished after 15 minutes (9 GB resident);
+    at 8x8 it compiled and gave the same gradient but a timing loop of 4 calls did not end within
+    2 minutes. Not pursued.
+- The delayed pass's ring of cotangent rows in the recursion's carry (32x32): without its updates
+  (a wrong gradient, timing only) 1.82 s against 2.18 s, 1.94 s with the stages' forcing
+  cotangents still computed and output. Moving the ring's updates out of the recursion (possible
+  where a chunk is shorter than the delay's smallest lag) would save at most about 10 %; not done.
+- Per-agent gains at the tuner's size (8x8, a batch of 4, training step 0.01 h; value and gradient
+  against the forward, best of 5): estimated accelerations 0.468 / 0.105 s (4.45x, JAX's pass)
+  against shared gains 0.204 / 0.051 s (3.98x, the hand-written pass); delayed links 0.364 / 0.064
+  s (5.67x) against 0.218 / 0.049 s (4.41x), both by the hand-written pass.
 """
 
 
