@@ -1415,6 +1415,10 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   - `python -m formation_jax.scalability --sizes 4096,16384 --graphs mesh --modes ideal --drop-prob
     0.1`, whole process, the commit before and this one alternated: 17.7 / 23.8 s against 10.1 /
     13.3 s.
+  - The default sweep with drops, `python -m formation_jax.scalability --drop-prob 0.1` (both graphs,
+    16 to 10000 agents, 4 modes), whole process: 213.4 s at f208516 against 105.1 s at this change
+    (15:17-15:25 UTC, one run each); its 48 rows' c_N agree to 1e-12. The ideal rows at 10000 agents
+    13.8 -> 3.5 s.
   - The tuner's loss with drops still steps the states: its running cost needs them at every stage.
 - The test suite: `python -m pytest` took 381.0 s at 13:43 UTC (268 tests; 12 m 29 s of CPU). The
   command-line subprocesses of the tests now compile with LLVM's optimisations off like the pytest
