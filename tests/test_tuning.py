@@ -42,8 +42,8 @@ def test_loss_matches_independent_scipy_trapezoid():
             (0, T),
             np.concatenate([q0[b].ravel(), p0[b].ravel()]),
             method="DOP853",
-            rtol=1e-11,
-            atol=1e-11,
+            rtol=1e-9,  # the loss to 3e-11 of itself (1e-11: 3e-15, twice the right-hand sides)
+            atol=1e-9,
             dense_output=True,
         )
         assert sol.success
