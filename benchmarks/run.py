@@ -1443,6 +1443,9 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
     arrays) inside the pass: at 32x32 the variant had not finished after 15 minutes (9 GB resident);
     at 8x8 it compiled and gave the same gradient but a timing loop of 4 calls did not end within
     2 minutes. Not pursued.
+- Tried, not kept: the drift's transpose along beta in the estimated rebuild as forward mode (its
+  q-Jacobian -grad^2 U is symmetric, so a `jax.jvp` gives it; the v part by its linear transpose)
+  instead of `jax.vjp`: 1.965 against 1.971 s, the same gradient to 4e-14.
 - The delayed pass's ring of cotangent rows in the recursion's carry (32x32): without its updates
   (a wrong gradient, timing only) 1.82 s against 2.18 s, 1.94 s with the stages' forcing
   cotangents still computed and output. Moving the ring's updates out of the recursion (possible
