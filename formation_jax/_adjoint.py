@@ -164,7 +164,8 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
     history = history.at[jnp.where(sends, ks + slots, rows)].set(sent, mode="drop")  # else dropped
 
     KT, FT = _t(K), _t(F)
-    MiT, GT, RT = _t(model.M_inv), _t(plant.G), _t(plant.R)
+    MiT = _t(model.M_inv)
+    FGR_T = _sum(FT, _t(plant.G), _t(plant.R))  # (F + G + R)^T, one product in the rebuild
     c_in = (0.0, 0.5, 0.5, 1.0)
     w_rk = (1.0, 2.0, 2.0, 1.0)
 
@@ -193,7 +194,7 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
             beta = _materialized(beta)
             _, hess_beta = jax.jvp(plant.grad_potential, (Yq,), (beta,))  # grad U's Jacobian is symmetric
             src_q = (2.0 * wc / N) * (Yq - (qr[None, :] + net.formation)) - _mv(KT, beta) + hess_beta
-            src_v = _mv(FT, beta) + _mv(GT, beta) + _mv(RT, beta)
+            src_v = _mv(FGR_T, beta)
             out.append((src_q, src_v, jnp.where(lead, 0.0, beta), jnp.concatenate([x_K, x_F], axis=1), beta))
         src_q, src_v, src_f, x, beta = zip(*out)
         # Per agent the stages' sources side by side (4 of q, then 4 of v), as `stage_map` takes them.
@@ -239,7 +240,6 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
         (src_q, src_v, src_f), (coef, rows_at), h, k, sends_k = xs
         at = jnp.mod(k, slots)
         rho_k = jnp.where(sends_k, ring[at], 0.0)
-        ring = ring.at[at].set(jnp.where(sends_k, 0.0, ring[at]))
         _, send_t = jax.vjp(lambda q, p, a: send(KF, q, p, a), zero, zero, zero)  # linear: any point
         s_q, s_p, s_a = send_t(rho_k)
         dq, dp, kaps = stages_t(lq, lp, lq + s_q, lp + s_p, s_a, src_q, src_v, h, _mv, _materialized)
@@ -248,6 +248,7 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
         for r in range(5):
             row = coef[r, 0] * cfs[0] + coef[r, 1] * cfs[1] + coef[r, 2] * cfs[2] + coef[r, 3] * cfs[3]
             ring = ring.at[rows_at[r]].add(row)
+        ring = ring.at[at].set(jnp.where(sends_k, 0.0, ring[at]))  # after the reads: see `recursion_shared`
         return (dq, dp, ring), (jnp.stack(kaps), rho_k)
 
     # With shared gains and mass every agent's transposed stages are the same linear map of
@@ -273,7 +274,6 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
         (src_qv, src_f), (coef, rows_at), W, k, sends_k = xs
         at = jnp.mod(k, slots)
         rho_k = jnp.where(sends_k, ring[at], 0.0)
-        ring = ring.at[at].set(jnp.where(sends_k, 0.0, ring[at]))
         _, mean_t = jax.vjp(net.neighbour_mean, zero)  # linear: any point
         (r,) = mean_t(rho_k)
         y = jnp.concatenate([lq, lp, r, src_qv], axis=1) @ W
@@ -282,6 +282,10 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
         for j in range(5):
             row = coef[j, 0] * cfs[0] + coef[j, 1] * cfs[1] + coef[j, 2] * cfs[2] + coef[j, 3] * cfs[3]
             ring = ring.at[rows_at[j]].add(row)
+        # Row k's slot cleared last, when nothing reads rho_k any more (the reads above never reach
+        # row k: the delay spans at least 5 steps).  Cleared before them, the old ring stayed alive
+        # for rho_k's readers and XLA copied the whole ring at every sub-step (1.02 against 1.14 s).
+        ring = ring.at[at].set(jnp.where(sends_k, 0.0, ring[at]))
         return (y[:, :n], y[:, n : 2 * n], ring), (kap_p, r)
 
     def chunk(carry, xs):
@@ -339,6 +343,13 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
 def _t(mat):
     """The transpose of a shared (n, n) or per-agent (N, n, n) matrix."""
     return jnp.swapaxes(mat, -1, -2)
+
+
+def _sum(*mats):
+    """The sum of shared (n, n) and per-agent (N, n, n) matrices (per agent if any is)."""
+    if any(m.ndim == 3 for m in mats):
+        mats = [m if m.ndim == 3 else m[None] for m in mats]
+    return sum(mats[1:], mats[0])
 
 
 def _outer(alpha, x, per_agent):

@@ -25,10 +25,11 @@ and xi (x) (what was sent).
 The forward pass records each sub-step's start (3 arrays of (sub-steps, N, n), as much as JAX's
 checkpoints).  What does not depend on the cotangents (the stages' states, beta, sigma, the
 points the gains' cotangents are taken at) is rebuilt for chunks of sub-steps at once, the
-recursion runs over them one by one, and the gains' cotangents of a chunk are two products, as
-in `formation_jax._adjoint`'s pass for delayed links.  It is the same gradient as JAX's reverse
-mode of the checkpointed scan (tests compare them to round-off); a cotangent it does not cover
-sends the whole pass there (`formation_jax._adjoint.fixed_step`).
+recursion runs over them one by one, and the gains' cotangents of a chunk are one product (the
+stages' states against delta = xi - alpha) and sums of alpha, as in `formation_jax._adjoint`'s
+pass for delayed links.  It is the same gradient as JAX's reverse mode of the checkpointed scan
+(tests compare them to round-off); a cotangent it does not cover sends the whole pass there
+(`formation_jax._adjoint.fixed_step`).
 """
 
 from __future__ import annotations
@@ -52,8 +53,9 @@ def applies(net, gains, comm, plan) -> bool:
     return comm.mode == "estimated" and not gains.per_agent and not net.hetero_mass and plan.splits == 0
 
 
-#: Sub-steps rebuilt per chunk: about this many agent rows (8 to 64 sub-steps), as for delayed links.
-CHUNK_ROWS = 8192
+#: Sub-steps rebuilt per chunk: about this many agent rows (8 to 64 sub-steps).  At 32x32, 16
+#: sub-steps against 8: 0.886 / 0.919 against 0.946 / 0.962 s (benchmarks/RESULTS.md).
+CHUNK_ROWS = 16384
 
 
 def _chunk(num_agents: int, num_substeps: int) -> int:
@@ -65,7 +67,7 @@ def reverse(steps, ct_cost, diff, plan, loop, rho):
 
     Chunks of sub-steps (`_chunk`), last first, in three passes: their stages rebuilt from the
     recorded starts, with the running cost's cotangents there (batched over the chunk); the
-    recursion over them one by one; and the gains' cotangents of the chunk as two products."""
+    recursion over them one by one; and the gains' cotangents of the chunk as one product."""
     del loop
     gains, q0, p0, net, comm = diff
     net = net.with_mass_inverse()
@@ -83,8 +85,8 @@ def reverse(steps, ct_cost, diff, plan, loop, rho):
 
     def rebuild(y, s, h):
         """A sub-step's stages from its start y = (q, p, w): per stage its state (q, v = M^-1 p),
-        the cost's cotangent beta of u and its direct cotangents of (q, v), and the points the
-        gains' cotangents are taken at."""
+        the cost's cotangent beta of u and its direct cotangents of (q, v); and the points the
+        gains' cotangents are taken at, (q, v) and the leaders' reference (q_r, -qdot_r)."""
         out, k = [], None
         for i in range(4):
             Yq, Yp, Yw = y if i == 0 else tuple(a + (c_in[i] * h) * b for a, b in zip(y, k))
@@ -102,63 +104,73 @@ def reverse(steps, ct_cost, diff, plan, loop, rho):
             beta = _materialized((2.0 * rho * wc / N) * (kp - d - net.feedforward(si)))
             d_q, d_v = drift_t(beta)
             dq = (2.0 * wc / N) * (Yq - (qr[None, :] + net.formation)) - d_q
-            x_K = jnp.where(lead, qr[None, :] + net.formation, net.mean_offsets) - Yq
-            x_F = kq - jnp.where(lead, vr[None, :], 0.0)
-            out.append((beta, dq, -d_v, jnp.concatenate([x_K, x_F], axis=1), jnp.concatenate([Yq, -kq], axis=1)))
-        beta, dq, dv, pa, pb = zip(*out)
-        return beta, dq, dv, (jnp.stack(pa), jnp.stack(pb))
+            out.append((beta, dq, -d_v, jnp.concatenate([Yq, kq], axis=1), jnp.concatenate([qr, -vr])))
+        beta, dq, dv, pts, refs = zip(*out)
+        return beta, dq, dv, (jnp.stack(pts), jnp.stack(refs))
 
     def stage_t(kap, beta, dq, dv):
         """A stage's transpose: the cotangent of its state (q, p, w) from those of its rates
-        ``kap`` and the cost's (beta on u, dq and dv on q and v); and those of its product with
-        K in the feedback (alpha) and in what it sends (xi = L^T alpha)."""
+        ``kap`` and the cost's (beta on u, dq and dv on q and v); and the cotangent alpha of its
+        momentum rate with delta = xi - alpha, xi = L^T alpha the cotangent of what it sends (for
+        the gains' cotangents)."""
         kq, kp, kw = kap
         alpha = _materialized(kp + beta)
         xi = mean_t(alpha)[0]
+        # delta materialised, read by both products: otherwise each column of them recomputes the
+        # transposed mean (0.97 against 1.01 s; mq materialised too: 3-5 % slower).
+        delta = _materialized(xi - alpha)
         e = (xi + kw) / tau
-        mq = _mv(KT, xi - alpha) + dq  # (mq materialised too: 3-5 % slower)
-        mp = _materialized(_mv(MiT, kq + _mv(FT, alpha - xi) + dv) + e)
-        return (mq, mp, -e), alpha, xi
+        mq = _mv(KT, delta) + dq
+        mp = _materialized(_mv(MiT, kq - _mv(FT, delta) + dv) + e)
+        return (mq, mp, -e), alpha, delta
 
     def chain(lam, h, beta, dq, dv):
         """RK4's transposed stages, last first, from the cotangent ``lam`` (q, p, w) of the
-        sub-step's end: the cotangent of its start less ``lam``, and every stage's alpha and xi."""
-        alphas, xis = [None] * 4, [None] * 4
+        sub-step's end: the cotangent of its start less ``lam``, and every stage's alpha and
+        delta."""
+        alphas, deltas = [None] * 4, [None] * 4
         mu, total = None, None
         for i in (3, 2, 1, 0):
             kap = tuple((h * w_rk[i] / 6.0) * x for x in lam)
             if i < 3:
                 kap = tuple(a + (c_in[i + 1] * h) * b for a, b in zip(kap, mu))
-            mu, alphas[i], xis[i] = stage_t(kap, beta[i], dq[i], dv[i])
+            mu, alphas[i], deltas[i] = stage_t(kap, beta[i], dq[i], dv[i])
             total = mu if total is None else tuple(a + b for a, b in zip(total, mu))
-        return total, alphas, xis
+        return total, alphas, deltas
 
     def recursion(lam, xs):
         """One sub-step of the recursion (last first): RK4's transposed stages."""
         h, beta, dq, dv = xs
         parts = (lam[:, :n], lam[:, n : 2 * n], lam[:, 2 * n :])
-        mu, alphas, xis = chain(parts, h, beta, dq, dv)
-        return lam + jnp.concatenate(mu, axis=1), (jnp.stack(alphas), jnp.stack(xis))
+        mu, alphas, deltas = chain(parts, h, beta, dq, dv)
+        return lam + jnp.concatenate(mu, axis=1), (jnp.stack(alphas), jnp.stack(deltas))
 
     def chunk(carry, xs):
-        lam, g = carry
+        lam, g, alpha_sum = carry
         q, p, w, s, h = xs
-        beta, dq, dv, pts = jax.vmap(rebuild)((q, p, w), s, h)
-        lam, (alpha, xi) = jax.lax.scan(recursion, lam, (h, beta, dq, dv), reverse=True)  # (C, 4, N, n)
+        beta, dq, dv, (pts, refs) = jax.vmap(rebuild)((q, p, w), s, h)
+        lam, (alpha, delta) = jax.lax.scan(recursion, lam, (h, beta, dq, dv), reverse=True)  # (C, 4, N, n)
         # The gains' cotangents of the chunk: at every stage the feedback's K x_K + F x_F (cotangent
-        # alpha) and what it sends, K q - F v (cotangent xi).  Two products rather than one of
-        # concatenated operands, whose copy cost more than the products (benchmarks/RESULTS.md).
-        pa, pb = pts  # (C, 4, N, 2n) each
-        gk = alpha.reshape(-1, n).T @ pa.reshape(-1, 2 * n) + xi.reshape(-1, n).T @ pb.reshape(-1, 2 * n)
-        return (lam, g + gk), None
+        # alpha) and what it sends, K q - F v (cotangent xi).  With x_K = c - q (c the leaders'
+        # q_r + f, the followers' mean offsets) and x_F = v - 1_leaders qdot_r that is
+        #     sum delta (x) (q, -v) + sum alpha (x) (c, -1_leaders qdot_r),
+        # one product over the stages' (q, v), the leaders' rows' sum against their reference, and
+        # alpha summed over the stages (`alpha_sum`) against the constant offsets at the end: half
+        # the rows the products read before (benchmarks/RESULTS.md).
+        gd = delta.reshape(-1, n).T @ pts.reshape(-1, 2 * n)
+        lead_sum = jnp.sum(jnp.where(lead[None, None], alpha, 0.0), axis=2).reshape(-1, n)
+        gk = jnp.concatenate([gd[:, :n], -gd[:, n:]], axis=1) + lead_sum.T @ refs.reshape(-1, 2 * n)
+        return (lam, g + gk, alpha_sum + jnp.sum(alpha, axis=(0, 1))), None
 
     # Chunks of sub-steps; the last one filled up with idle sub-steps (length 0, at the last state).
     C = _chunk(N, T)
     starts = dt * jnp.arange(T, dtype=q0.dtype)
     lengths = jnp.full((T,), dt, q0.dtype)
     xs = _clock.chunks((qs, ps, ws, starts, lengths), (qs[-1], ps[-1], ws[-1], starts[-1], 0.0), C)
-    carry = (jnp.zeros((N, 3 * n), q0.dtype), jnp.zeros((n, 2 * n), q0.dtype))
-    (lam, g), _ = jax.lax.scan(chunk, carry, xs, reverse=True)
+    carry = (jnp.zeros((N, 3 * n), q0.dtype), jnp.zeros((n, 2 * n), q0.dtype), zero)
+    (lam, g, alpha_sum), _ = jax.lax.scan(chunk, carry, xs, reverse=True)
+    offsets = alpha_sum.T @ jnp.where(lead, net.formation, net.mean_offsets)  # the constant part of c
+    g = g + jnp.concatenate([offsets, jnp.zeros_like(offsets)], axis=1)
     _, gains_vjp = eqx.filter_vjp(lambda gn: (gn.K, gn.F), gains)
     (g_gains,) = gains_vjp((g[:, :n], g[:, n:]))
     # y_0 = (q0, p0, w0 = p0): the filter starts at the initial velocities (momenta, shared mass).
