@@ -1454,6 +1454,49 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   against the forward, best of 5): estimated accelerations 0.468 / 0.105 s (4.45x, JAX's pass)
   against shared gains 0.204 / 0.051 s (3.98x, the hand-written pass); delayed links 0.364 / 0.064
   s (5.67x) against 0.218 / 0.049 s (4.41x), both by the hand-written pass.
+
+### The robust gradient's reverse passes, profiled (2026-12-18, 15:54-16:25 UTC)
+
+- How: XLA's per-kernel trace (`XLA_FLAGS=--xla_cpu_enable_xprof_traceme=true`, `jax.profiler.trace`
+  with a Perfetto trace, summed per kernel; the trace's own cost inflates the many small kernels),
+  and variants of each pass's module alternated in one process against the same recorded forward
+  (32x32, one orbit; the reverse pass alone, best of 6). The forward that records costs 1.2-1.3x the
+  forward (0.43 against 0.35 s): it writes 175-190 MB of fresh buffers per call, 42,600 page faults
+  (0.09-0.14 s of system time against 0.03). `MALLOC_MMAP_MAX_=0` cut the faults to 14,000 and made
+  it no faster.
+- Kept, estimated accelerations (reverse pass 1.01 -> 0.89-0.92 s):
+  - delta = xi - alpha materialised once per transposed stage, read by both products (K^T delta and
+    F^T delta), where each column of them recomputed the transposed neighbour mean: 1.008 / 1.022
+    -> 0.956 / 0.972 s;
+  - the gains' cotangents as one product of delta against the stages' (q, v), with x_K = c - q and
+    x_F = v - 1_leaders qdot_r: the leaders' rows summed against their reference per stage and alpha
+    summed over the run against the constant offsets at the end (half the rows read): 0.956 ->
+    0.943 s; the gradient the same to 2e-13 (dropping either new term fails tests/test_adjoint.py);
+  - chunks of 16 sub-steps at 32x32 instead of 8 (`CHUNK_ROWS` 16384): 0.946 / 0.962 -> 0.886 /
+    0.919 s; 2: 1.168, 4: 1.036, 32: 0.948 s. The tuner's 8x8 keeps its 64.
+- Kept, delayed links (reverse pass 1.14 -> 1.00-1.03 s): row k's slot of the ring of cotangent rows
+  cleared after the stages' reads are added, not before. Before, rho_k's readers kept the old ring
+  alive past the update and XLA copied the whole ring (16 x 1024 x 3) twice per sub-step (the
+  trace's `copy` kernels, 35 us per sub-step): 1.136 / 1.147 -> 1.033 / 1.058 s. And (F + G + R)^T as
+  one product in the rebuild: 1.023 -> 0.996 s.
+- Tried, not kept:
+  - delayed: each chunk's window rows gathered straight from the recorded sent rows (no (steps, N, n)
+    history built): 1.141 against 1.033 s; the history as one gather: 1.020 against 1.017 s; chunks
+    that divide the sub-steps (no padding): 1.015 against 1.017 s; the Hessian-vector product
+    materialised: 1.067 against 1.023 s;
+  - estimated: the recursion's scan unrolled by 2 (0.902 against 0.919 s) or fully (0.947 against
+    0.946 s);
+  - forward mode over K's 9 entries (`jax.jacfwd` of the checkpointed loss): 9.4x the forward
+    (3.32 s), against 3.9x for the reverse pass;
+  - the stages' arrays transposed to (n, N) (contiguous per coordinate): in a micro-benchmark of a
+    stage's products 86 against 50 us per step; not pursued.
+- At the tuner's mesh (8x8, one state; reverse pass alone): estimated 0.0819 -> 0.0772 s, delayed
+  0.1052 -> 0.0999 s.
+- `--only robust-gradient` at 16:18 and 16:20 UTC (the table above): delayed 4.43x / 4.45x (1.458 /
+  1.449 s; at 12:59, 1.653 s but 4.25x, the forward then 0.389 s against 0.325 s now), estimated
+  3.73x / 3.61x (1.365 / 1.268 s). The 3x target is still not met: beyond its forward the gradient
+  needs the recording forward (1.2-1.3x), the stages rebuilt (about a forward's work) and their
+  transposes (about another), which leaves no room at this size without a different algorithm.
 """
 
 
