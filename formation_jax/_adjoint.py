@@ -180,7 +180,10 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
             Yp = p if i == 0 else p + (c_in[i] * h) * kp
             si = s + c_in[i] * h
             f = fs[i]
-            qr, vr, ar = net.leader_state(si)
+            # The leader's state materialised and given to the feedforward: fused, its nested jvp
+            # (the reference's sines) was evaluated again for every element of its consumers
+            # (0.999 -> 0.954 s at 32x32; benchmarks/RESULTS.md).
+            qr, vr, ar = (_materialized(x[None])[0] for x in net.leader_state(si))
             kq = _materialized(_mv(model.M_inv, Yp))
             kp = _materialized(_rates.feedback(net, K, F, lead, qr, vr, ar, Yq, kq, f))
             if i == 0:
@@ -190,7 +193,7 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
             # The running cost's cotangents, weighted as the stage is in y' (h w_i / 6) and by the
             # cost's own: beta of u = a - drift(q, M^-1 p) (so also of a), and of q directly.
             wc = (h * w_rk[i] / 6.0) * ct_cost
-            beta = (2.0 * rho * wc / N) * (kp - _drift(plant, Yq, kq) - net.feedforward(si))
+            beta = (2.0 * rho * wc / N) * (kp - _drift(plant, Yq, kq) - net.feedforward(si, (qr, vr, ar)))
             beta = _materialized(beta)
             _, hess_beta = jax.jvp(plant.grad_potential, (Yq,), (beta,))  # grad U's Jacobian is symmetric
             src_q = (2.0 * wc / N) * (Yq - (qr[None, :] + net.formation)) - _mv(KT, beta) + hess_beta

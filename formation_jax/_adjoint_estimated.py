@@ -91,7 +91,10 @@ def reverse(steps, ct_cost, diff, plan, loop, rho):
         for i in range(4):
             Yq, Yp, Yw = y if i == 0 else tuple(a + (c_in[i] * h) * b for a, b in zip(y, k))
             si = s + c_in[i] * h
-            qr, vr, ar = net.leader_state(si)
+            # The leader's state materialised, and the feedforward given it: fused, its nested jvp
+            # (the reference's sines) was evaluated again for every element of every consumer
+            # (0.80 -> 0.65 s; benchmarks/RESULTS.md).
+            qr, vr, ar = (_materialized(x[None])[0] for x in net.leader_state(si))
             # The stage's rates materialised: XLA otherwise fuses the chain of stages into each of
             # their consumers and recomputes it (the neighbour mean's shifted reads above all).
             kq = _materialized(_mv(Mi, Yp))
@@ -101,7 +104,7 @@ def reverse(steps, ct_cost, diff, plan, loop, rho):
             k = (kq, kp, est)
             wc = (h * w_rk[i] / 6.0) * ct_cost
             d, drift_t = jax.vjp(lambda q, v: _drift(plant, q, v), Yq, kq)
-            beta = _materialized((2.0 * rho * wc / N) * (kp - d - net.feedforward(si)))
+            beta = _materialized((2.0 * rho * wc / N) * (kp - d - net.feedforward(si, (qr, vr, ar))))
             d_q, d_v = drift_t(beta)
             dq = (2.0 * wc / N) * (Yq - (qr[None, :] + net.formation)) - d_q
             out.append((beta, dq, -d_v, jnp.concatenate([Yq, kq], axis=1), jnp.concatenate([qr, -vr])))
@@ -116,11 +119,11 @@ def reverse(steps, ct_cost, diff, plan, loop, rho):
         kq, kp, kw = kap
         alpha = _materialized(kp + beta)
         xi = mean_t(alpha)[0]
-        # delta materialised, read by both products: otherwise each column of them recomputes the
-        # transposed mean (0.97 against 1.01 s; mq materialised too: 3-5 % slower).
+        # delta, e and mq materialised: fused, each column of their consumers recomputed the
+        # transposed mean and the stages' chain before it (0.94 -> 0.80 s; benchmarks/RESULTS.md).
         delta = _materialized(xi - alpha)
-        e = (xi + kw) / tau
-        mq = _mv(KT, delta) + dq
+        e = _materialized((delta + alpha + kw) / tau)
+        mq = _materialized(_mv(KT, delta) + dq)
         mp = _materialized(_mv(MiT, kq - _mv(FT, delta) + dv) + e)
         return (mq, mp, -e), alpha, delta
 

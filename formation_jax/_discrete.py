@@ -375,7 +375,7 @@ def rollout(
         if dw is not None:
             dy["w"] = dw
         if "c" in y:
-            dy["c"] = _rates.cost_rate(net, t, qr, q, u, rho)
+            dy["c"] = _rates.cost_rate(net, t, (qr, vr, ar), q, u, rho)
         out = {"u": u, "a": a, "qm": qm, "pm": pm}
         if recv is not None:
             out["recv"] = recv

@@ -26,13 +26,14 @@ def feedback(net, K, F, lead, qr, vr, ar, qm, vm, f):
     return _mv(K, q_target - qm) - _mv(F, v_target - vm) + jnp.where(lead, m_ar, f)
 
 
-def cost_rate(net, t, qr, q, u, rho):
-    """(|q_i - q_i^ref|^2 + rho |u_i - u_i^ff|^2) / N per agent, (N,), with q_i^ref = q_r(t) + f_i.
+def cost_rate(net, t, leader, q, u, rho):
+    """(|q_i - q_i^ref|^2 + rho |u_i - u_i^ff|^2) / N per agent, (N,), with q_i^ref = q_r(t) + f_i
+    and ``leader`` = (q_r, qdot_r, qddot_r) at t.
 
     Per agent, summed once at the end: a reduction over agents at every evaluation costs more
     than the rest of the cost rate (XLA's CPU reductions; benchmarks/RESULTS.md)."""
-    q_ref = qr[None, :] + net.formation
-    return (_sq_rows(q - q_ref) + rho * _sq_rows(u - net.feedforward(t))) / q.shape[0]
+    q_ref = leader[0][None, :] + net.formation
+    return (_sq_rows(q - q_ref) + rho * _sq_rows(u - net.feedforward(t, leader))) / q.shape[0]
 
 
 def rk4(fn, t, h, y):

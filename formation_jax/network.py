@@ -104,6 +104,10 @@ class Network(eqx.Module):
     def reference(self, t):
         """q_i^ref(t) = q_r(t) + f_i and p_i^ref = M0 qdot_r(t), each (N, n)."""
         qr, vr, _ = self.leader_state(t)
+        return self._reference(qr, vr)
+
+    def _reference(self, qr, vr):
+        """`reference` from the leader's q_r and qdot_r."""
         N = self.num_agents
         q_ref = qr[None, :] + self.formation
         if self.plant.M.ndim == 2:  # one M0 p_r for all agents, broadcast (not N products)
@@ -112,13 +116,14 @@ class Network(eqx.Module):
             p_ref = _matvec(self.plant.M, jnp.broadcast_to(vr[None, :], (N, self.n)))
         return q_ref, p_ref
 
-    def feedforward(self, t):
+    def feedforward(self, t, leader=None):
         """u_i^ff(t) = pdot_i^ref - drift_i(q_i^ref, p_i^ref), (N, n): the gain-independent
         control that keeps every agent exactly on its reference (docs/model.md's tuning loss;
-        for the spacecraft pdot_r + grad U_i(q_i^ref) + G p_r)."""
+        for the spacecraft pdot_r + grad U_i(q_i^ref) + G p_r).  ``leader``: `leader_state` at
+        ``t`` where the caller has it already."""
         plant = self.plant
-        q_ref, p_ref = self.reference(t)
-        _, vr, ar = self.leader_state(t)
+        qr, vr, ar = self.leader_state(t) if leader is None else leader
+        q_ref, p_ref = self._reference(qr, vr)
         if plant.M.ndim == 2 and plant.G.ndim == 2 and plant.R.ndim == 2:
             # Shared matrices: M0 pdot_r + (G + R) M0^-1 p_r = M0 pdot_r + (G + R) qdot_r is one
             # n-vector for every agent, so only grad U is per agent (the per-agent form costs four
