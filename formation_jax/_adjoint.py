@@ -111,9 +111,10 @@ def _only(tree, perturbed):
 
 #: The reverse pass takes the work per sub-step that does not depend on the cotangents for chunks
 #: of sub-steps at once (`_reverse`): about this many agent rows per chunk (8 to 32 sub-steps).
-#: Measured: at 8x8 32 sub-steps against 8, 0.245 against 0.275 s; at 32x32 8 against 32, 0.185
-#: against 0.263 s (the chunk's arrays then stay in cache).
-CHUNK_ROWS = 8192
+#: Measured: at 8x8 32 sub-steps against 8, 0.245 against 0.275 s; at 32x32 (an older pass) 8
+#: against 32, 0.185 against 0.263 s; at 32x32 now 16 against 8 and 32, 0.936-0.949 against
+#: 0.979-1.006 and 0.961 s (benchmarks/RESULTS.md).
+CHUNK_ROWS = 16384
 
 
 def _chunk(num_agents: int, num_substeps: int) -> int:
