@@ -1494,9 +1494,44 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   0.1052 -> 0.0999 s.
 - `--only robust-gradient` at 16:18 and 16:20 UTC (the table above): delayed 4.43x / 4.45x (1.458 /
   1.449 s; at 12:59, 1.653 s but 4.25x, the forward then 0.389 s against 0.325 s now), estimated
-  3.73x / 3.61x (1.365 / 1.268 s). The 3x target is still not met: beyond its forward the gradient
-  needs the recording forward (1.2-1.3x), the stages rebuilt (about a forward's work) and their
-  transposes (about another), which leaves no room at this size without a different algorithm.
+  3.73x / 3.61x (1.365 / 1.268 s). The 3x target was still not met then: the recording forward
+  costs 1.2-1.3x the forward, and the rebuilt stages and their transposes each took more than a
+  forward's work (the next items found why).
+- Then (16:25-16:50 UTC), the same method with every gain traced (as the tuner's theta makes them;
+  with K alone traced and Jbar, Rbar constants XLA fuses differently, and a forward variant that
+  was 15 % faster that way was no faster with all traced):
+  - Ablations of the estimated pass (a part dropped, its numbers wrong, timing only): 0.90 s whole,
+    0.52 s without the recursion, 0.42 s without the rebuild, 0.84 s without the gains'
+    contraction. So the recursion was 0.38 s, more than a forward step per sub-step: its fusions
+    recomputed their fused producers for every element they read.
+  - Kept, estimated: e = (delta + alpha + kappa_w) / tau materialised (0.908 -> 0.831 s), then mq
+    (-> 0.790 s; materialising mq alone had been 3-5 % slower), then in the rebuild the leader's
+    state materialised (-> 0.746 s from 0.936 s in that run) and given to the feedforward
+    (`Network.feedforward(t, leader)`, -> 0.653 s): fused, the reference's nested jvp (its sines)
+    was evaluated again for every element of every consumer. 0.94 -> 0.65 s in all.
+  - Kept, delayed: the same leader's state in its rebuild, 0.999 -> 0.954 s; chunks of 16 sub-steps
+    at 32x32 (`CHUNK_ROWS` 16384): 1.006 / 0.979 -> 0.949 / 0.941 s (32: 0.961 s). Its ablations:
+    1.00 s whole, 0.60 without the recursion (0.40 s, the (1024, 33) x (33, 18) product per
+    sub-step 50 us of it), 0.62 without the rebuild, 0.84 without the gains' contraction.
+  - Tried, not kept (delayed): the gains' contraction as three products without concatenated
+    operands (1.004 against 1.012 s; with the stages stacked per agent, 1.023 against 0.997 s); the
+    sources' part of the per-sub-step product batched over the chunk (1.050 against 0.966 s); the
+    sources or the Hessian-vector product materialised (0.953-0.997 against 0.936 s); the
+    recursion unrolled by 2 (0.977 against 0.976 s); the per-agent recursion for shared gains
+    (1.043 against 0.928 s).
+  - The forward's cost rate now passes the leader's state to the feedforward too: the forward's
+    time is unchanged in every setting at 8x8 and 32x32 (XLA had merged the two evaluations there).
+- At the tuner's size (8x8, a batch of 4, training step 0.01 h, every gain traced; value and gradient
+  of the batch's mean loss, the pass of 8a7994b against this one alternated, best of 6): delayed
+  0.256 -> 0.228 s (5.07x -> 4.51x the forward's 0.0505 s), estimated 0.2065 -> 0.1775 s (4.05x ->
+  3.48x).
+- `--only robust-gradient` at 16:40, 16:44 and 16:55 UTC: estimated 2.91x, 2.88x, 2.85x (1.027, 1.042,
+  1.009 s; JAX's pass 4.8-4.9x): within the 3x target. Delayed 4.16x, 4.09x, 4.04x (1.375, 1.406, 1.378
+  s): not. Its recording forward costs 1.3x the forward and its reverse pass 2.8x.
+- `--only tuning` at 16:49 UTC (the table above): ideal 20.4 / 24.4 s, estimated 17.5 / 33.3 s,
+  delayed 42.7 / 56.4 s (L-BFGS / Adam), all converged. The delayed L-BFGS run takes 98 steps to
+  0.471757 (108 to 0.468482 before: the gradient's round-off changed its path). The delayed Adam
+  run alone right after (`/usr/bin/time`, cold cache): 49.6 s.
 """
 
 
