@@ -201,8 +201,10 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
             src_v = _mv(FGR_T, beta)
             out.append((src_q, src_v, jnp.where(lead, 0.0, beta), jnp.concatenate([x_K, x_F], axis=1), beta))
         src_q, src_v, src_f, x, beta = zip(*out)
-        # Per agent the stages' sources side by side (4 of q, then 4 of v), as `stage_map` takes them.
-        return jnp.concatenate(src_q + src_v, axis=1), jnp.stack(src_f), jnp.stack(x), jnp.stack(beta), a1
+        # The stages' sources, 4 of q then 4 of v, as `stage_map` takes them side by side: left
+        # apart here, the recursion's concatenation per sub-step reads them (joined here, the
+        # sources of every stage were one fusion: 0.92-0.93 against 0.94-0.98 s).
+        return tuple(src_q) + tuple(src_v), jnp.stack(src_f), jnp.stack(x), jnp.stack(beta), a1
 
     def reads(s, h):
         """How a sub-step's 4 stages read the sent rows: (5, 4) weights of the window's rows
@@ -280,7 +282,7 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
         rho_k = jnp.where(sends_k, ring[at], 0.0)
         _, mean_t = jax.vjp(net.neighbour_mean, zero)  # linear: any point
         (r,) = mean_t(rho_k)
-        y = jnp.concatenate([lq, lp, r, src_qv], axis=1) @ W
+        y = jnp.concatenate([lq, lp, r, *src_qv], axis=1) @ W
         kap_p = y[:, 2 * n :]
         cfs = [jnp.where(lead, 0.0, kap_p[:, i * n : (i + 1) * n]) + src_f[i] for i in range(4)]
         for j in range(5):
@@ -315,8 +317,8 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
             rhs = jnp.concatenate([x.reshape(-1, 2 * n), jnp.concatenate([q.reshape(-1, n), -v], axis=1)])
             g = lhs.T @ rhs
             return (lq, lp, ring, (gK + g[:, :n], gF + g[:, n:])), None
-        src_q = jnp.moveaxis(src_qv[:, :, : 4 * n].reshape(-1, N, 4, n), 2, 1)
-        src_v = jnp.moveaxis(src_qv[:, :, 4 * n :].reshape(-1, N, 4, n), 2, 1)
+        src_q = jnp.stack(src_qv[:4], axis=1)
+        src_v = jnp.stack(src_qv[4:], axis=1)
         x_K, x_F = x[..., :n], x[..., n:]
         (lq, lp, ring), (kap_p, rho_k) = jax.lax.scan(
             recursion, (lq, lp, ring), ((src_q, src_v, src_f), (coef, rows_at), h, k, sends_k), reverse=True
