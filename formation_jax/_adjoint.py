@@ -155,14 +155,16 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
     # the sub-step from t_j sent) at index j + slots: the delay spans fewer than slots - 4 steps, so
     # no read reaches further back.  A sub-step from inside a step (after a split) or past the end
     # sends nothing.
-    # C + 8 rows more at the end keep a chunk's slice of the history (`chunk`) in range.
+    # C + 8 rows more at the end keep a chunk's slice of the history (`chunk`) in range.  Every step
+    # sends once, from its first sub-step, so step j's row is that of the j-th sending sub-step: one
+    # gather (against a broadcast history and a scatter into it, 0.81 against 0.88-0.91 s at 32x32).
     zero = jnp.zeros_like(q0)
     first = send(KF, q0, p0, zero)
     C = _chunk(N, subs)
-    rows = T + slots + C + 8
-    history = jnp.broadcast_to(first[None], (rows,) + first.shape)
     sends = written & (ks < T)
-    history = history.at[jnp.where(sends, ks + slots, rows)].set(sent, mode="drop")  # else dropped
+    sender = jnp.nonzero(sends, size=T, fill_value=0)[0]
+    before, after = (jnp.broadcast_to(first[None], (m,) + first.shape) for m in (slots, C + 8))
+    history = jnp.concatenate([before, sent[sender], after])
 
     KT, FT = _t(K), _t(F)
     MiT = _t(model.M_inv)
