@@ -1532,6 +1532,23 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   delayed 42.7 / 56.4 s (L-BFGS / Adam), all converged. The delayed L-BFGS run takes 98 steps to
   0.471757 (108 to 0.468482 before: the gradient's round-off changed its path). The delayed Adam
   run alone right after (`/usr/bin/time`, cold cache): 49.6 s.
+- Then the delayed pass once more (17:00-17:15 UTC, all gains traced, alternated in one process):
+  - kept: the stages' sources returned apart by the rebuild and joined by the recursion's
+    concatenation per sub-step (joined in the rebuild, all 4 stages' sources were one fusion of 364
+    lines): 0.940 / 0.977 -> 0.934 / 0.920 s;
+  - kept: the history of sent rows as one gather of the sending sub-steps' rows (every step sends
+    once, from its first sub-step) instead of a broadcast history and a scatter into it: 0.885 /
+    0.907 -> 0.808 s;
+  - tried, not kept: chunks of a size that divides the sub-steps (14 for 2604, no padding copy):
+    0.844 alone, 0.802 against 0.808 s with the gather; the gains' contraction's operands from the
+    stages' arrays left apart: 0.845 against 0.851 s.
+  - The delayed pass now: reverse 0.85 s, the recording forward 0.44 s against a forward of 0.33 s
+    (1.3x; what it writes, 190 MB a call, is most of the difference). The per-sub-step
+    (1024, 33) x (33, 18) product is 50 us of the recursion's 150 us per sub-step.
+- `--only robust-gradient` at 17:09 and 17:13 UTC (the table above is the second): delayed 3.75x /
+  3.87x (1.265 / 1.311 s), estimated 2.80x / 2.85x (0.998 / 1.057 s). So estimated accelerations'
+  gradient is within the 3x target in five runs since 16:40 (2.80-2.91x); delayed links' is not
+  (3.75-4.16x).
 """
 
 
