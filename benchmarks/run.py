@@ -1549,6 +1549,15 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   3.87x (1.265 / 1.311 s), estimated 2.80x / 2.85x (0.998 / 1.057 s). So estimated accelerations'
   gradient is within the 3x target in five runs since 16:40 (2.80-2.91x); delayed links' is not
   (3.75-4.16x).
+- Per-agent gains with estimated accelerations (17:20-17:30 UTC): the hand-written pass written out
+  for them (each follower applies its own gains to its neighbours' means, f = K (L q) - F (L v) +
+  L e: three means per stage and three transposed means, of 3n columns at once, and the gains'
+  cotangents per agent against (L q - q, v - L v)). It gave JAX's gradient to 4e-15 (shared and
+  mixed shared / per-agent K and F; dropping the transposed mean of K^T alpha or the leaders'
+  reference term failed the test), but it was no faster than JAX's pass: value and gradient at 8x8,
+  a batch of 4, `dt` 0.01 h, 0.339-0.345 against 0.338-0.342 s (the forward 0.085 s); at 32x32,
+  one state, 2.18-2.19 against 2.14-2.19 s (the forward 0.48 s), with or without its means
+  materialised. Not kept: such runs keep JAX's pass.
 """
 
 
