@@ -1455,7 +1455,7 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   against shared gains 0.204 / 0.051 s (3.98x, the hand-written pass); delayed links 0.364 / 0.064
   s (5.67x) against 0.218 / 0.049 s (4.41x), both by the hand-written pass.
 
-### The robust gradient's reverse passes, profiled (2026-12-18, 15:54-16:25 UTC)
+### The robust gradient's reverse passes, profiled (2026-12-18, 15:54-17:30 UTC)
 
 - How: XLA's per-kernel trace (`XLA_FLAGS=--xla_cpu_enable_xprof_traceme=true`, `jax.profiler.trace`
   with a Perfetto trace, summed per kernel; the trace's own cost inflates the many small kernels),
@@ -1538,10 +1538,11 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
     lines): 0.940 / 0.977 -> 0.934 / 0.920 s;
   - kept: the history of sent rows as one gather of the sending sub-steps' rows (every step sends
     once, from its first sub-step) instead of a broadcast history and a scatter into it: 0.885 /
-    0.907 -> 0.808 s;
+    0.907 -> 0.808 s (with chunks of 8 and the sources joined, at 16:05, it had been no faster);
   - tried, not kept: chunks of a size that divides the sub-steps (14 for 2604, no padding copy):
     0.844 alone, 0.802 against 0.808 s with the gather; the gains' contraction's operands from the
-    stages' arrays left apart: 0.845 against 0.851 s.
+    stages' arrays left apart: 0.845 against 0.851 s; the stages' forcing cotangents materialised
+    before the ring's 5 row updates (0.926 against 0.847 s), or the 5 rows formed at once (1.018 s).
   - The delayed pass now: reverse 0.85 s, the recording forward 0.44 s against a forward of 0.33 s
     (1.3x; what it writes, 190 MB a call, is most of the difference). The per-sub-step
     (1024, 33) x (33, 18) product is 50 us of the recursion's 150 us per sub-step.
