@@ -183,10 +183,7 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
             Yp = p if i == 0 else p + (c_in[i] * h) * kp
             si = s + c_in[i] * h
             f = fs[i]
-            # The leader's state materialised and given to the feedforward: fused, its nested jvp
-            # (the reference's sines) was evaluated again for every element of its consumers
-            # (0.999 -> 0.954 s at 32x32; benchmarks/RESULTS.md).
-            qr, vr, ar = (_materialized(x[None])[0] for x in net.leader_state(si))
+            qr, vr, ar = _rates.leader_state(net, si)
             kq = _materialized(_mv(model.M_inv, Yp))
             kp = _materialized(_rates.feedback(net, K, F, lead, qr, vr, ar, Yq, kq, f))
             if i == 0:

@@ -91,10 +91,7 @@ def reverse(steps, ct_cost, diff, plan, loop, rho):
         for i in range(4):
             Yq, Yp, Yw = y if i == 0 else tuple(a + (c_in[i] * h) * b for a, b in zip(y, k))
             si = s + c_in[i] * h
-            # The leader's state materialised, and the feedforward given it: fused, its nested jvp
-            # (the reference's sines) was evaluated again for every element of every consumer
-            # (0.80 -> 0.65 s; benchmarks/RESULTS.md).
-            qr, vr, ar = (_materialized(x[None])[0] for x in net.leader_state(si))
+            qr, vr, ar = _rates.leader_state(net, si)
             # The stage's rates materialised: XLA otherwise fuses the chain of stages into each of
             # their consumers and recomputes it (the neighbour mean's shifted reads above all).
             kq = _materialized(_mv(Mi, Yp))

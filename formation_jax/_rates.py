@@ -8,10 +8,21 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ._rows import materialized as _materialized
 from ._rows import mv as _mv
 from .agents import _sq_rows
 
-__all__ = ["feedback", "cost_rate", "rk4"]
+__all__ = ["feedback", "cost_rate", "rk4", "leader_state"]
+
+
+def leader_state(net, t):
+    """`Network.leader_state` at ``t``, each (n,) computed into a buffer of its own, for the
+    reverse passes' rebuilt stages (`formation_jax._adjoint`, `formation_jax._adjoint_estimated`),
+    which pass it on to the feedback and the feedforward.  Fused, its nested jvp (the reference's
+    sines) was evaluated again for every element of every consumer: at 32x32 the delayed pass 0.999
+    -> 0.954 s, the estimated one 0.80 -> 0.65 s (benchmarks/RESULTS.md).  Not in the forward step,
+    where it made no difference (XLA fuses the single step differently)."""
+    return tuple(_materialized(x[None])[0] for x in net.leader_state(t))
 
 
 def feedback(net, K, F, lead, qr, vr, ar, qm, vm, f):
