@@ -168,7 +168,8 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
 
     KT, FT = _t(K), _t(F)
     MiT = _t(model.M_inv)
-    FGR_T = _sum(FT, _t(plant.G), _t(plant.R))  # (F + G + R)^T, one product in the rebuild
+    # (F + G + R)^T, one product in the rebuild; shared and per-agent matrices aligned as `Gains.F` does
+    FGR_T = sum(jnp.broadcast_arrays(FT, _t(plant.G), _t(plant.R)))
     c_in = (0.0, 0.5, 0.5, 1.0)
     w_rk = (1.0, 2.0, 2.0, 1.0)
 
@@ -348,13 +349,6 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
 def _t(mat):
     """The transpose of a shared (n, n) or per-agent (N, n, n) matrix."""
     return jnp.swapaxes(mat, -1, -2)
-
-
-def _sum(*mats):
-    """The sum of shared (n, n) and per-agent (N, n, n) matrices (per agent if any is)."""
-    if any(m.ndim == 3 for m in mats):
-        mats = [m if m.ndim == 3 else m[None] for m in mats]
-    return sum(mats[1:], mats[0])
 
 
 def _outer(alpha, x, per_agent):
