@@ -41,6 +41,8 @@ delay, the peak or final errors) sends the whole pass to JAX's reverse mode inst
 
 from __future__ import annotations
 
+from typing import Callable, NamedTuple
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -50,10 +52,20 @@ from ._rows import drift as _drift
 from ._rows import materialized as _materialized
 from ._rows import mv as _mv
 
-__all__ = ["reverse_pass", "fixed_step"]
+__all__ = ["Pass", "reverse_pass", "fixed_step"]
 
 
-def reverse_pass(net, gains, comm, plan, saturation, noise):
+class Pass(NamedTuple):
+    """A hand-written reverse pass: ``reverse(steps, ct_cost, diff, plan, loop, rho)`` over what the
+    forward recorded, which runs idle sub-steps (of length 0, at the final state) up to a multiple
+    of ``chunk(num_agents, num_substeps)`` sub-steps: the pass's chunks, taken as they lie in the
+    record (a padded copy of the record cost 2 of the 3 arrays' size again)."""
+
+    reverse: Callable
+    chunk: Callable[[int, int], int]
+
+
+def reverse_pass(net, gains, comm, plan, saturation, noise) -> Pass | None:
     """The hand-written reverse pass for a run without saves in these settings, or None where
     JAX's reverse mode serves it.  Both passes need a loop that is linear in the state: no drops,
     saturation or noise, and the controller's model equal to the plant.  Then delayed links take
@@ -62,13 +74,13 @@ def reverse_pass(net, gains, comm, plan, saturation, noise):
     if comm.lossy or saturation is not None or (noise is not None and noise.active) or not net.exact_model:
         return None
     if comm.mode == "delayed":
-        return _reverse
+        return Pass(_reverse, _chunk)
     if _adjoint_estimated.applies(net, gains, comm, plan):
-        return _adjoint_estimated.reverse
+        return Pass(_adjoint_estimated.reverse, _adjoint_estimated._chunk)
     return None
 
 
-def _checkpointed(diff, plan, loop, rho, run, record=False):
+def _checkpointed(diff, plan, loop, rho, run, record=0):
     gains, q0, p0, net, comm = diff
     return run(net, gains, q0, p0, comm, plan, loop, None, None, rho, save=False, adjoint="checkpoint", record=record)
 
@@ -83,7 +95,8 @@ def fixed_step(diff, plan, loop, rho, run, reverse):
 
 @fixed_step.def_fwd
 def _fixed_step_fwd(perturbed, diff, plan, loop, rho, run, reverse):
-    result = _checkpointed(diff, plan, loop, rho, run, record=True)
+    record = reverse.chunk(diff[1].shape[0], plan.num_substeps)
+    result = _checkpointed(diff, plan, loop, rho, run, record=record)
     steps = result.pop("record")
     return result, steps
 
@@ -100,7 +113,7 @@ def _fixed_step_bwd(steps, grads, perturbed, diff, plan, loop, rho, run, reverse
         return _only(out, perturbed)
     if grads.get("cost") is None:
         return jax.tree_util.tree_map(lambda _: None, perturbed)
-    g_gains, g_q0, g_p0 = reverse(steps, grads["cost"], diff, plan, loop, rho)
+    g_gains, g_q0, g_p0 = reverse.reverse(steps, grads["cost"], diff, plan, loop, rho)
     return _only((g_gains, g_q0, g_p0, perturbed[3], perturbed[4]), perturbed)
 
 
@@ -137,7 +150,8 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
     slots, H, T, subs = plan.slots, comm.delay, plan.num_steps, plan.num_substeps
     # Where each sub-step starts, its length, its step and whether it sent that step's row: the same
     # for the whole batch under vmap (so the history's rows are read by slices, not gathers).
-    starts, lengths, ks, written = _clock.schedule(plan.dt, H, T, subs, q0.dtype)
+    C = _chunk(N, subs)
+    starts, lengths, ks, written = _clock.schedule(plan.dt, H, T, qs.shape[0], q0.dtype)
     lead = net.leaders[:, None]
     model, plant = net.model, net.plant
     K, F = gains.K, gains.F
@@ -160,12 +174,8 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
     # gather (against a broadcast history and a scatter into it, 0.81 against 0.88-0.91 s at 32x32).
     zero = jnp.zeros_like(q0)
     first = send(KF, q0, p0, zero)
-    C = _chunk(N, subs)
     sends = written & (ks < T)
     sender = jnp.nonzero(sends, size=T, fill_value=0)[0]
-    before, after = (jnp.broadcast_to(first[None], (m,) + first.shape) for m in (slots, C + 8))
-    history = jnp.concatenate([before, sent[sender], after])
-
     KT, FT = _t(K), _t(F)
     MiT = _t(model.M_inv)
     # (F + G + R)^T, one product in the rebuild; shared and per-agent matrices aligned as `Gains.F` does
@@ -301,9 +311,13 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
         # a step's window moves by at most one row, so the rows they read are one slice of the
         # history (from b0); each stage's read is a weighted sum of its sub-step's 5 window rows.
         coef, rows_at, base = jax.vmap(reads)(s, h)
-        b0 = base[0]
-        block = jax.lax.dynamic_slice_in_dim(history, b0 + slots, C + 8, axis=0)
-        window = block[(base - b0)[:, None] + jnp.arange(5)[None, :]]  # (C, 5, N, n)
+        # The sending sub-steps of the rows the chunk reads lie within L sub-steps from that of its
+        # first row: one slice of the recorded rows (its start clamped, as the rows lie before the end).
+        j = base[:, None] + jnp.arange(5)[None, :]
+        L = min(2 * (C + 8), sent.shape[0])
+        lo = jax.lax.clamp(0, sender[jnp.clip(base[0], 0, T - 1)], sent.shape[0] - L)
+        block = jnp.concatenate([first[None], jax.lax.dynamic_slice_in_dim(sent, lo, L, axis=0)])
+        window = block[jnp.where(j >= 0, sender[jnp.clip(j, 0, T - 1)] - lo + 1, 0)]  # (C, 5, N, n)
         fs = sum(coef[:, r, :, None, None] * window[:, r, None] for r in range(5))  # (C, 4, N, n)
         src_qv, src_f, x, beta, a1 = jax.vmap(rebuild)(q, p, s, h, fs)
         if shared:
@@ -334,7 +348,7 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
 
     # Chunks of sub-steps; the last one filled up with idle sub-steps (length 0, sending nothing, at
     # the last state: their stages are evaluated, with zero weight).
-    xs = _clock.chunks((qs, ps, starts, lengths, ks, sends), (qs[-1], ps[-1], starts[-1], 0.0, T, False), C)
+    xs = tuple(x.reshape((-1, C) + x.shape[1:]) for x in (qs, ps, starts, lengths, ks, sends))
     carry = (zero, zero, jnp.zeros((slots,) + first.shape, first.dtype), (jnp.zeros_like(K), jnp.zeros_like(F)))
     (lq, lp, ring, g), _ = jax.lax.scan(chunk, carry, xs, reverse=True)
     # What the ring still holds is the rows "sent" before t = 0: the initial one.
