@@ -139,7 +139,7 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
 
     The recursion is linear in the cotangents, and what it adds at each stage that does not depend
     on them (the running cost's gradient, the points the gains' cotangents are taken at) needs only
-    that stage's state, which the recorded step start and the history of sent rows give without the
+    that stage's state, which the recorded step start and the recorded sent rows give without the
     recursion.  So chunks of sub-steps (`_chunk`), last first, are taken in three passes: their stages
     rebuilt together (batched over the chunk), the recursion over them one by one (a few products
     per stage), and the gains' cotangents of the whole chunk as one contraction."""
@@ -149,7 +149,7 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
     N, n = q0.shape
     slots, H, T, subs = plan.slots, comm.delay, plan.num_steps, plan.num_substeps
     # Where each sub-step starts, its length, its step and whether it sent that step's row: the same
-    # for the whole batch under vmap (so the history's rows are read by slices, not gathers).
+    # for the whole batch under vmap (so the sent rows are read by slices, not gathers).
     C = _chunk(N, subs)
     starts, lengths, ks, written = _clock.schedule(plan.dt, H, T, qs.shape[0], q0.dtype)
     lead = net.leaders[:, None]
@@ -165,13 +165,9 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
     def send(KF, q, p, a):
         return link_of(*KF).transmit(q, p, a)[0]
 
-    # The history of sent rows: rows j < 0 ("sent" before t = 0) are the initial one, row j >= 0 (what
-    # the sub-step from t_j sent) at index j + slots: the delay spans fewer than slots - 4 steps, so
-    # no read reaches further back.  A sub-step from inside a step (after a split) or past the end
-    # sends nothing.
-    # C + 8 rows more at the end keep a chunk's slice of the history (`chunk`) in range.  Every step
-    # sends once, from its first sub-step, so step j's row is that of the j-th sending sub-step: one
-    # gather (against a broadcast history and a scatter into it, 0.81 against 0.88-0.91 s at 32x32).
+    # The sent rows: row j < 0 ("sent" before t = 0) is the initial one, row j >= 0 what step j sent,
+    # from its first sub-step (a sub-step from inside a step, after a split, or past the end sends
+    # nothing): the record's row of the j-th sending sub-step, ``sender[j]``.
     zero = jnp.zeros_like(q0)
     first = send(KF, q0, p0, zero)
     sends = written & (ks < T)
@@ -307,12 +303,13 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
     def chunk(carry, xs):
         lq, lp, ring, (gK, gF) = carry
         q, p, s, h, k, sends_k = xs
-        # Every stage's received forcing in the chunk: the chunk's sub-steps span at most C steps and
-        # a step's window moves by at most one row, so the rows they read are one slice of the
-        # history (from b0); each stage's read is a weighted sum of its sub-step's 5 window rows.
+        # Every stage's received forcing in the chunk, a weighted sum of its sub-step's 5 window rows
+        # (from ``base``).  The chunk's sub-steps span at most C steps and a step's window moves by at
+        # most one row, so they read rows b0 to b0 + C + 4, whose sending sub-steps lie within 2 (C + 8)
+        # of the first one's: one slice of the record (its start clamped: the rows lie before the
+        # end), led by the initial row for rows j < 0.  Against a (steps, N, n) history of sent rows
+        # built first and sliced, and the record padded by a copy: 0.81-0.82 against 0.85 s at 32x32.
         coef, rows_at, base = jax.vmap(reads)(s, h)
-        # The sending sub-steps of the rows the chunk reads lie within L sub-steps from that of its
-        # first row: one slice of the recorded rows (its start clamped, as the rows lie before the end).
         j = base[:, None] + jnp.arange(5)[None, :]
         L = min(2 * (C + 8), sent.shape[0])
         lo = jax.lax.clamp(0, sender[jnp.clip(base[0], 0, T - 1)], sent.shape[0] - L)
@@ -346,8 +343,8 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
         gK, gF = gK + jnp.sum(g_s[0], axis=0), gF + jnp.sum(g_s[1], axis=0)
         return (lq, lp, ring, (gK, gF)), None
 
-    # Chunks of sub-steps; the last one filled up with idle sub-steps (length 0, sending nothing, at
-    # the last state: their stages are evaluated, with zero weight).
+    # Chunks of sub-steps, as recorded: the last one filled up with idle sub-steps (length 0, sending
+    # nothing, at the final state: their stages are evaluated, with zero weight; `Pass`).
     xs = tuple(x.reshape((-1, C) + x.shape[1:]) for x in (qs, ps, starts, lengths, ks, sends))
     carry = (zero, zero, jnp.zeros((slots,) + first.shape, first.dtype), (jnp.zeros_like(K), jnp.zeros_like(F)))
     (lq, lp, ring, g), _ = jax.lax.scan(chunk, carry, xs, reverse=True)
