@@ -166,7 +166,8 @@ def reverse(steps, ct_cost, diff, plan, loop, rho):
     # final state; `formation_jax._adjoint.Pass`).
     C = _chunk(N, T)
     starts = dt * jnp.arange(qs.shape[0], dtype=q0.dtype)
-    lengths = jnp.where(jnp.arange(qs.shape[0]) < T, dt, 0.0).astype(q0.dtype)
+    # (without idle ones, a constant: XLA folds h into the stages' coefficients, 0.69 against 0.75 s)
+    lengths = jnp.full((T,), dt, q0.dtype) if qs.shape[0] == T else jnp.where(jnp.arange(qs.shape[0]) < T, dt, 0.0)
     xs = tuple(x.reshape((-1, C) + x.shape[1:]) for x in (qs, ps, ws, starts, lengths))
     carry = (jnp.zeros((N, 3 * n), q0.dtype), jnp.zeros((n, 2 * n), q0.dtype), zero)
     (lam, g, alpha_sum), _ = jax.lax.scan(chunk, carry, xs, reverse=True)

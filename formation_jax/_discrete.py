@@ -443,7 +443,7 @@ def rollout(
             written, reached, ei, off = tick.written, tick.reached, tick.ei, tick.off
         else:
             s, h = t, dt
-            if record:  # past the run's end (the recording's padding) a step is idle
+            if record and plan.num_substeps % record:  # past the run's end (the recording's padding) idle
                 reached = k < plan.num_steps
                 h = jnp.where(reached, dt, 0.0)
             y2, aux = rk4(s, h, y, d, link.window(hist, d, s))
