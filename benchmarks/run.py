@@ -1559,6 +1559,60 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   a batch of 4, `dt` 0.01 h, 0.339-0.345 against 0.338-0.342 s (the forward 0.085 s); at 32x32,
   one state, 2.18-2.19 against 2.14-2.19 s (the forward 0.48 s), with or without its means
   materialised. Not kept: such runs keep JAX's pass.
+
+### The record read in place; what else was tried for delayed links (2026-12-18, 17:45-19:00 UTC)
+
+- Kept: the forward that records runs idle sub-steps (length 0, at the final state) up to a whole
+  number of the pass's chunks (`Pass.chunk`), so each pass takes its chunks as reshapes of the record
+  instead of a padded copy (two of its three arrays again: 132 MB at 32x32); and the delayed pass
+  reads each chunk's window rows from one slice of the recorded sent rows (the sending sub-steps of
+  the rows a chunk reads lie within 2 (C + 8) sub-steps), led by the initial row, instead of first
+  building a (steps, N, n) history. Reverse pass alone (all gains traced, alternated in one process,
+  best of 6): 0.896 -> 0.831 s; it no longer takes a page fault (49,000 before). Value and gradient,
+  three process pairs against the previous commit: 1.277 / 1.333 / 1.316 against 1.266 / 1.413 /
+  1.277 s (within the noise). Gradients bit for bit the same.
+- Found on the way: a step length that XLA cannot fold. Written as `where(i < T, dt, 0)` for every
+  sub-step (the idle ones 0), the estimated pass took 0.75 against 0.69 s; with no idle sub-steps it
+  stays the constant dt (32x32 has 2368 = 148 x 16 sub-steps), and the recording forward's guard
+  on idle steps is only built when the run has them.
+- Tried, not kept (delayed, reverse pass alone unless said):
+  - the sources' part of the per-sub-step product done before the recursion, batched over the chunk
+    (an einsum of (C, N, 24) by (C, 24, 18)), the recursion's product then (1024, 9) x (9, 18):
+    1.033 against 0.903 s (the batched product cost as much as the per-sub-step one);
+  - the same with one (C N, 24) x (24, 18) product at the full step (a `lax.cond` for split
+    sub-steps) and the 9 columns as elementwise updates: 1.386 against 0.852 s (the 5 ring updates
+    then recomputed those updates, 31 us each); the whole (N, 33) product as elementwise updates:
+    1.64 / 1.23 against 0.84 s. In isolation (a scan of 2600 steps at N = 1024) the product is 107
+    us per step, (1024, 9) x (9, 18) plus a precomputed part 47 us, 9 elementwise updates 22 us;
+  - the rebuild of chunk c - 1 beside the recursion of chunk c (a software pipeline; XLA then runs
+    them on both cores: 260 ms of kernels overlapped): 1.05 / 1.13 against 0.86-0.88 s, and unrolled
+    by 2 to keep the carried chunk's buffers apart 0.944 against 0.851 s. The carried chunk was
+    copied every iteration (+230 ms, then +83 ms of `copy`) and every kernel took longer while
+    another ran;
+  - a linear block of row cotangents, shifted per chunk, with the 5 rows a sub-step reads updated
+    as one slice (no ring, no clearing): 0.880 against 0.851 s (the one update fusion took 35 us,
+    as long as the five);
+  - the gains' contraction as separate products without concatenated operands: 0.852 / 0.821 against
+    0.838 s, then 0.803 against 0.792 s; with the stages stacked per agent, 0.942 against 0.875 s;
+  - chunks of 32 sub-steps: 0.770 against 0.794 s, then 0.814 against 0.810 s; of 8: 0.873 s; of 64:
+    0.886 s;
+  - XLA flags `--xla_cpu_prefer_vector_width=512` and
+    `--xla_cpu_enable_concurrency_optimized_scheduler=true`: value and gradient 1.27 and 1.33 s
+    against 1.28 s, within the noise.
+- Tried, not kept (estimated): the record of every other sub-step's start, the rest rebuilt from the
+  rebuilt end of the one before (pairs of sub-steps per recursion iteration). The recording forward
+  alone fell from 1.26 to 1.04-1.08x the forward (7,100 page faults against 42,600), but value and
+  gradient did not: 2.95 / 2.92 / 2.95x against 2.94 / 2.88 / 2.93x in three process pairs (with
+  the rebuilt midpoint materialised, 2.99 / 2.90 / 2.96x against 2.97 / 2.95 / 3.04x); in the
+  gradient's program its kernels took longer by about what the record saved.
+- Where delayed links stand: forward 0.33-0.36 s, the recording forward 1.3x that, the reverse pass
+  0.79-0.83 s (rebuild 0.34 s, about a forward; recursion 0.36 s, 138 us per sub-step of which the
+  (1024, 33) x (33, 18) product is 53 us and the ring's 6 updates 41 us; contraction 0.17 s; from
+  ablations with a part dropped). Each part is near what XLA on CPU does with such arrays; 3x needs
+  about a fifth off the whole, which none of the above gave.
+- `--only robust-gradient` at 18:55, 18:56 and 18:57 UTC (the table above is the last): delayed 3.64x
+  / 3.78x / 3.66x (1.314 / 1.258 / 1.312 s; JAX's pass 7.4-7.9x), estimated 2.88x / 2.98x / 2.91x
+  (1.042 / 1.081 / 1.086 s; JAX's 4.7-5.0x).
 """
 
 
