@@ -41,8 +41,6 @@ delay, the peak or final errors) sends the whole pass to JAX's reverse mode inst
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -52,20 +50,10 @@ from ._rows import drift as _drift
 from ._rows import materialized as _materialized
 from ._rows import mv as _mv
 
-__all__ = ["Pass", "reverse_pass", "fixed_step"]
+__all__ = ["reverse_pass", "fixed_step"]
 
 
-class Pass(NamedTuple):
-    """A hand-written reverse pass: ``reverse(steps, ct_cost, diff, plan, loop, rho)`` over what the
-    forward recorded, which runs idle sub-steps (of length 0, at the final state) up to a multiple
-    of ``chunk(num_agents, num_substeps)`` sub-steps: the pass's chunks, taken as they lie in the
-    record (a padded copy of the record cost 2 of the 3 arrays' size again)."""
-
-    reverse: Callable
-    chunk: Callable[[int, int], int]
-
-
-def reverse_pass(net, gains, comm, plan, saturation, noise) -> Pass | None:
+def reverse_pass(net, gains, comm, plan, saturation, noise):
     """The hand-written reverse pass for a run without saves in these settings, or None where
     JAX's reverse mode serves it.  Both passes need a loop that is linear in the state: no drops,
     saturation or noise, and the controller's model equal to the plant.  Then delayed links take
@@ -74,13 +62,13 @@ def reverse_pass(net, gains, comm, plan, saturation, noise) -> Pass | None:
     if comm.lossy or saturation is not None or (noise is not None and noise.active) or not net.exact_model:
         return None
     if comm.mode == "delayed":
-        return Pass(_reverse, _chunk)
+        return _reverse
     if _adjoint_estimated.applies(net, gains, comm, plan):
-        return Pass(_adjoint_estimated.reverse, _adjoint_estimated._chunk)
+        return _adjoint_estimated.reverse
     return None
 
 
-def _checkpointed(diff, plan, loop, rho, run, record=0):
+def _checkpointed(diff, plan, loop, rho, run, record=False):
     gains, q0, p0, net, comm = diff
     return run(net, gains, q0, p0, comm, plan, loop, None, None, rho, save=False, adjoint="checkpoint", record=record)
 
@@ -95,8 +83,7 @@ def fixed_step(diff, plan, loop, rho, run, reverse):
 
 @fixed_step.def_fwd
 def _fixed_step_fwd(perturbed, diff, plan, loop, rho, run, reverse):
-    record = reverse.chunk(diff[1].shape[0], plan.num_substeps)
-    result = _checkpointed(diff, plan, loop, rho, run, record=record)
+    result = _checkpointed(diff, plan, loop, rho, run, record=True)
     steps = result.pop("record")
     return result, steps
 
@@ -113,7 +100,7 @@ def _fixed_step_bwd(steps, grads, perturbed, diff, plan, loop, rho, run, reverse
         return _only(out, perturbed)
     if grads.get("cost") is None:
         return jax.tree_util.tree_map(lambda _: None, perturbed)
-    g_gains, g_q0, g_p0 = reverse.reverse(steps, grads["cost"], diff, plan, loop, rho)
+    g_gains, g_q0, g_p0 = reverse(steps, grads["cost"], diff, plan, loop, rho)
     return _only((g_gains, g_q0, g_p0, perturbed[3], perturbed[4]), perturbed)
 
 
@@ -139,7 +126,7 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
 
     The recursion is linear in the cotangents, and what it adds at each stage that does not depend
     on them (the running cost's gradient, the points the gains' cotangents are taken at) needs only
-    that stage's state, which the recorded step start and the recorded sent rows give without the
+    that stage's state, which the recorded step start and the history of sent rows give without the
     recursion.  So chunks of sub-steps (`_chunk`), last first, are taken in three passes: their stages
     rebuilt together (batched over the chunk), the recursion over them one by one (a few products
     per stage), and the gains' cotangents of the whole chunk as one contraction."""
@@ -149,9 +136,8 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
     N, n = q0.shape
     slots, H, T, subs = plan.slots, comm.delay, plan.num_steps, plan.num_substeps
     # Where each sub-step starts, its length, its step and whether it sent that step's row: the same
-    # for the whole batch under vmap (so the sent rows are read by slices, not gathers).
-    C = _chunk(N, subs)
-    starts, lengths, ks, written = _clock.schedule(plan.dt, H, T, qs.shape[0], q0.dtype)
+    # for the whole batch under vmap (so the history's rows are read by slices, not gathers).
+    starts, lengths, ks, written = _clock.schedule(plan.dt, H, T, subs, q0.dtype)
     lead = net.leaders[:, None]
     model, plant = net.model, net.plant
     K, F = gains.K, gains.F
@@ -165,13 +151,21 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
     def send(KF, q, p, a):
         return link_of(*KF).transmit(q, p, a)[0]
 
-    # The sent rows: row j < 0 ("sent" before t = 0) is the initial one, row j >= 0 what step j sent,
-    # from its first sub-step (a sub-step from inside a step, after a split, or past the end sends
-    # nothing): the record's row of the j-th sending sub-step, ``sender[j]``.
+    # The history of sent rows: rows j < 0 ("sent" before t = 0) are the initial one, row j >= 0 (what
+    # the sub-step from t_j sent) at index j + slots: the delay spans fewer than slots - 4 steps, so
+    # no read reaches further back.  A sub-step from inside a step (after a split) or past the end
+    # sends nothing.
+    # C + 8 rows more at the end keep a chunk's slice of the history (`chunk`) in range.  Every step
+    # sends once, from its first sub-step, so step j's row is that of the j-th sending sub-step: one
+    # gather (against a broadcast history and a scatter into it, 0.81 against 0.88-0.91 s at 32x32).
     zero = jnp.zeros_like(q0)
     first = send(KF, q0, p0, zero)
+    C = _chunk(N, subs)
     sends = written & (ks < T)
     sender = jnp.nonzero(sends, size=T, fill_value=0)[0]
+    before, after = (jnp.broadcast_to(first[None], (m,) + first.shape) for m in (slots, C + 8))
+    history = jnp.concatenate([before, sent[sender], after])
+
     KT, FT = _t(K), _t(F)
     MiT = _t(model.M_inv)
     # (F + G + R)^T, one product in the rebuild; shared and per-agent matrices aligned as `Gains.F` does
@@ -303,18 +297,13 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
     def chunk(carry, xs):
         lq, lp, ring, (gK, gF) = carry
         q, p, s, h, k, sends_k = xs
-        # Every stage's received forcing in the chunk, a weighted sum of its sub-step's 5 window rows
-        # (from ``base``).  The chunk's sub-steps span at most C steps and a step's window moves by at
-        # most one row, so they read rows b0 to b0 + C + 4, whose sending sub-steps lie within 2 (C + 8)
-        # of the first one's: one slice of the record (its start clamped: the rows lie before the
-        # end), led by the initial row for rows j < 0.  Against a (steps, N, n) history of sent rows
-        # built first and sliced, and the record padded by a copy: 0.81-0.82 against 0.85 s at 32x32.
+        # Every stage's received forcing in the chunk: the chunk's sub-steps span at most C steps and
+        # a step's window moves by at most one row, so the rows they read are one slice of the
+        # history (from b0); each stage's read is a weighted sum of its sub-step's 5 window rows.
         coef, rows_at, base = jax.vmap(reads)(s, h)
-        j = base[:, None] + jnp.arange(5)[None, :]
-        L = min(2 * (C + 8), sent.shape[0])
-        lo = jax.lax.clamp(0, sender[jnp.clip(base[0], 0, T - 1)], sent.shape[0] - L)
-        block = jnp.concatenate([first[None], jax.lax.dynamic_slice_in_dim(sent, lo, L, axis=0)])
-        window = block[jnp.where(j >= 0, sender[jnp.clip(j, 0, T - 1)] - lo + 1, 0)]  # (C, 5, N, n)
+        b0 = base[0]
+        block = jax.lax.dynamic_slice_in_dim(history, b0 + slots, C + 8, axis=0)
+        window = block[(base - b0)[:, None] + jnp.arange(5)[None, :]]  # (C, 5, N, n)
         fs = sum(coef[:, r, :, None, None] * window[:, r, None] for r in range(5))  # (C, 4, N, n)
         src_qv, src_f, x, beta, a1 = jax.vmap(rebuild)(q, p, s, h, fs)
         if shared:
@@ -343,9 +332,9 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
         gK, gF = gK + jnp.sum(g_s[0], axis=0), gF + jnp.sum(g_s[1], axis=0)
         return (lq, lp, ring, (gK, gF)), None
 
-    # Chunks of sub-steps, as recorded: the last one filled up with idle sub-steps (length 0, sending
-    # nothing, at the final state: their stages are evaluated, with zero weight; `Pass`).
-    xs = tuple(x.reshape((-1, C) + x.shape[1:]) for x in (qs, ps, starts, lengths, ks, sends))
+    # Chunks of sub-steps; the last one filled up with idle sub-steps (length 0, sending nothing, at
+    # the last state: their stages are evaluated, with zero weight).
+    xs = _clock.chunks((qs, ps, starts, lengths, ks, sends), (qs[-1], ps[-1], starts[-1], 0.0, T, False), C)
     carry = (zero, zero, jnp.zeros((slots,) + first.shape, first.dtype), (jnp.zeros_like(K), jnp.zeros_like(F)))
     (lq, lp, ring, g), _ = jax.lax.scan(chunk, carry, xs, reverse=True)
     # What the ring still holds is the rows "sent" before t = 0: the initial one.

@@ -38,7 +38,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from . import _rates
+from . import _clock, _rates
 from ._rows import drift as _drift
 from ._rows import materialized as _materialized
 from ._rows import mv as _mv
@@ -162,13 +162,11 @@ def reverse(steps, ct_cost, diff, plan, loop, rho):
         gk = jnp.concatenate([gd[:, :n], -gd[:, n:]], axis=1) + lead_sum.T @ refs.reshape(-1, 2 * n)
         return (lam, g + gk, alpha_sum + jnp.sum(alpha, axis=(0, 1))), None
 
-    # Chunks of sub-steps, as recorded: the last one filled up with idle sub-steps (length 0, at the
-    # final state; `formation_jax._adjoint.Pass`).
+    # Chunks of sub-steps; the last one filled up with idle sub-steps (length 0, at the last state).
     C = _chunk(N, T)
-    starts = dt * jnp.arange(qs.shape[0], dtype=q0.dtype)
-    # (without idle ones, a constant: XLA folds h into the stages' coefficients, 0.69 against 0.75 s)
-    lengths = jnp.full((T,), dt, q0.dtype) if qs.shape[0] == T else jnp.where(jnp.arange(qs.shape[0]) < T, dt, 0.0)
-    xs = tuple(x.reshape((-1, C) + x.shape[1:]) for x in (qs, ps, ws, starts, lengths))
+    starts = dt * jnp.arange(T, dtype=q0.dtype)
+    lengths = jnp.full((T,), dt, q0.dtype)
+    xs = _clock.chunks((qs, ps, ws, starts, lengths), (qs[-1], ps[-1], ws[-1], starts[-1], 0.0), C)
     carry = (jnp.zeros((N, 3 * n), q0.dtype), jnp.zeros((n, 2 * n), q0.dtype), zero)
     (lam, g, alpha_sum), _ = jax.lax.scan(chunk, carry, xs, reverse=True)
     offsets = alpha_sum.T @ jnp.where(lead, net.formation, net.mean_offsets)  # the constant part of c

@@ -14,7 +14,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-__all__ = ["Tick", "advance", "schedule"]
+__all__ = ["Tick", "advance", "schedule", "chunks"]
 
 
 class Tick(NamedTuple):
@@ -71,3 +71,16 @@ def schedule(dt: float, period, num_steps: int, num_substeps: int, dtype):
     clock = (jnp.zeros((), jnp.int32), jnp.ones((), jnp.int32), jnp.zeros((), dtype))
     _, out = jax.lax.scan(one, clock, None, length=num_substeps)
     return out
+
+
+def chunks(xs, idle, size: int):
+    """Per-sub-step arrays ``xs`` (each (num_substeps, ...)) as chunks of ``size`` sub-steps, each
+    (num_chunks, size, ...), the last chunk filled up with the idle sub-step's values ``idle`` (one
+    per array): how the reverse passes of `formation_jax._adjoint` take the sub-steps."""
+    pad = -xs[0].shape[0] % size
+    if pad:
+        xs = tuple(
+            jnp.concatenate([x, jnp.broadcast_to(jnp.asarray(v, x.dtype), (pad,) + x.shape[1:])])
+            for x, v in zip(xs, idle)
+        )
+    return tuple(x.reshape((-1, size) + x.shape[1:]) for x in xs)

@@ -283,7 +283,7 @@ def rollout(
     save: bool = True,
     progress: bool = False,
     adjoint: str = "auto",
-    record: int = 0,
+    record: bool = False,
     cost: bool = True,
 ):
     """One fixed-step run (pure; jit/grad/vmap it).
@@ -295,9 +295,7 @@ def rollout(
     ``save``: ``q``, ``p``, ``u`` on the save grid (T, N, n).  ``progress`` (with ``save``) feeds
     `formation_jax._progress.report` at about 50 save points (a host callback; not under vmap).
     ``adjoint`` picks reverse mode without saves (`ADJOINTS`); ``record`` (internal, for that
-    pass) adds ``record``: every sub-step's start state, what it sent and the link's own state,
-    with idle sub-steps (of length 0, at the final state) up to a multiple of ``record`` sub-steps
-    (the reverse pass's chunks).
+    pass) adds ``record``: every sub-step's start state, what it sent and the link's own state.
 
     How a follower's control is formed (docs/model.md, "Controller"): with
     ``q*, v*, a*`` the means of what it received (positions, velocities, accelerations),
@@ -443,9 +441,6 @@ def rollout(
             written, reached, ei, off = tick.written, tick.reached, tick.ei, tick.off
         else:
             s, h = t, dt
-            if record and plan.num_substeps % record:  # past the run's end (the recording's padding) idle
-                reached = k < plan.num_steps
-                h = jnp.where(reached, dt, 0.0)
             y2, aux = rk4(s, h, y, d, link.window(hist, d, s))
         transmitted = None
         if hist is not None:
@@ -512,8 +507,7 @@ def rollout(
         # ``record`` (`formation_jax._adjoint`'s forward pass, not differentiated by JAX) keeps every
         # step's start and what it sent instead.
         body = step if record else jax.checkpoint(step)
-        length = plan.num_substeps + (-plan.num_substeps % record if record else 0)
-        carry, steps = jax.lax.scan(body, carry, None, length=length)
+        carry, steps = jax.lax.scan(body, carry, None, length=plan.num_substeps)
         carry = completed(carry)
         if record:
             result["record"] = steps

@@ -65,7 +65,7 @@ def test_hand_written_gradient_equals_jax_reverse_mode(case):
     net, gains, comm, q0, p0 = _setup(case)
     plan = _discrete.make_plan(comm, 1.0, 2)
     want = _adjoint_estimated.reverse if comm.mode == "estimated" else _adjoint._reverse
-    assert _adjoint.reverse_pass(net, gains, comm, plan, None, None).reverse is want
+    assert _adjoint.reverse_pass(net, gains, comm, plan, None, None) is want
     if case == "mesh, shared gains":
         assert plan.splits > 0
     if case == "per-agent gains and masses":
@@ -88,31 +88,6 @@ def test_hand_written_gradient_equals_jax_reverse_mode(case):
         scale = float(jnp.max(jnp.abs(c)))
         assert scale > 0
         np.testing.assert_allclose(np.asarray(a), np.asarray(c), rtol=0, atol=1e-10 * scale)
-
-
-@pytest.mark.parametrize("case", ["mesh, shared gains", "estimated, mesh"])
-def test_the_recording_forward_pads_with_idle_sub_steps_that_change_nothing(case):
-    """The forward the passes record runs idle sub-steps up to a multiple of their chunk (here 7
-    sub-steps, which no run's count is): every output is that of the run without them, and the
-    padding repeats the final state."""
-    net, gains, comm, q0, p0 = _setup(case)
-    q0, p0 = q0[0], p0[0]
-    plan = _discrete.make_plan(comm, 1.0, 2)
-    loop = _discrete.make_loop(net, comm)
-    assert plan.num_substeps % 7 != 0
-
-    def run(record):
-        return _discrete.rollout(net, gains, q0, p0, comm, plan, loop, save=False, adjoint="checkpoint", record=record)
-
-    plain, padded = jax.jit(lambda: run(0))(), jax.jit(lambda: run(7))()
-    qs = padded.pop("record")[0]
-    assert qs.shape[0] % 7 == 0 and plan.num_substeps < qs.shape[0] < plan.num_substeps + 7
-    assert set(plain) == set(padded)
-    for key in plain:
-        np.testing.assert_allclose(float(padded[key]), float(plain[key]), rtol=1e-14, err_msg=key)
-    # after the last sub-step's start (recorded at num_substeps - 1) the state is the final one
-    np.testing.assert_array_equal(qs[plan.num_substeps], qs[-1])
-    assert not np.array_equal(qs[plan.num_substeps - 1], qs[-1])
 
 
 def test_what_the_pass_does_not_cover_goes_to_jax_reverse_mode():
@@ -153,8 +128,7 @@ def test_which_runs_the_hand_written_passes_serve():
     noise = fj.Noise(q_std=1e-3)
 
     def pick(net, gains, comm, sat=None, noise=None):
-        found = _adjoint.reverse_pass(net, gains, comm, _discrete.make_plan(comm, 1.0, 2, None, noise), sat, noise)
-        return None if found is None else found.reverse
+        return _adjoint.reverse_pass(net, gains, comm, _discrete.make_plan(comm, 1.0, 2, None, noise), sat, noise)
 
     assert pick(net, gains, est) is _adjoint_estimated.reverse
     assert pick(net, gains, late) is _adjoint._reverse
