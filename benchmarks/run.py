@@ -1560,21 +1560,22 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   one state, 2.18-2.19 against 2.14-2.19 s (the forward 0.48 s), with or without its means
   materialised. Not kept: such runs keep JAX's pass.
 
-### The record read in place; what else was tried for delayed links (2026-12-18, 17:45-19:00 UTC)
+### The robust gradient once more: nothing kept (2026-12-18, 17:45-19:15 UTC)
 
-- Kept: the forward that records runs idle sub-steps (length 0, at the final state) up to a whole
-  number of the pass's chunks (`Pass.chunk`), so each pass takes its chunks as reshapes of the record
-  instead of a padded copy (two of its three arrays again: 132 MB at 32x32); and the delayed pass
-  reads each chunk's window rows from one slice of the recorded sent rows (the sending sub-steps of
-  the rows a chunk reads lie within 2 (C + 8) sub-steps), led by the initial row, instead of first
-  building a (steps, N, n) history. Reverse pass alone (all gains traced, alternated in one process,
-  best of 6): 0.896 -> 0.831 s; it no longer takes a page fault (49,000 before). Value and gradient,
-  three process pairs against the previous commit: 1.277 / 1.333 / 1.316 against 1.266 / 1.413 /
-  1.277 s (within the noise). Gradients bit for bit the same.
+- Tried and reverted: the forward that records ran idle sub-steps (length 0, at the final state) up
+  to a whole number of the pass's chunks, so each pass took its chunks as reshapes of the record
+  instead of a padded copy, and the delayed pass either read each chunk's window rows from one slice
+  of the recorded sent rows (no (steps, N, n) history built) or kept the history. The reverse pass
+  alone (all gains traced, alternated in one process, best of 6) fell from 0.896 to 0.831 s
+  (sliced rows) and 0.815 s (with the history; 0.838 s sliced in that run), and took no page fault
+  (49,000 before). But value and gradient, what the benchmark and the tuner run, did not move: six
+  process pairs at 32x32 against the previous commit, 1.277 / 1.333 / 1.316 s (sliced) and 1.418 /
+  1.344 / 1.278 s (history) against 1.266 / 1.413 / 1.277 and 1.332 / 1.298 / 1.323 s; at the
+  tuner's 8x8 with 4 states, 0.2246 / 0.2323 against 0.2228 / 0.2250 s alternated in one process. The
+  gradient's program was 240 against 245 MB of temporaries (XLA had already placed the padding's
+  copy in place of most of it). Not worth a new mode of the forward.
 - Found on the way: a step length that XLA cannot fold. Written as `where(i < T, dt, 0)` for every
-  sub-step (the idle ones 0), the estimated pass took 0.75 against 0.69 s; with no idle sub-steps it
-  stays the constant dt (32x32 has 2368 = 148 x 16 sub-steps), and the recording forward's guard
-  on idle steps is only built when the run has them.
+  sub-step, the estimated pass took 0.75 against 0.69 s with the constant dt.
 - Tried, not kept (delayed, reverse pass alone unless said):
   - the sources' part of the per-sub-step product done before the recursion, batched over the chunk
     (an einsum of (C, N, 24) by (C, 24, 18)), the recursion's product then (1024, 9) x (9, 18):
@@ -1610,9 +1611,11 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
   (1024, 33) x (33, 18) product is 53 us and the ring's 6 updates 41 us; contraction 0.17 s; from
   ablations with a part dropped). Each part is near what XLA on CPU does with such arrays; 3x needs
   about a fifth off the whole, which none of the above gave.
-- `--only robust-gradient` at 18:55, 18:56 and 18:57 UTC (the table above is the last): delayed 3.64x
-  / 3.78x / 3.66x (1.314 / 1.258 / 1.312 s; JAX's pass 7.4-7.9x), estimated 2.88x / 2.98x / 2.91x
-  (1.042 / 1.081 / 1.086 s; JAX's 4.7-5.0x).
+- `--only robust-gradient` with that padding, at 18:55, 18:56 and 18:57 UTC: delayed 3.64x / 3.78x /
+  3.66x, estimated 2.88x / 2.98x / 2.91x; after reverting it, at 19:11, 19:12 and 19:13 UTC (the
+  table above is the last): delayed 4.00x / 3.71x / 3.72x (1.415 / 1.316 / 1.341 s; JAX's pass
+  7.4-8.3x), estimated 2.85x / 2.92x / 2.99x (1.057 / 1.051 / 1.077 s; JAX's 4.7-5.1x). Estimated
+  accelerations stay within the 3x target, narrowly; delayed links do not.
 """
 
 
