@@ -1599,7 +1599,10 @@ version. On 2026-12-16, with the old and new code alternated in one process (Fix
     0.886 s;
   - XLA flags `--xla_cpu_prefer_vector_width=512` and
     `--xla_cpu_enable_concurrency_optimized_scheduler=true`: value and gradient 1.27 and 1.33 s
-    against 1.28 s, within the noise.
+    against 1.28 s, within the noise. XLA's fusion emitters (`--xla_cpu_use_fusion_emitters=true`, which
+    `formation_jax.cli.use_elemental_codegen` turns off): value and gradient 1.578 / 1.542 against
+    1.518 / 1.475 s in the same spell, but the forward 0.510 against 0.361-0.374 s, so the ratio
+    fell to 3.0-3.1x only because the forward got slower. Not a gain.
 - Tried, not kept (estimated): the record of every other sub-step's start, the rest rebuilt from the
   rebuilt end of the one before (pairs of sub-steps per recursion iteration). The recording forward
   alone fell from 1.26 to 1.04-1.08x the forward (7,100 page faults against 42,600), but value and
