@@ -244,18 +244,27 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
         the sub-step that sent it is reached, and then cleared for the row ``slots`` earlier."""
         lq, lp, ring = carry
         (src_q, src_v, src_f), (coef, rows_at), h, k, sends_k = xs
-        at = jnp.mod(k, slots)
-        rho_k = jnp.where(sends_k, ring[at], 0.0)
+        rho_k = jnp.where(sends_k, ring[jnp.mod(k, slots)], 0.0)
         _, send_t = jax.vjp(lambda q, p, a: send(KF, q, p, a), zero, zero, zero)  # linear: any point
         s_q, s_p, s_a = send_t(rho_k)
         dq, dp, kaps = stages_t(lq, lp, lq + s_q, lp + s_p, s_a, src_q, src_v, h, _mv, _materialized)
-        cfs = [jnp.where(lead, 0.0, kaps[i]) + src_f[i] for i in range(4)]
-        # The reads' transpose: each stage's forcing cotangent onto the 4 rows its cubic used.
-        for r in range(5):
-            row = coef[r, 0] * cfs[0] + coef[r, 1] * cfs[1] + coef[r, 2] * cfs[2] + coef[r, 3] * cfs[3]
-            ring = ring.at[rows_at[r]].add(row)
-        ring = ring.at[at].set(jnp.where(sends_k, 0.0, ring[at]))  # after the reads: see `recursion_shared`
+        ring = read_t(ring, kaps, src_f, coef, rows_at, k, sends_k)
         return (dq, dp, ring), (jnp.stack(kaps), rho_k)
+
+    def read_t(ring, kaps, src_f, coef, rows_at, k, sends_k):
+        """The reads' transpose: each stage's forcing cotangent (its kappa_p, the leaders' none, and
+        the running cost's ``src_f``) added onto the 4 rows its cubic used; then row k's slot
+        cleared if the sub-step sent row k (its rho_k is read before this).
+
+        The slot is cleared last, when nothing reads rho_k any more (the reads never reach row k:
+        the delay spans at least 5 steps).  Cleared before them, the old ring stayed alive for
+        rho_k's readers and XLA copied the whole ring at every sub-step (1.02 against 1.14 s)."""
+        cfs = [jnp.where(lead, 0.0, kaps[i]) + src_f[i] for i in range(4)]
+        for j in range(5):
+            row = coef[j, 0] * cfs[0] + coef[j, 1] * cfs[1] + coef[j, 2] * cfs[2] + coef[j, 3] * cfs[3]
+            ring = ring.at[rows_at[j]].add(row)
+        at = jnp.mod(k, slots)
+        return ring.at[at].set(jnp.where(sends_k, 0.0, ring[at]))
 
     # With shared gains and mass every agent's transposed stages are the same linear map of
     # (lambda, the send's cotangent L^T rho, the stages' sources) to (lambda, the stages' kappa_p):
@@ -278,20 +287,12 @@ def _reverse(steps, ct_cost, diff, plan, loop, rho):
         """`recursion` with shared gains and mass: the stages as one product with `stage_map`."""
         lq, lp, ring = carry
         (src_qv, src_f), (coef, rows_at), W, k, sends_k = xs
-        at = jnp.mod(k, slots)
-        rho_k = jnp.where(sends_k, ring[at], 0.0)
+        rho_k = jnp.where(sends_k, ring[jnp.mod(k, slots)], 0.0)
         _, mean_t = jax.vjp(net.neighbour_mean, zero)  # linear: any point
         (r,) = mean_t(rho_k)
         y = jnp.concatenate([lq, lp, r, *src_qv], axis=1) @ W
         kap_p = y[:, 2 * n :]
-        cfs = [jnp.where(lead, 0.0, kap_p[:, i * n : (i + 1) * n]) + src_f[i] for i in range(4)]
-        for j in range(5):
-            row = coef[j, 0] * cfs[0] + coef[j, 1] * cfs[1] + coef[j, 2] * cfs[2] + coef[j, 3] * cfs[3]
-            ring = ring.at[rows_at[j]].add(row)
-        # Row k's slot cleared last, when nothing reads rho_k any more (the reads above never reach
-        # row k: the delay spans at least 5 steps).  Cleared before them, the old ring stayed alive
-        # for rho_k's readers and XLA copied the whole ring at every sub-step (1.02 against 1.14 s).
-        ring = ring.at[at].set(jnp.where(sends_k, 0.0, ring[at]))
+        ring = read_t(ring, [kap_p[:, i * n : (i + 1) * n] for i in range(4)], src_f, coef, rows_at, k, sends_k)
         return (y[:, :n], y[:, n : 2 * n], ring), (kap_p, r)
 
     def chunk(carry, xs):
